@@ -1,0 +1,5 @@
+import sys
+
+from taljax.cli import main
+
+sys.exit(main())

@@ -1,0 +1,300 @@
+"""Height grids with their geometry, procedural generators, and save/load.
+
+Grid convention (the one place it is written):
+
+* ``heights[i, j]`` is the terrain height (metres, world z) at the cell centre
+  ``x = origin[0] + i * resolution``, ``y = origin[1] + j * resolution``:
+  the first index runs along +x, the second along +y. Shape ``[nx, ny]``.
+* Between cell centres the surface is bilinear (:meth:`Terrain.height_at`); outside the
+  grid it continues with the edge value.
+* The world frame is ``odom`` (:mod:`taljax.geometry`); flat ground is at z = 0.
+
+Generators return a new :class:`Terrain`; the ``rocks`` generator draws a new boulder
+layout for every seed, like shuffling the rocks of a real testbed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from typing import Any
+
+import numpy as np
+
+FORMAT_VERSION = 1
+KINDS = ("rocks", "planar")  # what `taljax simulate --terrain` accepts
+
+# The paper's testbed: 3.1 m x 1.3 m of boulders inside flat ground.
+TESTBED_SIZE = (3.1, 1.3)
+# Flat world around it: room to approach and leave, and for a 2.88 m robot-centric map
+# centred anywhere on the drivable area to stay inside the grid.
+WORLD_SIZE = (9.0, 4.6)
+DEFAULT_RESOLUTION = 0.01
+
+
+class TerrainError(ValueError):
+    """A terrain file or terrain parameters that cannot be used."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Terrain:
+    """A height grid on the world x-y plane.
+
+    Attributes:
+      heights: ``[nx, ny]`` float32, metres; first index along +x, second along +y.
+      resolution: cell size, metres.
+      origin: world ``(x, y)`` of the centre of cell ``[0, 0]``, metres.
+      kind: generator name (``rocks``, ``planar``, ``step``, ...).
+      seed: generator seed, or None.
+      params: generator parameters (JSON-serialisable), e.g. the testbed bounds.
+    """
+
+    heights: np.ndarray
+    resolution: float
+    origin: tuple[float, float]
+    kind: str = "custom"
+    seed: int | None = None
+    params: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        h = np.asarray(self.heights, dtype=np.float32)
+        if h.ndim != 2 or min(h.shape) < 2:
+            raise TerrainError(f"heights must be a 2-D grid of at least 2x2 cells, got {h.shape}")
+        if not np.all(np.isfinite(h)):
+            raise TerrainError("heights contain NaN or infinite values")
+        if not (self.resolution > 0 and np.isfinite(self.resolution)):
+            raise TerrainError(f"resolution must be positive, got {self.resolution}")
+        object.__setattr__(self, "heights", h)
+        object.__setattr__(self, "resolution", float(self.resolution))
+        object.__setattr__(self, "origin", (float(self.origin[0]), float(self.origin[1])))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.heights.shape
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """``(x_min, x_max, y_min, y_max)`` of the cell centres, metres."""
+        nx, ny = self.shape
+        x0, y0 = self.origin
+        return (x0, x0 + (nx - 1) * self.resolution, y0, y0 + (ny - 1) * self.resolution)
+
+    @property
+    def center(self) -> tuple[float, float]:
+        x0, x1, y0, y1 = self.extent
+        return ((x0 + x1) / 2, (y0 + y1) / 2)
+
+    def xs(self) -> np.ndarray:
+        """``[nx]`` x of the cell centres."""
+        return self.origin[0] + self.resolution * np.arange(self.shape[0])
+
+    def ys(self) -> np.ndarray:
+        """``[ny]`` y of the cell centres."""
+        return self.origin[1] + self.resolution * np.arange(self.shape[1])
+
+    def height_at(self, x, y) -> np.ndarray:
+        """Bilinear height (metres) at world points; ``x``, ``y`` broadcast together."""
+        return bilinear(self.heights, self.origin, self.resolution, x, y)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write to ``.npz`` (heights plus metadata); atomic: a temp file renamed at the end."""
+        path = os.fspath(path)
+        d = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=d)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(
+                    f,
+                    heights=self.heights,
+                    resolution=np.float64(self.resolution),
+                    origin=np.asarray(self.origin, dtype=np.float64),
+                    meta=np.asarray(json.dumps(
+                        {"format_version": FORMAT_VERSION, "kind": self.kind,
+                         "seed": self.seed, "params": self.params})),
+                )
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Terrain":
+        """Read a file written by :meth:`save`; raises :class:`TerrainError` with the reason."""
+        path = os.fspath(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = {"heights", "resolution", "origin", "meta"} - set(z.files)
+                if missing:
+                    raise TerrainError(f"{path}: not a taljax terrain file (missing {sorted(missing)})")
+                meta = json.loads(str(z["meta"]))
+                if meta.get("format_version") != FORMAT_VERSION:
+                    raise TerrainError(
+                        f"{path}: terrain format version {meta.get('format_version')}, "
+                        f"this taljax reads {FORMAT_VERSION}")
+                return cls(heights=z["heights"], resolution=float(z["resolution"]),
+                           origin=tuple(z["origin"]), kind=meta["kind"], seed=meta["seed"],
+                           params=meta["params"])
+        except TerrainError:
+            raise
+        except FileNotFoundError:
+            raise TerrainError(f"{path}: no such file") from None
+        except Exception as e:  # zip, pickle and JSON errors all mean "not a terrain file"
+            raise TerrainError(f"{path}: not a readable terrain file ({type(e).__name__}: {e})") from None
+
+
+def bilinear(grid: np.ndarray, origin, resolution: float, x, y) -> np.ndarray:
+    """Bilinear sample of ``grid[i, j]`` (i along +x) at world points, edge-clamped.
+
+    NaN cells propagate to the samples that touch them.
+    """
+    x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
+    nx, ny = grid.shape
+    fi = np.clip((x - origin[0]) / resolution, 0.0, nx - 1.0)
+    fj = np.clip((y - origin[1]) / resolution, 0.0, ny - 1.0)
+    i0 = np.minimum(np.floor(fi).astype(np.int64), nx - 2)
+    j0 = np.minimum(np.floor(fj).astype(np.int64), ny - 2)
+    ti, tj = fi - i0, fj - j0
+    g = grid
+    return ((1 - ti) * (1 - tj) * g[i0, j0] + ti * (1 - tj) * g[i0 + 1, j0]
+            + (1 - ti) * tj * g[i0, j0 + 1] + ti * tj * g[i0 + 1, j0 + 1])
+
+
+def _grid(size, resolution):
+    nx = int(round(size[0] / resolution)) + 1
+    ny = int(round(size[1] / resolution)) + 1
+    origin = (-(nx - 1) * resolution / 2, -(ny - 1) * resolution / 2)
+    return nx, ny, origin
+
+
+def planar(size=WORLD_SIZE, resolution=DEFAULT_RESOLUTION) -> Terrain:
+    """Flat ground at z = 0, centred on the world origin."""
+    nx, ny, origin = _grid(size, resolution)
+    return Terrain(np.zeros((nx, ny), np.float32), resolution, origin, kind="planar",
+                   params={"size": list(size)})
+
+
+def rocks(seed: int, size=WORLD_SIZE, resolution=DEFAULT_RESOLUTION,
+          testbed=TESTBED_SIZE, max_height: float = 0.6, n_rocks: int = 260,
+          max_radius: float = 0.175) -> Terrain:
+    """A boulder testbed of ``testbed`` (metres, along x and y) centred in flat ground.
+
+    Rocks are super-ellipsoids (rounded to box-like, some with near-vertical faces),
+    rotated, some with slanted tops, stacked on what lies beneath them so piles reach
+    ``max_height``. Footprint radii run from a few centimetres to ``max_radius``
+    (about 0.35 m across). Every seed gives a new layout.
+
+    Returns:
+      Terrain with ``params["testbed"] = [x_min, x_max, y_min, y_max]``.
+    """
+    if not (0 < max_height <= 2.0):
+        raise TerrainError(f"max_height must be in (0, 2] m, got {max_height}")
+    if testbed[0] > size[0] - 1.0 or testbed[1] > size[1] - 1.0:
+        raise TerrainError(f"testbed {testbed} does not fit in world {size} with 0.5 m margins")
+    rng = np.random.default_rng(seed)
+    nx, ny, origin = _grid(size, resolution)
+    h = np.zeros((nx, ny), np.float64)
+    xs = origin[0] + resolution * np.arange(nx)
+    ys = origin[1] + resolution * np.arange(ny)
+    bx, by = testbed[0] / 2, testbed[1] / 2
+
+    # Big rocks first (they set the layout), then smaller ones filling gaps and piling.
+    # Sizes: log-uniform from 3 cm to max_radius, skewed toward large boulders.
+    radii = np.sort(max_radius * np.exp(np.log(0.03 / max_radius) * rng.uniform(0, 1, n_rocks) ** 1.6))[::-1]
+    for r in radii:
+        a = r
+        b = r * rng.uniform(0.55, 1.0)
+        theta = rng.uniform(0, np.pi)
+        cx = rng.uniform(-bx + 0.6 * a, bx - 0.6 * a)
+        cy = rng.uniform(-by + 0.6 * a, by - 0.6 * a)
+        height = min(2.0 * a * rng.uniform(0.25, 0.9), 0.35)
+        p = rng.choice([1.6, 2.0, 3.0, 5.0], p=[0.25, 0.35, 0.25, 0.15])  # 5: steep faces
+        tilt = rng.normal(0.0, 0.35) if rng.uniform() < 0.5 else 0.0  # slanted top, m/m
+        i0 = max(int((cx - a - origin[0]) / resolution), 0)
+        i1 = min(int((cx + a - origin[0]) / resolution) + 2, nx)
+        j0 = max(int((cy - a - origin[1]) / resolution), 0)
+        j1 = min(int((cy + a - origin[1]) / resolution) + 2, ny)
+        X, Y = np.meshgrid(xs[i0:i1] - cx, ys[j0:j1] - cy, indexing="ij")
+        u = np.cos(theta) * X + np.sin(theta) * Y
+        v = -np.sin(theta) * X + np.cos(theta) * Y
+        rr = (np.abs(u / a) ** p + np.abs(v / b) ** p) ** (1.0 / p)
+        inside = rr < 1.0
+        if not inside.any():
+            continue
+        prof = height * np.clip(1.0 - rr ** p, 0.0, None) ** (1.0 / p) + tilt * u
+        prof = np.clip(prof, 0.0, None)
+        patch = h[i0:i1, j0:j1]
+        base = np.percentile(patch[inside], 35)  # rests on what is under it
+        patch[:] = np.where(inside, np.maximum(patch, base + prof), patch)
+
+    # Cap piles, and soften single-cell spikes that no real rock has.
+    h = np.minimum(h, max_height)
+    h = _box_blur(h, 1)
+    return Terrain(h.astype(np.float32), resolution, origin, kind="rocks", seed=int(seed),
+                   params={"size": list(size), "testbed": [-bx, bx, -by, by],
+                           "max_height": max_height, "n_rocks": n_rocks})
+
+
+def _box_blur(h, r):
+    """Separable (2r+1)-cell mean filter with edge replication."""
+    k = 2 * r + 1
+    p = np.pad(h, r, mode="edge")
+    c = np.cumsum(np.cumsum(p, 0), 1)
+    c = np.pad(c, ((1, 0), (1, 0)))
+    return (c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]) / (k * k)
+
+
+def step(height: float, x_step: float = 0.0, size=(6.0, 3.0), resolution=DEFAULT_RESOLUTION) -> Terrain:
+    """Flat ground with a step (or wall) of ``height`` metres for all x >= ``x_step``."""
+    nx, ny, origin = _grid(size, resolution)
+    xs = origin[0] + resolution * np.arange(nx)
+    h = np.where(xs[:, None] >= x_step, height, 0.0) * np.ones((1, ny))
+    return Terrain(h, resolution, origin, kind="step", params={"height": height, "x_step": x_step})
+
+
+def slope(angle: float, axis: str = "y", size=(6.0, 3.0), resolution=DEFAULT_RESOLUTION) -> Terrain:
+    """A plane rising at ``angle`` radians along +``axis`` (``"x"`` or ``"y"``), z = 0 at the centre."""
+    nx, ny, origin = _grid(size, resolution)
+    xs = origin[0] + resolution * np.arange(nx)
+    ys = origin[1] + resolution * np.arange(ny)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    h = np.tan(angle) * (X if axis == "x" else Y)
+    return Terrain(h, resolution, origin, kind="slope", params={"angle": angle, "axis": axis})
+
+
+def make(kind: str, seed: int = 0, **kw) -> Terrain:
+    """Generator by name (the CLI's ``--terrain``)."""
+    if kind == "rocks":
+        return rocks(seed, **kw)
+    if kind == "planar":
+        return planar(**kw)
+    raise TerrainError(f"unknown terrain {kind!r}; choose from {', '.join(KINDS)}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ElevationMap:
+    """A robot-centric, gravity-aligned elevation map, in the same layout as :class:`Terrain`.
+
+    Attributes:
+      heights: ``[n_x, n_y]`` float32 metres (world z), first index along +x; NaN = unknown.
+      resolution: cell size, metres.
+      center: world ``(x, y)`` of the map centre, metres. Cell ``[i, j]`` lies at
+        ``center + (i - (n_x - 1) / 2, j - (n_y - 1) / 2) * resolution``.
+      time: seconds (message stamp).
+      frame_id: frame the map is expressed in (axes aligned with it).
+    """
+
+    heights: np.ndarray
+    resolution: float
+    center: tuple[float, float]
+    time: float = 0.0
+    frame_id: str = "odom"
+
+    @property
+    def origin(self) -> tuple[float, float]:
+        """World ``(x, y)`` of cell ``[0, 0]``."""
+        nx, ny = self.heights.shape
+        return (self.center[0] - (nx - 1) / 2 * self.resolution,
+                self.center[1] - (ny - 1) / 2 * self.resolution)

@@ -1,0 +1,206 @@
+"""Recording: 10 minutes of driving on rocks (no NaN, tyres on the surface, events present),
+determinism, orientation of recorded maps, interruption safety, resumption, and the CLI."""
+
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from taljax import bag, cli, record
+from taljax import terrain as T
+from taljax.sim.perception import MapConfig
+
+# The issue's bound on tyres below the surface.
+MAX_PENETRATION_M = 0.01
+# Recorded map cells are the terrain plus the configured per-observation noise;
+# 5 sigma bounds every one of the thousands of cells compared.
+MAP_NOISE_SIGMAS = 5.0
+
+
+@pytest.fixture(scope="module")
+def ten_minutes_on_rocks(tmp_path_factory):
+    spec = record.plan("rocks", 10.0, seed=11, bag_minutes=10.0)[0]
+    path = str(tmp_path_factory.mktemp("rocks") / "rocks.mcap")
+    stats = record.record_bag(spec, path)
+    return spec, path, stats, bag.read_bag(path)
+
+
+def test_ten_minutes_random_driving_on_rocks_is_sound(ten_minutes_on_rocks):
+    spec, path, stats, d = ten_minutes_on_rocks
+    assert stats["numerical"] == 0
+    assert np.isfinite(d.odom_position).all() and np.isfinite(d.odom_quat).all()
+    assert np.isfinite(d.odom_linear).all() and np.isfinite(d.odom_angular).all()
+    assert stats["max_penetration_m"] < MAX_PENETRATION_M
+    assert stats["distance_m"] > 60  # it drove, not parked
+
+
+def test_data_contains_rollovers_and_stuck_events(ten_minutes_on_rocks):
+    _, _, stats, d = ten_minutes_on_rocks
+    kinds = [e["event"] for _, e in d.events]
+    assert kinds.count("rollover") == stats["rollover"] > 0
+    assert kinds.count("stuck") == stats["stuck"] > 0
+    assert kinds.count("reset") == stats["resets"]
+
+
+def test_topic_rates(ten_minutes_on_rocks):
+    spec, path, _, d = ten_minutes_on_rocks
+    assert len(d.cmd_t) == spec.duration_s * 10                 # 10 Hz control
+    assert len(d.map_t) == spec.duration_s * spec.map.rate_hz   # 5 Hz maps
+    dt = np.diff(d.odom_t)
+    assert np.median(dt) == pytest.approx(1 / spec.odom_rate_hz)  # 50 Hz >= 20 Hz
+    assert (dt >= 0).all()                                       # time never goes back
+
+
+def test_recorded_terrain_and_maps_match_the_ground_truth(ten_minutes_on_rocks):
+    spec, _, _, d = ten_minutes_on_rocks
+    truth = record.make_terrain(spec)
+    assert np.array_equal(d.terrain.heights, truth.heights)      # exact round trip
+    assert d.terrain.origin == pytest.approx(truth.origin)
+    # Every known map cell is the true terrain at that cell, within sensor noise:
+    # this pins the map's orientation and placement on an asymmetric rock field.
+    n = d.maps.shape[1]
+    offs = (np.arange(n) - (n - 1) / 2) * d.map_resolution
+    for k in range(0, len(d.maps), 97):
+        X = d.map_center[k, 0] + offs[:, None]
+        Y = d.map_center[k, 1] + offs[None, :]
+        known = np.isfinite(d.maps[k])
+        err = np.abs(d.maps[k] - truth.height_at(X, Y))[known]
+        assert known.sum() > 50 and err.max() < MAP_NOISE_SIGMAS * spec.map.noise_std
+
+
+def test_ramp_map_orientation_through_a_bag(tmp_path):
+    """An asymmetric terrain (ramp along +x) comes back from the bag the right way round."""
+    ramp = T.slope(math.radians(8), axis="x")
+    spec = dataclasses.replace(record.plan("planar", 0.05, 0)[0], map=MapConfig(noise_std=0.0, occlusion=False))
+    record.make_terrain, orig = (lambda s: ramp), record.make_terrain
+    try:
+        record.record_bag(spec, str(tmp_path / "ramp.mcap"))
+    finally:
+        record.make_terrain = orig
+    d = bag.read_bag(tmp_path / "ramp.mcap")
+    n = d.maps.shape[1]
+    offs = (np.arange(n) - (n - 1) / 2) * d.map_resolution
+    X, Y = d.map_center[0, 0] + offs[:, None], d.map_center[0, 1] + offs[None, :]
+    assert np.allclose(d.maps[0], ramp.height_at(X, Y), atol=1e-5)
+    # Rising along the first index (+x); flat where the map reaches past the grid's edge.
+    assert np.all(np.diff(d.maps[0], axis=0) >= 0)
+    assert d.maps[0][-1].mean() - d.maps[0][0].mean() > 0.1
+
+
+def _messages(path):
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, m.data) for _s, c, m in make_reader(f).iter_messages(log_time_order=True)]
+
+
+def test_same_seed_same_messages(tmp_path):
+    spec = record.plan("rocks", 0.5, seed=4)[0]
+    record.record_bag(spec, str(tmp_path / "a.mcap"))
+    record.record_bag(spec, str(tmp_path / "b.mcap"))
+    a, b = _messages(tmp_path / "a.mcap"), _messages(tmp_path / "b.mcap")
+    assert len(a) > 1000 and a == b
+    other = record.plan("rocks", 0.5, seed=5)[0]
+    record.record_bag(other, str(tmp_path / "c.mcap"))
+    assert _messages(tmp_path / "c.mcap") != a
+
+
+def test_plan_splits_and_reshuffles():
+    specs = record.plan("rocks", 12.0, seed=0, bag_minutes=5.0)
+    assert [s.duration_s for s in specs] == [300.0, 300.0, 120.0]
+    assert len({s.terrain_seed for s in specs}) == 3          # a new layout per bag
+    paper = record.preset("paper", 0)
+    assert sum(s.duration_s for s in paper if s.terrain == "rocks") == 1800
+    assert sum(s.duration_s for s in paper if s.terrain == "planar") == 1800
+    assert len({s.terrain_seed for s in paper if s.terrain == "rocks"}) == 6
+    with pytest.raises(ValueError, match="positive"):
+        record.plan("rocks", -1.0, 0)
+    with pytest.raises(ValueError, match="unknown terrain"):
+        record.plan("moon", 1.0, 0)
+
+
+def test_interrupted_recording_leaves_no_partial_bag(tmp_path):
+    spec = record.plan("planar", 0.5, seed=0)[0]
+
+    def interrupt(_seconds):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        record.record_bag(spec, str(tmp_path / "x.mcap"), progress=interrupt)
+    assert os.listdir(tmp_path) == []
+
+
+def test_record_runs_in_parallel_and_resumes(tmp_path):
+    specs = record.plan("planar", 0.2, seed=1, bag_minutes=0.1)
+    m1 = record.record(specs, str(tmp_path), jobs=2, show_progress=False)
+    files = sorted(f for f in os.listdir(tmp_path) if f.endswith(".mcap"))
+    assert files == [s.name + ".mcap" for s in specs]
+    assert not [f for f in os.listdir(tmp_path) if f.startswith(".")]
+    assert m1["last_run"]["recorded_sim_s"] == pytest.approx(12.0)
+    mtimes = [os.path.getmtime(tmp_path / f) for f in files]
+    # A half-written leftover of an earlier crash is replaced, finished bags are kept.
+    (tmp_path / ".junk.mcap.partial").write_bytes(b"x")
+    m2 = record.record(specs, str(tmp_path), jobs=2, show_progress=False)
+    assert m2["last_run"]["recorded_sim_s"] == 0
+    assert [os.path.getmtime(tmp_path / f) for f in files] == mtimes
+    assert all("stats" in b for b in m2["bags"])
+    with open(tmp_path / "manifest.json") as f:
+        assert json.load(f)["bags"][0]["file"] == files[0]
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["simulate", "--minutes", "-1"], "must be positive"),
+    (["simulate", "--minutes", "abc"], "not a number"),
+    (["simulate", "--terrain", "moon"], "invalid choice"),
+    (["simulate", "--seed", "-3"], "must be >= 0"),
+    (["simulate", "--jobs", "0", "--minutes", "0.1"], "--jobs must be >= 1"),
+    (["simulate", "--preset", "nope"], "invalid choice"),
+])
+def test_cli_rejects_bad_arguments(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+
+
+def test_cli_unwritable_out(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert cli.main(["simulate", "--minutes", "0.1", "--out", str(blocker / "sub")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot create --out" in err and "\n" not in err
+    assert cli.main(["simulate", "--minutes", "0.1", "--out", str(blocker)]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
+def test_cli_bag_info_bad_files(tmp_path, capsys):
+    (tmp_path / "a.txt").write_text("hello")
+    assert cli.main(["bag", "info", str(tmp_path / "a.txt")]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err
+    good = tmp_path / "g.mcap"
+    with bag.BagWriter(good) as w:
+        for k in range(100):
+            w.command(k * 0.1, 0.5, 0.0)
+    (tmp_path / "cut.mcap").write_bytes(good.read_bytes()[:-40])
+    assert cli.main(["bag", "info", str(tmp_path / "cut.mcap")]) == 2
+    assert "truncated" in capsys.readouterr().err
+
+
+def test_cli_end_to_end(tmp_path):
+    """The installed console script: record, then `bag info` (as a user runs them)."""
+    exe = [sys.executable, "-m", "taljax"]
+    r = subprocess.run(exe + ["simulate", "--terrain", "planar", "--minutes", "0.2", "--seed", "2",
+                              "--out", str(tmp_path), "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "1 bag(s)" in r.stdout
+    r = subprocess.run(exe + ["bag", "info", str(tmp_path / "planar_s2_000.mcap"), "--json"],
+                       capture_output=True, text=True, timeout=60)
+    info = json.loads(r.stdout)
+    counts = {t["topic"]: t["count"] for t in info["topics"]}
+    assert counts["/cmd_vel"] == 120 and counts["/elevation_map"] == 60 and counts["/taljax/terrain"] == 1
+    assert info["duration_s"] > 12.0
