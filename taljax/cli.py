@@ -23,34 +23,26 @@ def _fail(msg: str, code: int = 2):
     return code
 
 
-def _positive(v: str) -> float:
-    try:
-        x = float(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {v!r}") from None
-    if not (x > 0 and math.isfinite(x)):
-        raise argparse.ArgumentTypeError(f"must be positive, got {v}")
-    return x
+def _number(cast, low, inclusive: bool):
+    """argparse type: ``cast`` the text and require it above (or at) ``low``, finite."""
+    kind = "an integer" if cast is int else "a number"
+    bound = f">= {low}" if inclusive else ("positive" if low == 0 else f"> {low}")
+
+    def parse(v: str):
+        try:
+            x = cast(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {kind}: {v!r}") from None
+        if not (math.isfinite(x) and (x >= low if inclusive else x > low)):
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {v}")
+        return x
+
+    return parse
 
 
-def _jobs(v: str) -> int:
-    try:
-        x = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {v!r}") from None
-    if x < 1:
-        raise argparse.ArgumentTypeError(f"--jobs must be >= 1, got {v}")
-    return x
-
-
-def _seed(v: str) -> int:
-    try:
-        x = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {v!r}") from None
-    if x < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return x
+_positive = _number(float, 0, inclusive=False)
+_seed = _number(int, 0, inclusive=True)
+_jobs = _number(int, 1, inclusive=True)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -9,7 +9,6 @@ spec always gives the same bag).
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import json
 import math
@@ -103,7 +102,9 @@ def record_bag(spec: BagSpec, path: str, progress: Callable[[float], None] | Non
         raise ValueError("odometry rate and timestep must divide the 0.1 s control period")
     n_ticks = int(round(spec.duration_s * CONTROL_RATE_HZ))
     stats = {"resets": 0, "rollover": 0, "stuck": 0, "out_of_bounds": 0, "numerical": 0,
-             "max_penetration_m": 0.0, "distance_m": 0.0}
+             "max_penetration_m": 0.0, "distance_m": 0.0, "on_testbed_fraction": 0.0}
+    tb = ter.params.get("testbed")
+    on_testbed = 0
     meta = {"spec": spec.to_json(), "terrain_params": ter.params, "topics": dataclasses.asdict(SIM_TOPICS),
             "format": "taljax-sim-bag/1"}
 
@@ -136,6 +137,8 @@ def record_bag(spec: BagSpec, path: str, progress: Callable[[float], None] | Non
                 state = sim.state()
                 w.odometry(sim.time, state)
                 stats["max_penetration_m"] = max(stats["max_penetration_m"], sim.wheel_penetration())
+            if tb is not None and tb[0] <= state.pose[0] <= tb[1] and tb[2] <= state.pose[1] <= tb[3]:
+                on_testbed += 1
             reason = None
             if not sim.is_finite():
                 reason = "numerical"
@@ -156,6 +159,7 @@ def record_bag(spec: BagSpec, path: str, progress: Callable[[float], None] | Non
                 progress((tick + 1 - last_reported) * dt_ctrl)
                 last_reported = tick + 1
     stats["duration_s"] = spec.duration_s
+    stats["on_testbed_fraction"] = round(on_testbed / max(n_ticks, 1), 4) if tb is not None else 0.0
     return stats
 
 
@@ -217,41 +221,75 @@ def record(specs: list[BagSpec], out: str, jobs: int | None = None, show_progres
     total = sum(s.duration_s for s in todo)
     bar = tqdm(total=total, unit="sim-s", desc=f"recording {len(todo)} bag(s) on {jobs} process(es)",
                disable=not show_progress or not todo, dynamic_ncols=True)
-    if todo:
-        ctx = mp.get_context("spawn")
-        q = ctx.Manager().Queue() if show_progress else None
-        with cf.ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker, initargs=(q,)) as ex:
-            futs = [ex.submit(_work, s, paths[s.name]) for s in todo]
-            pending = set(futs)
-            try:
-                while pending:
-                    done, pending = cf.wait(pending, timeout=0.5)
-                    while q is not None and not q.empty():
-                        bar.update(q.get())
-                    for f in done:
-                        name, stats, wall = f.result()
-                        results[name] = {**stats, "wall_s": round(wall, 3)}
-            except BaseException:
-                for f in pending:
-                    f.cancel()
-                raise
+    try:
+        _run_pool(todo, paths, jobs, results, bar, show_progress)
+    finally:  # also on interruption: the finished bags keep their statistics
+        bar.close()
+        manifest = _write_manifest(out, specs, todo, results, time.perf_counter() - t0, jobs)
+    return manifest
+
+
+def _run_pool(todo, paths, jobs, results, bar, show_progress):
+    """Record ``todo`` in ``jobs`` spawned processes, filling ``results`` as bags finish."""
+    if not todo:
+        return
+    ctx = mp.get_context("spawn")
+    manager = ctx.Manager() if show_progress else None
+    q = manager.Queue() if manager is not None else None
+    pool = ctx.Pool(jobs, initializer=_init_worker, initargs=(q,))
+    try:
+        pending = [pool.apply_async(_work, (s, paths[s.name])) for s in todo]
+        while pending:
+            still = []
+            for r in pending:
+                if r.ready():
+                    name, stats, wall = r.get()  # re-raises a worker's exception
+                    results[name] = {**stats, "wall_s": round(wall, 3)}
+                else:
+                    still.append(r)
+            pending = still
             while q is not None and not q.empty():
                 bar.update(q.get())
-    bar.close()
-    wall = time.perf_counter() - t0
+            if pending:
+                pending[0].wait(0.25)
+        pool.close()
+    except BaseException:
+        # Interrupted or failed: stop the workers now (not after their current bag)
+        # and remove what they were writing, so nothing partial is left behind.
+        pool.terminate()
+        pool.join()
+        for s in todo:
+            if s.name not in results:
+                tmp = BagWriter(paths[s.name]).tmp_path
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+        raise
+    finally:
+        pool.join()
+        if manager is not None:
+            while not q.empty():
+                bar.update(q.get())
+            manager.shutdown()
+
+
+def _write_manifest(out, specs, todo, results, wall, jobs) -> dict:
+    """``manifest.json``: every finished bag with its spec and statistics (atomic write)."""
+    old = _read_manifest(out)
     manifest = {"format": "taljax-recording/1", "bags": []}
     for s in specs:
+        path = os.path.join(out, s.name + ".mcap")
+        if not os.path.exists(path):
+            continue
         entry = {"file": s.name + ".mcap", "spec": s.to_json()}
         if s.name in results:
             entry["stats"] = results[s.name]
-        else:
-            old = _read_manifest(out).get(s.name)
-            if old is not None and "stats" in old:
-                entry["stats"] = old["stats"]
+        elif "stats" in old.get(s.name, {}):
+            entry["stats"] = old[s.name]["stats"]
         manifest["bags"].append(entry)
-    sim_s = sum(s.duration_s for s in todo)
+    sim_s = sum(s.duration_s for s in todo if s.name in results)
     manifest["last_run"] = {"jobs": jobs, "wall_s": round(wall, 3), "recorded_sim_s": sim_s,
-                            "real_time_factor": round(sim_s / wall, 2) if todo and wall > 0 else None}
+                            "real_time_factor": round(sim_s / wall, 2) if sim_s and wall > 0 else None,
+                            "complete": all(os.path.exists(os.path.join(out, s.name + ".mcap")) for s in specs)}
     tmp = os.path.join(out, ".manifest.json.partial")
     with open(tmp, "w") as f:
         json.dump(manifest, f, indent=1, sort_keys=True)

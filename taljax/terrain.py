@@ -31,7 +31,7 @@ TESTBED_SIZE = (3.1, 1.3)
 # Flat world around it: room to approach and leave, and for a 2.88 m robot-centric map
 # centred anywhere on the drivable area to stay inside the grid.
 WORLD_SIZE = (9.0, 4.6)
-DEFAULT_RESOLUTION = 0.01
+DEFAULT_RESOLUTION = 0.02  # 6 cm tyres span 6 cells; 4x fewer hfield prisms per tyre than 0.01
 
 
 class TerrainError(ValueError):

@@ -141,6 +141,9 @@ def test_record_runs_in_parallel_and_resumes(tmp_path):
     assert files == [s.name + ".mcap" for s in specs]
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".")]
     assert m1["last_run"]["recorded_sim_s"] == pytest.approx(12.0)
+    # A worker process records exactly what the same spec records in this process.
+    record.record_bag(specs[0], str(tmp_path.parent / "inproc.mcap"))
+    assert _messages(tmp_path / files[0]) == _messages(tmp_path.parent / "inproc.mcap")
     mtimes = [os.path.getmtime(tmp_path / f) for f in files]
     # A half-written leftover of an earlier crash is replaced, finished bags are kept.
     (tmp_path / ".junk.mcap.partial").write_bytes(b"x")
@@ -157,7 +160,7 @@ def test_record_runs_in_parallel_and_resumes(tmp_path):
     (["simulate", "--minutes", "abc"], "not a number"),
     (["simulate", "--terrain", "moon"], "invalid choice"),
     (["simulate", "--seed", "-3"], "must be >= 0"),
-    (["simulate", "--jobs", "0", "--minutes", "0.1"], "--jobs must be >= 1"),
+    (["simulate", "--jobs", "0", "--minutes", "0.1"], "argument --jobs: must be >= 1"),
     (["simulate", "--preset", "nope"], "invalid choice"),
 ])
 def test_cli_rejects_bad_arguments(argv, message, capsys):
@@ -204,3 +207,39 @@ def test_cli_end_to_end(tmp_path):
     counts = {t["topic"]: t["count"] for t in info["topics"]}
     assert counts["/cmd_vel"] == 120 and counts["/elevation_map"] == 60 and counts["/taljax/terrain"] == 1
     assert info["duration_s"] > 12.0
+
+
+def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
+    """SIGINT to a running `taljax simulate`: exit 130, every kept bag valid, no partial files."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "taljax", "simulate", "--terrain", "rocks", "--minutes", "3",
+                             "--bag-minutes", "0.1", "--jobs", "2", "--out", str(tmp_path), "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not [f for f in os.listdir(tmp_path) if f.endswith(".mcap")
+                                                and not f.startswith(".")]:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    names = os.listdir(tmp_path)
+    bags = sorted(f for f in names if f.endswith(".mcap"))
+    assert bags and len(bags) < 30                      # some finished, not all
+    assert not [f for f in names if f.startswith(".")]  # no partial or temp file
+    for f in bags:
+        bag.bag_info(tmp_path / f)                       # each one a complete MCAP
+    with open(tmp_path / "manifest.json") as f:
+        m = json.load(f)
+    assert [b["file"] for b in m["bags"]] == bags and m["last_run"]["complete"] is False
+
+
+def test_real_robot_map_resolution_through_a_bag(tmp_path):
+    """The real robot's 0.008 m maps (360 x 360) record and read back."""
+    spec = dataclasses.replace(record.plan("rocks", 0.02, 0)[0], map=MapConfig(resolution=0.008))
+    record.record_bag(spec, str(tmp_path / "fine.mcap"))
+    d = bag.read_bag(tmp_path / "fine.mcap")
+    assert d.maps.shape[1:] == (360, 360) and d.map_resolution == 0.008
+    assert np.isfinite(d.maps[-1]).sum() > 1000

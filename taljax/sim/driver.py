@@ -32,10 +32,14 @@ class DriverConfig:
     stuck_check_s: float = 2.5        # reverse if less than stuck_progress in this time
     stuck_progress: float = 0.05
     reverse_s: tuple[float, float] = (1.5, 3.0)
+    p_start_on_testbed: float = 0.35  # else before/after it, facing it
+    start_tries: int = 30             # on the testbed: candidate starts, the most level is taken
+    return_margin: tuple[float, float] = (1.3, 0.45)  # x, y: how far off the testbed before driving back
     wander_throttle: float = 0.4      # mean; the random part adds +-0.35 (1 sigma)
     pass_throttle: tuple[float, float] = (0.3, 0.65)  # rocks are crawled, not raced
     attack_throttle: tuple[float, float] = (0.5, 0.8)
-    reverse_throttle: float = -0.5
+    reverse_throttle: float = -0.4
+    reverse_steer_max: float = 0.4    # reversing at full lock down a rock tips the robot
     # A careful driver backs off when the robot tilts this much; attacks are careful less
     # often, so the data still holds rollovers.
     p_careful: float = 0.7
@@ -67,17 +71,20 @@ class Monitor:
         self._t0 = t
 
     def progress(self, t: float, window: float) -> float | None:
-        """Distance (m) travelled in x-y over the last ``window`` seconds, None if too early."""
-        old = None
+        """Farthest x-y distance (m) the robot got from where it was ``window`` seconds ago.
+
+        The farthest point, not the end point: driving into a rock and backing out to
+        where it started is progress, not being stuck. None until ``window`` has passed.
+        """
+        start = None
+        far = 0.0
         for (ht, hx, hy) in self._hist:
             if ht <= t - window + 1e-9:
-                old = (hx, hy)
-            else:
-                break
-        if old is None:
-            return None
-        _, x, y = self._hist[-1]
-        return math.hypot(x - old[0], y - old[1])
+                start = (hx, hy)
+                far = 0.0
+            elif start is not None:
+                far = max(far, math.hypot(hx - start[0], hy - start[1]))
+        return None if start is None else far
 
     def update(self, t: float, pose: np.ndarray) -> str | None:
         c = self.config
@@ -125,14 +132,25 @@ class Driver:
         """A reset pose ``(x, y, yaw)``: mostly before/after the testbed facing it, else on it."""
         x0, x1, y0, y1 = self.testbed
         r = self.rng
-        if r.uniform() < 0.65 or not self.has_rocks:
+        if r.uniform() >= self.config.p_start_on_testbed or not self.has_rocks:
             side = r.choice([-1.0, 1.0])
             x = side * (x1 + r.uniform(0.4, 1.0))
             y = r.uniform(y0, y1)
             yaw = (0.0 if side < 0 else math.pi) + r.uniform(-0.5, 0.5)
         else:
-            x, y, yaw = r.uniform(x0 + 0.2, x1 - 0.2), r.uniform(y0 + 0.1, y1 - 0.1), r.uniform(-math.pi, math.pi)
+            # On the rocks, set down where the footprint is most level of a few tries, as a
+            # person would (a rugged testbed has no truly flat spot).
+            cands = [(r.uniform(x0 + 0.2, x1 - 0.2), r.uniform(y0 + 0.1, y1 - 0.1), r.uniform(-math.pi, math.pi))
+                     for _ in range(self.config.start_tries)]
+            x, y, yaw = min(cands, key=lambda c: self._footprint_relief(*c))
         return float(x), float(y), float(wrap_angle(yaw))
+
+    def _footprint_relief(self, x, y, yaw) -> float:
+        """Height range (m) of the terrain under a 0.5 m x 0.25 m footprint at a pose."""
+        u, v = np.meshgrid(np.linspace(-0.25, 0.25, 6), np.linspace(-0.125, 0.125, 4), indexing="ij")
+        c, s = math.cos(yaw), math.sin(yaw)
+        h = self.terrain.height_at(x + c * u - s * v, y + s * u + c * v)
+        return float(h.max() - h.min())
 
     def reset(self, t: float) -> None:
         self._noise[:] = 0.0
@@ -155,8 +173,8 @@ class Driver:
         elif mode == "pass":
             px = 0.0 if pose is None else pose[0]
             side = -1.0 if px > 0 else 1.0
-            if pose is not None and self._far_out(pose):  # come back toward the testbed first
-                self._goal = (float(np.clip(px, x0, x1)) * 0.5, r.uniform(y0, y1))
+            if pose is not None and self._far_out(pose):  # come back onto the testbed first
+                self._goal = (float(np.clip(px, x0, x1)) * r.uniform(0.2, 0.8), r.uniform(y0, y1) * 0.7)
             else:
                 self._goal = (side * (x1 + r.uniform(0.5, 1.2)), r.uniform(y0, y1))
             self._mode_until = t + c.pass_timeout_s
@@ -175,8 +193,10 @@ class Driver:
         return float(xs[k]), float(ys[k])
 
     def _far_out(self, pose):
+        """Off the testbed by more than the driver tolerates (it then drives back)."""
         x0, x1, y0, y1 = self.testbed
-        return abs(pose[0]) > x1 + 1.8 or abs(pose[1]) > y1 + 1.0
+        m = self.config.return_margin
+        return not (x0 - m[0] <= pose[0] <= x1 + m[0] and y0 - m[1] <= pose[1] <= y1 + m[1])
 
     def act(self, t: float, pose: np.ndarray, dt: float = 0.1) -> tuple[float, float]:
         """Command for the next control period, given the current pose ``[6]``."""
@@ -195,17 +215,23 @@ class Driver:
             else:
                 self._last = (c.reverse_throttle, self._reverse_steer)
                 return self._last
-        # Stuck while pushing forward, or (careful) tilting dangerously: back out with the
-        # wheels turned the other way.
+        # Stuck while pushing forward, or (careful) nosing up too steeply: back out, the
+        # wheels turned a little the other way.
         stuck = (self._hist and t - self._hist[0][0] >= c.stuck_check_s - 1e-9 and self._last[0] > 0.2
                  and math.hypot(pose[0] - self._hist[0][1], pose[1] - self._hist[0][2]) < c.stuck_progress)
-        tilted = self.careful and self._last[0] > 0 and (abs(pose[3]) > c.careful_roll or abs(pose[4]) > c.careful_pitch)
-        if stuck or tilted:
+        nose_up = self.careful and self._last[0] > 0 and abs(pose[4]) > c.careful_pitch
+        if stuck or nose_up:
             self.mode = "reverse"
             self._mode_until = t + r.uniform(*c.reverse_s)
-            self._reverse_steer = -math.copysign(0.8, self._last[1] if self._last[1] != 0 else r.uniform(-1, 1))
+            self._reverse_steer = -math.copysign(r.uniform(0.0, c.reverse_steer_max),
+                                                 self._last[1] if self._last[1] != 0 else r.uniform(-1, 1))
             self._hist.clear()
             self._last = (c.reverse_throttle, self._reverse_steer)
+            return self._last
+        # Careful and rolling: slow down and steer toward the low side (positive roll
+        # raises the left side, so steer right).
+        if self.careful and abs(pose[3]) > c.careful_roll:
+            self._last = (0.3, float(-math.copysign(0.7, pose[3])))
             return self._last
 
         if self.mode == "wander":

@@ -49,7 +49,7 @@ class VehicleParams:
     chassis_mass: float = 2.9          # sprung mass: body, battery, electronics, cage
     wheel_mass: float = 0.15           # per wheel, with its hub
     upright_mass: float = 0.05         # per corner, suspension upright
-    com_height: float = 0.055          # sprung-mass centre above the axle plane
+    com_height: float = 0.035          # sprung-mass centre above the axle plane (battery low, as on crawlers)
     ground_clearance: float = 0.075    # mid-chassis skid plate above flat ground, at rest
     suspension_travel: float = 0.03    # +- around the loaded rest position
     suspension_sag: float = 0.012      # static compression under the vehicle's weight
