@@ -16,34 +16,12 @@ import os
 import shutil
 import sys
 import tempfile
-import threading
 import time
 
-from taljax import record
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _util import PeakMemory  # noqa: E402
 
-
-def _tree_rss_bytes(root: int) -> int:
-    """Resident memory of ``root`` and all its descendants (Linux /proc)."""
-    children = {}
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
-            children.setdefault(ppid, []).append(int(pid))
-        except (OSError, ValueError, IndexError):
-            continue
-    total, stack = 0, [root]
-    while stack:
-        p = stack.pop()
-        try:
-            with open(f"/proc/{p}/statm") as f:
-                total += int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-        except OSError:
-            pass
-        stack.extend(children.get(p, []))
-    return total
+from taljax import record  # noqa: E402
 
 
 def main(argv=None):
@@ -63,21 +41,11 @@ def main(argv=None):
         specs = record.plan("rocks", half, args.seed) + record.plan("planar", half, args.seed)
         label = f"{args.minutes:g} min"
     bag_dir = args.keep or tempfile.mkdtemp(prefix="taljax-bench-")
-    peak = [0]
-    stop = threading.Event()
-
-    def sample():
-        while not stop.is_set():
-            peak[0] = max(peak[0], _tree_rss_bytes(os.getpid()))
-            stop.wait(0.2)
-
-    th = threading.Thread(target=sample, daemon=True)
-    th.start()
-    t0 = time.perf_counter()
-    manifest = record.record(specs, bag_dir, args.jobs, show_progress=True)
-    wall = time.perf_counter() - t0
-    stop.set()
-    th.join()
+    with PeakMemory() as mem:
+        t0 = time.perf_counter()
+        manifest = record.record(specs, bag_dir, args.jobs, show_progress=True)
+        wall = time.perf_counter() - t0
+    peak = [mem.peak]
     sim_s = sum(s.duration_s for s in specs)
     size = sum(os.path.getsize(os.path.join(bag_dir, b["file"])) for b in manifest["bags"])
     rows = {}

@@ -236,8 +236,12 @@ def grid_to_heights(data: np.ndarray, rows: int, cols: int, column_major: bool =
     return np.ascontiguousarray(m[::-1, ::-1])
 
 
-def decode_grid_map(data: bytes, layer: str = ELEVATION_LAYER) -> ElevationMap:
-    """One ``grid_map_msgs/GridMap`` CDR message -> :class:`ElevationMap` of ``layer``."""
+def decode_grid_map(data: bytes, layer: str = ELEVATION_LAYER, epoch_ns: int = 0) -> ElevationMap:
+    """One ``grid_map_msgs/GridMap`` CDR message -> :class:`ElevationMap` of ``layer``.
+
+    ``time`` is the header stamp minus ``epoch_ns``, in seconds (subtracted in integer
+    nanoseconds: float64 seconds since 1970 resolve only ~0.2 us).
+    """
     i = _In(data)
     sec, nsec = i.prim("iI")
     frame = i.string()
@@ -262,11 +266,12 @@ def decode_grid_map(data: bytes, layer: str = ELEVATION_LAYER) -> ElevationMap:
     cols = int(round(ly / res))
     column_major = not dims or dims[0][0] != "row_index"
     h = grid_to_heights(arr, rows, cols, column_major=column_major, start_index=(outer, inner))
-    return ElevationMap(h, float(res), (float(px), float(py)), sec + nsec * 1e-9, frame)
+    return ElevationMap(h, float(res), (float(px), float(py)), (sec * 10**9 + nsec - epoch_ns) * 1e-9, frame)
 
 
-def decode_odometry(data: bytes):
-    """-> (stamp s, [3] position, [4] quaternion wxyz, [3] linear, [3] angular, frame, child)."""
+def decode_odometry(data: bytes, epoch_ns: int = 0):
+    """-> (stamp s since ``epoch_ns``, [3] position, [4] quaternion wxyz, [3] linear, [3] angular,
+    frame, child)."""
     i = _In(data)
     sec, nsec = i.prim("iI")
     frame = i.string()
@@ -275,7 +280,8 @@ def decode_odometry(data: bytes):
     i.array(np.float64, 36)
     tw = i.prim("6d")
     q = geometry.quat_wxyz_from_xyzw(np.array(p[3:7]))
-    return sec + nsec * 1e-9, np.array(p[:3]), q, np.array(tw[:3]), np.array(tw[3:]), frame, child
+    t = (sec * 10**9 + nsec - epoch_ns) * 1e-9
+    return t, np.array(p[:3]), q, np.array(tw[:3]), np.array(tw[3:]), frame, child
 
 
 def decode_twist(data: bytes):
@@ -334,9 +340,11 @@ class BagWriter:
         """Sim seconds -> bag nanoseconds."""
         return STAMP_EPOCH_NS + int(round(t * 1e9))
 
-    def odometry(self, t, state):
+    def odometry(self, t, state, log_t: float | None = None):
+        """``state`` stamped ``t``; logged at ``log_t`` (default ``t``), as a recorder logs at receipt."""
         ns = self.stamp(t)
-        self._add("odom", ns, encode_odometry(ns, state.pose, state.quat, state.linear_velocity, state.angular_velocity))
+        self._add("odom", self.stamp(t if log_t is None else log_t),
+                  encode_odometry(ns, state.pose, state.quat, state.linear_velocity, state.angular_velocity))
 
     def command(self, t, throttle, steering):
         self._add("cmd", self.stamp(t), encode_twist(throttle, steering))
@@ -423,60 +431,122 @@ def _open_reader(f, path):
         raise BagError(f"{path}: not a readable MCAP file ({e})") from None
 
 
+ROLES = ("odometry", "elevation_map", "command", "terrain", "events")
+ROLE_TYPES = {"odometry": ODOMETRY, "elevation_map": GRID_MAP, "command": TWIST, "terrain": GRID_MAP,
+              "events": STRING}
+
+
+def check_topics(path: str | os.PathLike, topics: Topics,
+                 required: Iterable[str] = ("odometry", "elevation_map", "command")) -> dict[str, str]:
+    """Check that ``path`` has the ``required`` roles of ``topics`` with the right message types.
+
+    Returns ``{topic: type}`` of the whole bag. Raises :class:`BagError` naming the missing
+    topic (and listing those present) or the topic of the wrong type.
+    """
+    info = bag_info(path)
+    present = {t["topic"]: t["type"] for t in info["topics"]}
+    counts = {t["topic"]: t["count"] for t in info["topics"]}
+    listing = ", ".join(f"{k} [{v}]" for k, v in sorted(present.items())) or "none"
+    for role in required:
+        topic = getattr(topics, role)
+        if topic not in present:
+            raise BagError(f"{path}: missing topic {topic} ({role}); topics present: {listing}")
+        if present[topic] != ROLE_TYPES[role]:
+            raise BagError(f"{path}: topic {topic} has type {present[topic]}, expected {ROLE_TYPES[role]}")
+        if counts[topic] == 0:
+            raise BagError(f"{path}: topic {topic} ({role}) has no messages")
+    for role in set(ROLES) - set(required):
+        topic = getattr(topics, role)
+        if topic in present and present[topic] != ROLE_TYPES[role]:
+            raise BagError(f"{path}: topic {topic} has type {present[topic]}, expected {ROLE_TYPES[role]}")
+    return present
+
+
+def iter_bag(path: str | os.PathLike, topics: Topics = SIM_TOPICS, layer: str = ELEVATION_LAYER):
+    """Stream a bag's messages in log-time order, decoded, one at a time.
+
+    Yields ``(role, t, value)`` with ``t`` in seconds since :data:`STAMP_EPOCH_NS` (header
+    stamps where the message has one, else log time) and ``value``:
+    ``odometry`` -> (position [3], quat wxyz [4], linear [3], angular [3]);
+    ``command`` -> (throttle, steering); ``elevation_map`` / ``terrain`` -> ElevationMap;
+    ``events`` -> dict. Raises :class:`BagError` for a file that is not MCAP or is corrupt.
+    """
+    path = os.fspath(path)
+    epoch = STAMP_EPOCH_NS
+    by_topic = {getattr(topics, r): r for r in ROLES}
+    with open(path, "rb") as f:
+        reader = _open_reader(f, path)
+        try:
+            for _schema, channel, msg in reader.iter_messages(topics=list(by_topic), log_time_order=True):
+                role = by_topic[channel.topic]
+                if role == "odometry":
+                    t, p, q, lin, ang, _frame, _child = decode_odometry(msg.data, epoch)
+                    yield role, t, (p, q, lin, ang)
+                elif role == "command":
+                    lin, ang = decode_twist(msg.data)
+                    yield role, (msg.log_time - epoch) * 1e-9, (float(lin[0]), float(ang[2]))
+                elif role in ("elevation_map", "terrain"):
+                    m = decode_grid_map(msg.data, layer, epoch)
+                    yield role, m.time, m
+                else:
+                    yield role, (msg.log_time - epoch) * 1e-9, json.loads(decode_string(msg.data))
+        except BagError as e:
+            raise BagError(f"{path}: {e}") from None
+        except Exception as e:
+            raise BagError(f"{path}: truncated or corrupt MCAP ({type(e).__name__}: {e})") from None
+
+
+def read_metadata(path: str | os.PathLike) -> dict:
+    """The ``taljax`` MCAP metadata record of a bag ({} for bags from elsewhere)."""
+    path = os.fspath(path)
+    with open(path, "rb") as f:
+        reader = _open_reader(f, path)
+        try:
+            for md in reader.iter_metadata():
+                if md.name == "taljax":
+                    return {k: json.loads(v) for k, v in md.metadata.items()}
+        except Exception as e:
+            raise BagError(f"{path}: truncated or corrupt MCAP ({type(e).__name__}: {e})") from None
+    return {}
+
+
 def read_bag(path: str | os.PathLike, topics: Topics = SIM_TOPICS, layer: str = ELEVATION_LAYER) -> BagData:
     """Read odometry, commands, elevation maps, terrain and events of ``topics`` into arrays.
 
     Raises :class:`BagError` for a file that is not MCAP or is truncated.
     """
-    path = os.fspath(path)
-    t0 = STAMP_EPOCH_NS
-    odom, cmd, maps, events = [], [], [], []
+    odom_t, odom, cmd, maps, events = [], [], [], [], []
     terrain = None
-    metadata = {}
-    want = {topics.odometry, topics.command, topics.elevation_map, topics.terrain, topics.events}
-    with open(path, "rb") as f:
-        reader = _open_reader(f, path)
-        try:
-            for _schema, channel, msg in reader.iter_messages(topics=list(want), log_time_order=True):
-                tp = channel.topic
-                if tp == topics.odometry:
-                    odom.append(decode_odometry(msg.data))
-                elif tp == topics.command:
-                    lin, ang = decode_twist(msg.data)
-                    cmd.append(((msg.log_time - t0) * 1e-9, lin[0], ang[2]))
-                elif tp == topics.elevation_map:
-                    maps.append(decode_grid_map(msg.data, layer))
-                elif tp == topics.terrain:
-                    terrain = decode_grid_map(msg.data, layer)
-                elif tp == topics.events:
-                    events.append(((msg.log_time - t0) * 1e-9, json.loads(decode_string(msg.data))))
-            for md in reader.iter_metadata():
-                if md.name == "taljax":
-                    metadata = {k: json.loads(v) for k, v in md.metadata.items()}
-        except BagError:
-            raise
-        except Exception as e:
-            raise BagError(f"{path}: truncated or corrupt MCAP ({type(e).__name__}: {e})") from None
-    epoch = t0 * 1e-9
-    n = len(odom)
-    odom_t = np.array([o[0] for o in odom]) - epoch if n else np.zeros(0)
+    for role, t, v in iter_bag(path, topics, layer):
+        if role == "odometry":
+            odom_t.append(t)
+            odom.append(v)
+        elif role == "command":
+            cmd.append((t, *v))
+        elif role == "elevation_map":
+            maps.append((t, v))
+        elif role == "terrain":
+            terrain = v
+        else:
+            events.append((t, v))
     if maps:
-        shapes = {m.heights.shape for m in maps}
+        shapes = {m.heights.shape for _, m in maps}
         if len(shapes) > 1:
             raise BagError(f"{path}: elevation maps change size within the bag ({sorted(shapes)})")
+    n = len(odom)
     return BagData(
-        odom_t=odom_t,
-        odom_position=np.array([o[1] for o in odom]).reshape(n, 3),
-        odom_quat=np.array([o[2] for o in odom]).reshape(n, 4),
-        odom_linear=np.array([o[3] for o in odom]).reshape(n, 3),
-        odom_angular=np.array([o[4] for o in odom]).reshape(n, 3),
+        odom_t=np.array(odom_t).reshape(n),
+        odom_position=np.array([o[0] for o in odom]).reshape(n, 3),
+        odom_quat=np.array([o[1] for o in odom]).reshape(n, 4),
+        odom_linear=np.array([o[2] for o in odom]).reshape(n, 3),
+        odom_angular=np.array([o[3] for o in odom]).reshape(n, 3),
         cmd_t=np.array([c[0] for c in cmd]).reshape(len(cmd)),
         cmd=np.array([c[1:] for c in cmd]).reshape(len(cmd), 2),
-        map_t=np.array([m.time - epoch for m in maps]).reshape(len(maps)),
-        maps=np.stack([m.heights for m in maps]) if maps else np.zeros((0, 0, 0), np.float32),
-        map_center=np.array([m.center for m in maps]).reshape(len(maps), 2),
-        map_resolution=maps[0].resolution if maps else float("nan"),
-        terrain=terrain, events=events, metadata=metadata)
+        map_t=np.array([t for t, _ in maps]).reshape(len(maps)),
+        maps=np.stack([m.heights for _, m in maps]) if maps else np.zeros((0, 0, 0), np.float32),
+        map_center=np.array([m.center for _, m in maps]).reshape(len(maps), 2),
+        map_resolution=maps[0][1].resolution if maps else float("nan"),
+        terrain=terrain, events=events, metadata=read_metadata(path))
 
 
 def bag_info(path: str | os.PathLike) -> dict[str, Any]:

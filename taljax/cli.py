@@ -70,6 +70,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--json", action="store_true", help="print the manifest as JSON")
 
+    d = sub.add_parser("dataset", help="build and inspect training data sets")
+    dsub = d.add_subparsers(dest="dataset_command", required=True, parser_class=_Parser)
+    db = dsub.add_parser("build", help="build a data set (transitions, maps, patches, split) from bags",
+                         description="Align bags to the model rate, extract transitions and terrain patches, "
+                                     "split 9:1 by blocks of time, and write a memory-mappable data set.")
+    db.add_argument("inputs", nargs="+", metavar="BAG_OR_DIR", help="MCAP bags, or directories of them")
+    db.add_argument("--out", required=True, help="output directory (must not exist, see --overwrite)")
+    db.add_argument("--topics", default="sim", help="topic preset (sim, real) or a JSON file of topic names")
+    db.add_argument("--kind", default=None, help="terrain kind for bags without taljax metadata (e.g. rocks)")
+    db.add_argument("--rate", type=_positive, default=10.0, help="model rate in Hz (default: 10)")
+    db.add_argument("--map-cells", type=_jobs, default=64, help="model map size in cells (default: 64)")
+    db.add_argument("--map-length", type=_positive, default=2.88, help="model map extent in m (default: 2.88)")
+    db.add_argument("--patches-per-map", type=_seed, default=16, help="query poses per map (default: 16)")
+    db.add_argument("--seed", type=_seed, default=0, help="seed of the split and patch poses (default: 0)")
+    db.add_argument("--jobs", type=_jobs, default=None, help="worker processes (default: one per core)")
+    db.add_argument("--skip-bad", action="store_true", help="leave out unreadable bags (listed in the manifest)")
+    db.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    db.add_argument("--no-progress", action="store_true", help="no progress bar")
+    db.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    di = dsub.add_parser("info", help="what a data set holds")
+    di.add_argument("dir")
+    di.add_argument("--json", action="store_true", help="machine-readable output")
+
     b = sub.add_parser("bag", help="inspect bags")
     bsub = b.add_subparsers(dest="bag_command", required=True, parser_class=_Parser)
     bi = bsub.add_parser("info", help="topics, types, counts and duration of a bag (like `ros2 bag info`)")
@@ -121,6 +144,55 @@ def _bag_info(args) -> int:
     return 0
 
 
+def _dataset_build(args) -> int:
+    from taljax import dataset
+
+    try:
+        topics = dataset.load_topics(args.topics)
+        cfg = dataset.DatasetConfig(rate_hz=args.rate, map_cells=args.map_cells, map_length=args.map_length,
+                                    patches_per_map=args.patches_per_map, seed=args.seed)
+        m = dataset.build(args.inputs, args.out, topics, cfg, jobs=args.jobs, skip_bad=args.skip_bad,
+                          kind=args.kind, overwrite=args.overwrite, show_progress=not args.no_progress)
+    except dataset.DatasetError as e:
+        return _fail(str(e))
+    if args.json:
+        print(json.dumps(m, indent=1))
+    else:
+        print(_dataset_summary(m, os.path.abspath(args.out)))
+    return 0
+
+
+def _dataset_summary(m: dict, path: str) -> str:
+    sp = m["split"]
+    g = m["map_geometry"]
+    lines = [f"data set {path}",
+             f"  sources:     {len(m['sources'])} bag(s)" + (f", {len(m['skipped'])} skipped" if m["skipped"] else ""),
+             f"  kinds:       {', '.join(m['kinds'])}",
+             f"  rate:        {m['config']['rate_hz']:g} Hz",
+             f"  maps:        {g['cells']} x {g['cells']} cells over {g['length']:g} m ({g['resolution']:.4f} m)",
+             f"  patches:     {m['patch_geometry']['shape'][0]} x {m['patch_geometry']['shape'][1]} cells "
+             f"({m['patch_geometry']['footprint'][0]:g} m x {m['patch_geometry']['footprint'][1]:g} m)"]
+    for name in ("train", "test"):
+        s = sp[name]
+        kinds = ", ".join(f"{k} {v}" for k, v in s["by_kind"].items())
+        lines.append(f"  {name + ':':<12} {s['transitions']} transitions ({kinds}), {s['maps']} maps, "
+                     f"{s['patches']} patches")
+    for sk in m["skipped"]:
+        lines.append(f"  skipped:     {sk['reason']}")
+    return "\n".join(lines)
+
+
+def _dataset_info(args) -> int:
+    from taljax import dataset
+
+    try:
+        m = dataset.info(args.dir)
+    except dataset.DatasetError as e:
+        return _fail(str(e))
+    print(json.dumps(m, indent=1) if args.json else _dataset_summary(m, os.path.abspath(args.dir)))
+    return 0
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -128,6 +200,8 @@ def main(argv=None) -> int:
             return _simulate(args)
         if args.command == "bag" and args.bag_command == "info":
             return _bag_info(args)
+        if args.command == "dataset":
+            return _dataset_build(args) if args.dataset_command == "build" else _dataset_info(args)
     except KeyboardInterrupt:
         print("taljax: interrupted (finished bags are complete; nothing partial kept)", file=sys.stderr)
         return 130

@@ -30,6 +30,9 @@ __all__ = [
     "matrix_from_quat",
     "quat_xyzw_from_wxyz",
     "quat_wxyz_from_xyzw",
+    "heading_delta",
+    "apply_heading_delta",
+    "slerp",
 ]
 
 
@@ -108,3 +111,45 @@ def quat_wxyz_from_xyzw(q):
     """``[x, y, z, w]`` (ROS message order) -> ``[w, x, y, z]``."""
     q = np.asarray(q)
     return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
+
+
+def heading_delta(pose_a, pose_b):
+    """Increment from ``pose_a`` to ``pose_b`` ``[..., 6]`` in the form the models predict.
+
+    ``[dx, dy, dz, roll_b, pitch_b, dyaw]``: the x-y displacement rotated into ``pose_a``'s
+    heading frame (an SE(2) increment), the z change, the *absolute* roll and pitch of
+    ``pose_b``, and the wrapped yaw change. Inverse of :func:`apply_heading_delta`.
+    """
+    a, b = np.asarray(pose_a, np.float64), np.asarray(pose_b, np.float64)
+    c, s = np.cos(a[..., 5]), np.sin(a[..., 5])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, b[..., 2] - a[..., 2], b[..., 3], b[..., 4],
+                     wrap_angle(b[..., 5] - a[..., 5])], axis=-1)
+
+
+def apply_heading_delta(pose, delta):
+    """``pose`` ``[..., 6]`` advanced by a :func:`heading_delta` ``[..., 6]``."""
+    p, d = np.asarray(pose, np.float64), np.asarray(delta, np.float64)
+    c, s = np.cos(p[..., 5]), np.sin(p[..., 5])
+    return np.stack([p[..., 0] + c * d[..., 0] - s * d[..., 1], p[..., 1] + s * d[..., 0] + c * d[..., 1],
+                     p[..., 2] + d[..., 2], d[..., 3], d[..., 4], wrap_angle(p[..., 5] + d[..., 5])], axis=-1)
+
+
+def slerp(q0, q1, t):
+    """Spherical interpolation of unit quaternions ``[..., 4]`` at fractions ``t`` ``[...]``.
+
+    Takes the short way round (q and -q are one rotation).
+    """
+    q0 = np.asarray(q0, np.float64)
+    q1 = np.asarray(q1, np.float64)
+    t = np.asarray(t, np.float64)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin_t = np.sin(theta)
+    small = sin_t < 1e-9
+    w0 = np.where(small, 1 - t, np.sin((1 - t) * theta) / np.where(small, 1.0, sin_t))
+    w1 = np.where(small, t, np.sin(t * theta) / np.where(small, 1.0, sin_t))
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
