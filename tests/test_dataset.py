@@ -33,16 +33,18 @@ def _circle(t):
     return x, y, th + math.pi / 2
 
 
-def _write_synthetic(path, duration=12.0, odom_times=None, maps="ramp", cmd_period=0.1, topics=bag.SIM_TOPICS):
+def _write_synthetic(path, duration=12.0, odom_times=None, maps="ramp", cmd_period=0.1, topics=bag.SIM_TOPICS,
+                     odom_dt=ODOM_DT, map_period=0.2, map_resolution=0.045, metadata=None):
     ramp = T.slope(RAMP, axis="x")
-    mapper = ElevationMapper(ramp, MapConfig(noise_std=0.0, occlusion=False), np.random.default_rng(0))
-    times = odom_times if odom_times is not None else ODOM_T0 + ODOM_DT * np.arange(int(duration / ODOM_DT))
+    mapper = ElevationMapper(ramp, MapConfig(noise_std=0.0, occlusion=False, resolution=map_resolution),
+                             np.random.default_rng(0))
+    times = odom_times if odom_times is not None else ODOM_T0 + odom_dt * np.arange(int(duration / odom_dt))
     # Odometry is logged in arrival order (log time increasing) whatever its stamps say.
-    events = [("odom", t, ODOM_T0 + ODOM_DT * k) for k, t in enumerate(times)]
+    events = [("odom", t, ODOM_T0 + odom_dt * k) for k, t in enumerate(times)]
     events += [("cmd", 0.05 + cmd_period * k, 0.05 + cmd_period * k) for k in range(int(duration / cmd_period))]
-    events += [("map", 0.07 + 0.2 * k, 0.07 + 0.2 * k) for k in range(int(duration / 0.2))]
+    events += [("map", 0.07 + map_period * k, 0.07 + map_period * k) for k in range(int(duration / map_period))]
     events.sort(key=lambda e: (e[2], e[0]))
-    with bag.BagWriter(path, topics) as w:
+    with bag.BagWriter(path, topics, metadata=metadata) as w:
         for kind, t, log_t in events:
             x, y, yaw = _circle(t)
             pose = np.array([x, y, float(ramp.height_at(x, y)) + 0.06, 0.0, 0.0, yaw])
@@ -51,7 +53,7 @@ def _write_synthetic(path, duration=12.0, odom_times=None, maps="ramp", cmd_peri
                                            np.array([V, 0, 0]), np.array([0, 0, OMEGA])), log_t=log_t)
             elif kind == "cmd":
                 k = round((t - 0.05) / cmd_period)
-                w.command(t, 0.01 * k, -0.5)
+                w.command(t, 0.001 * k, -0.5)
             else:
                 m = mapper.observe(pose, t)
                 if maps == "nan":
@@ -81,9 +83,9 @@ def test_circle_on_ramp_gives_the_exact_transitions(circle_ds):
         assert np.hypot(p[0] - x, p[1] - y) <= CHORD_TOL
         assert geometry.wrap_angle(p[5] - yaw) == pytest.approx(0.0, abs=1e-9)   # slerp is exact about z
         assert p[2] == pytest.approx(ramp.height_at(p[0], p[1]) + 0.06, abs=2 * CHORD_TOL * math.tan(RAMP) + 1e-6)
-        # Command in force: published at 0.05 + 0.1 j <= t, value 0.01 j.
+        # Command in force: published at 0.05 + 0.1 j <= t, value 0.001 j.
         j = math.floor((t[k] - 0.05) / 0.1 + 1e-9)
-        assert a["tick_control"][k] == pytest.approx([0.01 * j, -0.5], abs=F32_TOL)
+        assert a["tick_control"][k] == pytest.approx([0.001 * j, -0.5], abs=F32_TOL)
         # Newest map at or before the tick (maps at 0.07 + 0.2 m).
         m = math.floor((t[k] - 0.07) / 0.2 + 1e-9)
         assert a["map_time"][a["tick_map"][k]] == pytest.approx(0.07 + 0.2 * m, abs=1e-9)
@@ -365,3 +367,32 @@ def test_cli_build_and_info(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["dataset", "build", str(tmp_path / "c.mcap"), "--out", str(tmp_path / "y"), "--rate", "0"])
     assert e.value.code == 2
+
+
+def test_real_robot_like_bag(tmp_path):
+    """Real-stack topics, 360 x 360 maps at 0.008 m, other rates, no taljax metadata."""
+    _write_synthetic(str(tmp_path / "robot.mcap"), duration=8.0, topics=bag.REAL_TOPICS, odom_dt=0.01,
+                     cmd_period=0.05, map_period=0.25, map_resolution=0.008)
+    m = D.build([str(tmp_path / "robot.mcap")], str(tmp_path / "ds"), topics=D.load_topics("real"), kind="rocks",
+                show_progress=False, jobs=1)
+    src = m["sources"][0]
+    assert src["kind"] == "rocks" and not src["sim_metadata"]
+    assert src["map_source"] == {"shape": [360, 360], "resolution": 0.008}
+    assert src["rates_hz"] == {"odometry": 100.0, "commands": 20.0, "maps": 4.0}
+    ds = D.Dataset.load(str(tmp_path / "ds"))
+    a = ds.arrays
+    assert a["map_heights"].shape[1:] == (64, 64)
+    t = np.asarray(a["tick_time"])
+    assert np.allclose(np.diff(t), 0.1)                       # 10 Hz model ticks from 100 Hz odometry
+    for k in range(0, len(t), 11):
+        x, y, _ = _circle(t[k])
+        assert np.hypot(a["tick_pose"][k][0] - x, a["tick_pose"][k][1] - y) <= R * (1 - math.cos(OMEGA * 0.005)) + 1e-9
+        j = math.floor((t[k] - 0.05) / 0.05 + 1e-9)           # 20 Hz commands: the one in force
+        assert a["tick_control"][k][0] == pytest.approx(0.001 * j, abs=F32_TOL)
+    # Area-resampled maps of the ramp keep the ramp's heights at the model's cells.
+    ramp = T.slope(RAMP, axis="x")
+    kk = (np.arange(64) - 31.5) * ds.config.map_resolution
+    c = a["map_center"][0]
+    expected = ramp.height_at(c[0] + kk[:, None], c[1] + kk[None, :])
+    known = a["map_known"][0].astype(bool)
+    assert np.allclose(a["map_heights"][0][known], expected[known], atol=RESAMPLE_TOL)
