@@ -93,6 +93,13 @@ def build_parser() -> argparse.ArgumentParser:
     di.add_argument("dir")
     di.add_argument("--json", action="store_true", help="machine-readable output")
 
+    mo = sub.add_parser("model", help="inspect models")
+    msub = mo.add_subparsers(dest="model_command", required=True, parser_class=_Parser)
+    mi = msub.add_parser("info", help="parameter count of every component of a TAL preset")
+    mi.add_argument("preset", help="reference or fast")
+    mi.add_argument("--map-cells", type=_jobs, default=64, help="map size in cells (default: 64)")
+    mi.add_argument("--json", action="store_true", help="machine-readable output")
+
     b = sub.add_parser("bag", help="inspect bags")
     bsub = b.add_subparsers(dest="bag_command", required=True, parser_class=_Parser)
     bi = bsub.add_parser("info", help="topics, types, counts and duration of a bag (like `ros2 bag info`)")
@@ -193,6 +200,26 @@ def _dataset_info(args) -> int:
     return 0
 
 
+def _model_info(args) -> int:
+    import jax
+
+    from taljax.models import tal
+
+    try:
+        cfg = tal.preset(args.preset, map_cells=args.map_cells)
+    except ValueError as e:
+        return _fail(str(e))
+    counts = tal.param_counts(tal.TAL(cfg).init(jax.random.PRNGKey(0)))
+    if args.json:
+        print(json.dumps({"preset": cfg.preset, "map_cells": cfg.map_cells, "params": counts}, indent=1))
+    else:
+        print(f"TAL preset {cfg.preset} ({cfg.map_cells} x {cfg.map_cells} maps)")
+        for k, v in counts.items():
+            print(f"  {k:<10} {v:>12,d}")
+        print(f"  float32    {counts['total'] * 4 / 2**20:>10.1f} MiB")
+    return 0
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -200,6 +227,8 @@ def main(argv=None) -> int:
             return _simulate(args)
         if args.command == "bag" and args.bag_command == "info":
             return _bag_info(args)
+        if args.command == "model":
+            return _model_info(args)
         if args.command == "dataset":
             return _dataset_build(args) if args.dataset_command == "build" else _dataset_info(args)
     except KeyboardInterrupt:

@@ -113,26 +113,45 @@ def quat_wxyz_from_xyzw(q):
     return np.concatenate([q[..., 3:4], q[..., :3]], axis=-1)
 
 
+def _xp(*arrays):
+    """``jax.numpy`` if any argument is a JAX array (or tracer), else ``numpy``."""
+    import sys
+
+    jax = sys.modules.get("jax")
+    if jax is not None and any(isinstance(a, jax.Array) for a in arrays):
+        return jax.numpy
+    return np
+
+
+def _wrap(a, xp):
+    return xp.arctan2(xp.sin(a), xp.cos(a))
+
+
 def heading_delta(pose_a, pose_b):
     """Increment from ``pose_a`` to ``pose_b`` ``[..., 6]`` in the form the models predict.
 
     ``[dx, dy, dz, roll_b, pitch_b, dyaw]``: the x-y displacement rotated into ``pose_a``'s
     heading frame (an SE(2) increment), the z change, the *absolute* roll and pitch of
     ``pose_b``, and the wrapped yaw change. Inverse of :func:`apply_heading_delta`.
+    NumPy (float64) or JAX arrays (traceable), by the inputs' type.
     """
-    a, b = np.asarray(pose_a, np.float64), np.asarray(pose_b, np.float64)
-    c, s = np.cos(a[..., 5]), np.sin(a[..., 5])
+    xp = _xp(pose_a, pose_b)
+    a, b = (xp.asarray(pose_a), xp.asarray(pose_b)) if xp is not np else (
+        np.asarray(pose_a, np.float64), np.asarray(pose_b, np.float64))
+    c, s = xp.cos(a[..., 5]), xp.sin(a[..., 5])
     dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, b[..., 2] - a[..., 2], b[..., 3], b[..., 4],
-                     wrap_angle(b[..., 5] - a[..., 5])], axis=-1)
+    return xp.stack([c * dx + s * dy, -s * dx + c * dy, b[..., 2] - a[..., 2], b[..., 3], b[..., 4],
+                     _wrap(b[..., 5] - a[..., 5], xp)], axis=-1)
 
 
 def apply_heading_delta(pose, delta):
-    """``pose`` ``[..., 6]`` advanced by a :func:`heading_delta` ``[..., 6]``."""
-    p, d = np.asarray(pose, np.float64), np.asarray(delta, np.float64)
-    c, s = np.cos(p[..., 5]), np.sin(p[..., 5])
-    return np.stack([p[..., 0] + c * d[..., 0] - s * d[..., 1], p[..., 1] + s * d[..., 0] + c * d[..., 1],
-                     p[..., 2] + d[..., 2], d[..., 3], d[..., 4], wrap_angle(p[..., 5] + d[..., 5])], axis=-1)
+    """``pose`` ``[..., 6]`` advanced by a :func:`heading_delta` ``[..., 6]`` (NumPy or JAX)."""
+    xp = _xp(pose, delta)
+    p, d = (xp.asarray(pose), xp.asarray(delta)) if xp is not np else (
+        np.asarray(pose, np.float64), np.asarray(delta, np.float64))
+    c, s = xp.cos(p[..., 5]), xp.sin(p[..., 5])
+    return xp.stack([p[..., 0] + c * d[..., 0] - s * d[..., 1], p[..., 1] + s * d[..., 0] + c * d[..., 1],
+                     p[..., 2] + d[..., 2], d[..., 3], d[..., 4], _wrap(p[..., 5] + d[..., 5], xp)], axis=-1)
 
 
 def slerp(q0, q1, t):

@@ -1,0 +1,403 @@
+"""Terrain-Attentive Learning (TAL): the model, as pure functions over explicit variables.
+
+Components (Flax linen modules; the paper's names):
+
+* ``e_m``  map encoder: CNN over the elevation map -> ``z_m`` ``[6, 6, 160]``.
+* ``e_ta`` terrain-attentive encoder: MLP over the query pose ``(x, y, sin yaw, cos yaw)``
+  in the map frame -> attention weights ``[6, 6, 160]`` that gate ``z_m`` element-wise.
+* fusion: one linear layer -> terrain representation ``m_t`` ``[6, 6, 64]``.
+* ``d_tp`` patch decoder: four transposed convolutions -> the footprint patch.
+* ``e_sa`` state-action encoder (state 6 -> 8 -> 16, control 2 -> 8 -> 16) and ``p_kd``
+  kinodynamics predictor (heads for ``(dx, dy, dz, dyaw)`` and ``(roll, pitch)``).
+
+Presets (:func:`preset`):
+
+* ``reference``: the public reference implementation's sizes, including the dense
+  5760 -> 2304 fusion (13.3 M of its ~14.3 M parameters), sigmoid-squashed attention and
+  a LayerNorm + LeakyReLU after the fusion.
+* ``fast``: the same structure with every layer between the attention encoder's hidden
+  features ``h`` and the map branch's first dense layer linear (attention weights not
+  squashed, fusion a 1x1 convolution, no activation before the map branch). For a fixed
+  map the chain ``h -> attention * z_m -> fusion -> first dense`` is then one affine map,
+  folded per plan into ``M [F, 128]`` and ``c [128]`` (:meth:`TAL.embed_map`): a rollout
+  step costs a few thousand multiply-adds instead of ~14 million.
+
+Variables are a dict ``{"params", "batch_stats", "norm"}``; ``norm`` holds the data set's
+normalisation statistics (not trained). The model state is ``x = [pose (6), last
+increment (6)]`` (:func:`taljax.geometry.heading_delta`); outputs follow the reference:
+an SE(2) increment in the heading frame for x, y, z, yaw and absolute roll and pitch.
+
+Conventions: maps ``[n, n]`` with the first index along +x (:mod:`taljax.terrain`), in the
+map frame (origin at the map centre); heights enter relative to the map's centre cell,
+divided by ``norm["map_scale"]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from taljax import geometry
+
+PRESETS = ("reference", "fast")
+EMBED = (6, 6, 160)     # z_m and the attention weights
+TERRAIN = (6, 6, 64)    # m_t
+
+
+@dataclasses.dataclass(frozen=True)
+class TALConfig:
+    """Static model configuration (hashable: safe as a ``jit`` static argument)."""
+
+    preset: str = "fast"
+    map_cells: int = 64
+    map_length: float = 2.88
+    patch_shape: tuple[int, int] = (13, 9)
+    ta_hidden: int = 64                        # F: attention encoder hidden width
+    encoder_channels: tuple[int, ...] = (8, 16, 18, 64, 128, 160)
+    encoder_kernels: tuple[int, ...] = (3, 5, 5, 3, 3, 3)
+    decoder_channels: tuple[int, ...] = (32, 16, 8, 1)
+    map_branch: tuple[int, int] = (128, 16)
+    state_branch: tuple[int, int] = (8, 16)
+    control_branch: tuple[int, int] = (8, 16)
+    head_hidden: int = 16
+
+    def validate(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown TAL preset {self.preset!r}; choose from {', '.join(PRESETS)}")
+        if self.encoder_channels[-1] != EMBED[2]:
+            raise ValueError("the map encoder must end with 160 channels")
+        encoder_plan(self)  # raises for maps too small
+
+    @property
+    def folded(self) -> bool:
+        return self.preset == "fast"
+
+
+def preset(name: str, map_cells: int = 64, map_length: float = 2.88, patch_shape=(13, 9)) -> TALConfig:
+    cfg = TALConfig(preset=name, map_cells=map_cells, map_length=map_length, patch_shape=tuple(patch_shape))
+    cfg.validate()
+    return cfg
+
+
+def encoder_plan(cfg: TALConfig) -> list[tuple[int, int, int, str]]:
+    """Map encoder layers ``(features, kernel, stride, padding)`` that take ``map_cells`` to 6.
+
+    Layer 1 keeps the size and is followed by 2x2 max pooling; later layers halve it (SAME
+    padding) while the result stays >= 6, as in the reference (360 -> 180 -> ... -> 6);
+    the last layer is VALID with the kernel that lands exactly on 6 when halving no
+    longer does (64 -> 32 -> 16 -> 8 -> 8 -> 8 -> 6).
+    """
+    s = math.ceil(cfg.map_cells / 2)
+    plan = [(cfg.encoder_channels[0], cfg.encoder_kernels[0], 1, "SAME")]
+    n = len(cfg.encoder_channels)
+    for i in range(1, n):
+        f, k = cfg.encoder_channels[i], cfg.encoder_kernels[i]
+        last = i == n - 1
+        if math.ceil(s / 2) >= EMBED[0] and (not last or math.ceil(s / 2) == EMBED[0]):
+            plan.append((f, k, 2, "SAME"))
+            s = math.ceil(s / 2)
+        elif last:
+            k_last = s - EMBED[0] + 1
+            if k_last < 1:
+                raise ValueError(f"map of {cfg.map_cells} cells is too small for a 6 x 6 embedding")
+            plan.append((f, k_last, 1, "VALID"))
+            s = EMBED[0]
+        else:
+            plan.append((f, k, 1, "SAME"))
+    if s != EMBED[0]:
+        raise ValueError(f"map of {cfg.map_cells} cells does not reach a 6 x 6 embedding")
+    return plan
+
+
+class MapEncoder(nn.Module):
+    """``e_m``: ``[B, n, n, 1]`` -> ``[B, 6, 6, 160]``."""
+
+    config: TALConfig
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        plan = encoder_plan(self.config)
+        for i, (f, k, s, pad) in enumerate(plan):
+            x = nn.Conv(f, (k, k), strides=(s, s), padding=pad, name=f"conv{i + 1}")(x)
+            if i < len(plan) - 1:
+                x = nn.leaky_relu(x)
+            if i < 2:  # BatchNorm after the first two layers, as the reference
+                x = nn.BatchNorm(use_running_average=not train, momentum=0.9, name=f"bn{i + 1}")(x)
+            if i == 0:
+                x = nn.max_pool(x, (2, 2), strides=(2, 2), padding="SAME")
+        return x
+
+
+class AttentionHidden(nn.Module):
+    """First layer of ``e_ta``: query ``[B, 4]`` -> hidden features ``h`` ``[B, F]``."""
+
+    config: TALConfig
+
+    @nn.compact
+    def __call__(self, q):
+        return nn.sigmoid(nn.LayerNorm(name="ln")(nn.Dense(self.config.ta_hidden, name="dense")(q)))
+
+
+class AttentionOut(nn.Module):
+    """Second layer of ``e_ta``: ``h`` -> attention weights ``[B, 6, 6, 160]`` (linear in ``fast``)."""
+
+    config: TALConfig
+
+    @nn.compact
+    def __call__(self, h):
+        a = nn.Dense(int(np.prod(EMBED)), name="dense")(h)
+        if not self.config.folded:
+            a = nn.sigmoid(nn.LayerNorm(name="ln")(a))
+        return a.reshape(a.shape[:-1] + EMBED)
+
+
+class Fusion(nn.Module):
+    """Gated embedding ``[B, 6, 6, 160]`` -> ``m_t`` ``[B, 6, 6, 64]``."""
+
+    config: TALConfig
+
+    @nn.compact
+    def __call__(self, g):
+        if self.config.folded:
+            return nn.Dense(TERRAIN[2], name="conv1x1")(g)  # per-cell channel mixing, linear
+        b = g.shape[:-3]
+        m = nn.Dense(int(np.prod(TERRAIN)), name="dense")(g.reshape(b + (-1,)))
+        m = nn.leaky_relu(nn.LayerNorm(name="ln")(m))
+        return m.reshape(b + TERRAIN)
+
+
+class PatchDecoder(nn.Module):
+    """``d_tp``: ``m_t`` ``[B, 6, 6, 64]`` -> patch ``[B, n_l, n_w]`` (normalised heights)."""
+
+    config: TALConfig
+
+    @nn.compact
+    def __call__(self, m):
+        x = m
+        chans = self.config.decoder_channels
+        for i, f in enumerate(chans):
+            s = 2 if i < 2 else 1
+            x = nn.ConvTranspose(f, (3, 3), strides=(s, s), padding="SAME", name=f"convT{i + 1}")(x)
+            if i < len(chans) - 1:
+                x = nn.leaky_relu(x)
+        n_l, n_w = self.config.patch_shape
+        x = jax.image.resize(x, x.shape[:-3] + (n_l, n_w, 1), method="linear")
+        return x[..., 0]
+
+
+class MapBranchOut(nn.Module):
+    """Rest of the map branch after its first dense layer: ``[B, 128]`` pre-activation -> ``[B, 16]``."""
+
+    config: TALConfig
+
+    @nn.compact
+    def __call__(self, pre):
+        return nn.Dense(self.config.map_branch[1], name="dense2")(nn.tanh(pre))
+
+
+class Heads(nn.Module):
+    """``e_sa`` + ``p_kd``: map features ``[B, 16]``, state ``[B, 6]``, control ``[B, 2]`` -> ``[B, 6]``.
+
+    Output order ``[dx, dy, dz, roll, pitch, dyaw]`` (normalised).
+    """
+
+    config: TALConfig
+
+    @nn.compact
+    def __call__(self, zm, s, u):
+        c = self.config
+        zs = nn.Dense(c.state_branch[1], name="state2")(nn.tanh(nn.Dense(c.state_branch[0], name="state1")(s)))
+        za = nn.Dense(c.control_branch[1], name="control2")(
+            nn.tanh(nn.Dense(c.control_branch[0], name="control1")(u)))
+        z = jnp.concatenate([zm, zs, za], axis=-1)
+        xyz_yaw = nn.Dense(4, name="motion2")(nn.tanh(nn.Dense(c.head_hidden, name="motion1")(z)))
+        rp = nn.Dense(2, name="attitude2")(nn.tanh(nn.Dense(c.head_hidden, name="attitude1")(z)))
+        return jnp.concatenate([xyz_yaw[..., :3], rp, xyz_yaw[..., 3:]], axis=-1)
+
+
+# The modules, by component name (the order of the parameter tree).
+def _modules(cfg: TALConfig) -> dict[str, nn.Module]:
+    return {"e_m": MapEncoder(cfg), "e_ta_hidden": AttentionHidden(cfg), "e_ta_out": AttentionOut(cfg),
+            "fusion": Fusion(cfg), "d_tp": PatchDecoder(cfg),
+            "map_dense1": nn.Dense(cfg.map_branch[0]), "map_branch": MapBranchOut(cfg), "heads": Heads(cfg)}
+
+
+COMPONENT_GROUPS = {
+    "e_m": ("e_m",), "e_ta": ("e_ta_hidden", "e_ta_out"), "fusion": ("fusion",), "d_tp": ("d_tp",),
+    "e_sa+p_kd": ("map_dense1", "map_branch", "heads"),
+}
+STAGE1 = ("e_m", "e_ta_hidden", "e_ta_out", "fusion", "d_tp")   # trained on patches
+STAGE2 = ("map_dense1", "map_branch", "heads")                  # trained on transitions, e_m and e_ta frozen
+
+
+def default_norm() -> dict[str, jnp.ndarray]:
+    """Identity normalisation (replaced by the data set's statistics for training)."""
+    return {"delta_mean": jnp.zeros(6), "delta_std": jnp.ones(6), "state_mean": jnp.zeros(6),
+            "state_std": jnp.ones(6), "control_mean": jnp.zeros(2), "control_std": jnp.ones(2),
+            "map_scale": jnp.asarray(0.2)}
+
+
+def norm_from_stats(stats: dict) -> dict[str, jnp.ndarray]:
+    """Normalisation from a data set's ``stats.json`` (:mod:`taljax.dataset`)."""
+    return {"delta_mean": jnp.asarray(stats["delta"]["mean"], jnp.float32),
+            "delta_std": jnp.asarray(stats["delta"]["std"], jnp.float32),
+            "state_mean": jnp.asarray(stats["state"]["mean"], jnp.float32),
+            "state_std": jnp.asarray(stats["state"]["std"], jnp.float32),
+            "control_mean": jnp.asarray(stats["control"]["mean"], jnp.float32),
+            "control_std": jnp.asarray(stats["control"]["std"], jnp.float32),
+            "map_scale": jnp.asarray(stats["map_height_rel_robot"]["std"][0], jnp.float32)}
+
+
+@dataclasses.dataclass(frozen=True)
+class TAL:
+    """The TAL model for one configuration. Frozen and hashable: pass it as a static argument.
+
+    Model protocol (shared by every taljax model): ``ctx = embed_map(variables, heights,
+    center)`` once per plan, ``x_next = step(variables, ctx, x, u)`` per sample and step on
+    unbatched inputs (callers ``vmap``).
+    """
+
+    config: TALConfig
+
+    def __post_init__(self):
+        self.config.validate()
+
+    @property
+    def modules(self) -> dict[str, nn.Module]:
+        return _modules(self.config)
+
+    # -- variables
+    def init(self, key: jax.Array) -> dict[str, Any]:
+        """Fresh variables ``{"params", "batch_stats", "norm"}``."""
+        c = self.config
+        mods = self.modules
+        keys = dict(zip(mods, jax.random.split(key, len(mods))))
+        n = c.map_cells
+        dummy = {"e_m": (jnp.zeros((1, n, n, 1)),), "e_ta_hidden": (jnp.zeros((1, 4)),),
+                 "e_ta_out": (jnp.zeros((1, c.ta_hidden)),), "fusion": (jnp.zeros((1,) + EMBED),),
+                 "d_tp": (jnp.zeros((1,) + TERRAIN),), "map_dense1": (jnp.zeros((1, int(np.prod(TERRAIN)))),),
+                 "map_branch": (jnp.zeros((1, c.map_branch[0])),),
+                 "heads": (jnp.zeros((1, c.map_branch[1])), jnp.zeros((1, 6)), jnp.zeros((1, 2)))}
+        params, batch_stats = {}, {}
+        for name, mod in mods.items():
+            v = mod.init(keys[name], *dummy[name])
+            params[name] = v["params"]
+            if "batch_stats" in v:
+                batch_stats[name] = v["batch_stats"]
+        return {"params": params, "batch_stats": batch_stats, "norm": default_norm()}
+
+    # -- pieces
+    def normalise_map(self, variables, heights):
+        """``[..., n, n]`` heights -> ``[..., n, n, 1]`` relative to the centre cell, scaled."""
+        n = self.config.map_cells
+        ref = heights[..., n // 2, n // 2][..., None, None]
+        return ((heights - ref) / variables["norm"]["map_scale"])[..., None]
+
+    def map_embedding(self, variables, heights, train: bool = False):
+        """``e_m`` on ``[B, n, n]`` maps -> (``z_m`` ``[B, 6, 6, 160]``, new batch_stats or None)."""
+        mod = self.modules["e_m"]
+        v = {"params": variables["params"]["e_m"], "batch_stats": variables["batch_stats"]["e_m"]}
+        x = self.normalise_map(variables, heights)
+        if train:
+            z, upd = mod.apply(v, x, train=True, mutable=["batch_stats"])
+            return z, upd["batch_stats"]
+        return mod.apply(v, x, train=False), None
+
+    def query(self, pose_map):
+        """Map-frame ``(x, y, yaw)`` ``[..., 3]`` -> attention input ``[..., 4]`` (x, y scaled to [-1, 1])."""
+        half = self.config.map_length / 2
+        return jnp.stack([pose_map[..., 0] / half, pose_map[..., 1] / half,
+                          jnp.sin(pose_map[..., 2]), jnp.cos(pose_map[..., 2])], axis=-1)
+
+    def _apply(self, variables, name, *args):
+        return self.modules[name].apply({"params": variables["params"][name]}, *args)
+
+    def terrain(self, variables, z_m, pose_map):
+        """``m_t`` ``[B, 6, 6, 64]`` for embeddings ``[B, 6, 6, 160]`` and map-frame poses ``[B, 3]``."""
+        h = self._apply(variables, "e_ta_hidden", self.query(pose_map))
+        a = self._apply(variables, "e_ta_out", h)
+        return self._apply(variables, "fusion", a * z_m)
+
+    def reconstruct(self, variables, heights, pose_map, train: bool = False):
+        """Stage 1: maps ``[B, n, n]`` and query poses ``[B, 3]`` -> (patches ``[B, n_l, n_w]`` in
+        metres relative to each map's centre cell, new batch_stats or None)."""
+        z_m, stats = self.map_embedding(variables, heights, train)
+        patch = self._apply(variables, "d_tp", self.terrain(variables, z_m, pose_map))
+        return patch * variables["norm"]["map_scale"], stats
+
+    def predict_normalised(self, variables, z_m, pose_map, prev_delta, control):
+        """Stage 2 core, batched: normalised increment ``[B, 6]`` from embeddings ``[B, 6, 6, 160]``."""
+        m = self.terrain(variables, z_m, pose_map)
+        pre = self._apply(variables, "map_dense1", m.reshape(m.shape[:-3] + (-1,)))
+        return self._heads(variables, pre, prev_delta, control)
+
+    def _heads(self, variables, pre, prev_delta, control):
+        nm = variables["norm"]
+        zm = self._apply(variables, "map_branch", pre)
+        s = (prev_delta - nm["state_mean"]) / nm["state_std"]
+        u = (control - nm["control_mean"]) / nm["control_std"]
+        return self._apply(variables, "heads", zm, s, u)
+
+    # -- the model protocol
+    def embed_map(self, variables, heights, center):
+        """Once per plan: ``heights`` ``[n, n]`` (metres), ``center`` ``[2]`` (world x, y) -> ctx.
+
+        ``fast``: folds the attention -> fusion -> first dense chain into ``M [F, 128]``,
+        ``c [128]`` for this map. ``reference``: keeps ``z_m``.
+        """
+        z_m, _ = self.map_embedding(variables, heights[None])
+        z_m = z_m[0]
+        ctx = {"center": jnp.asarray(center, jnp.float32)}
+        if not self.config.folded:
+            ctx["z_m"] = z_m
+            return ctx
+        p = variables["params"]
+        w2 = p["e_ta_out"]["dense"]["kernel"]            # [F, 5760]
+        b2 = p["e_ta_out"]["dense"]["bias"]              # [5760]
+        wf = p["fusion"]["conv1x1"]["kernel"]            # [160, 64]
+        bf = p["fusion"]["conv1x1"]["bias"]              # [64]
+        wm = p["map_dense1"]["kernel"].reshape(TERRAIN + (-1,))   # [6, 6, 64, 128]
+        bm = p["map_dense1"]["bias"]
+        # pre = sum_{cell, c'} wm[cell, c', k] (sum_c wf[c, c'] a[cell, c] z[cell, c] + bf[c']) + bm[k]
+        g = jnp.einsum("cd,ijdk->ijck", wf, wm) * z_m[..., None]          # [6, 6, 160, 128]
+        g = g.reshape(-1, g.shape[-1])                                     # [5760, 128]
+        ctx["M"] = w2 @ g                                                  # [F, 128]
+        ctx["c"] = b2 @ g + jnp.einsum("d,ijdk->k", bf, wm) + bm           # [128]
+        return ctx
+
+    def step(self, variables, ctx, x, u):
+        """One 0.1 s step: state ``x`` ``[12]`` (pose, last increment), control ``u`` ``[2]`` -> ``[12]``."""
+        pose, prev = x[:6], x[6:]
+        pm = jnp.stack([pose[0] - ctx["center"][0], pose[1] - ctx["center"][1], pose[5]])
+        if self.config.folded:
+            h = self._apply(variables, "e_ta_hidden", self.query(pm)[None])[0]
+            pre = h @ ctx["M"] + ctx["c"]
+            d_n = self._heads(variables, pre[None], prev[None], u[None])[0]
+        else:
+            d_n = self.predict_normalised(variables, ctx["z_m"][None], pm[None], prev[None], u[None])[0]
+        nm = variables["norm"]
+        delta = d_n * nm["delta_std"] + nm["delta_mean"]
+        return jnp.concatenate([geometry.apply_heading_delta(pose, delta), delta])
+
+
+def initial_state(pose, prev_delta=None):
+    """Model state ``[12]`` from a pose ``[6]`` (and the last increment, default zero motion)."""
+    pose = jnp.asarray(pose, jnp.float32)
+    if prev_delta is None:
+        prev_delta = jnp.concatenate([jnp.zeros(3), pose[3:5], jnp.zeros(1)])
+    return jnp.concatenate([pose, jnp.asarray(prev_delta, jnp.float32)])
+
+
+def param_counts(variables) -> dict[str, int]:
+    """Trainable parameters per component group (paper names) and ``total``."""
+    p = variables["params"]
+    out = {g: sum(int(np.prod(x.shape)) for m in mods for x in jax.tree_util.tree_leaves(p[m]))
+           for g, mods in COMPONENT_GROUPS.items()}
+    out["total"] = sum(out.values())
+    return out

@@ -1,0 +1,157 @@
+"""TAL: exact parameter counts, shapes, the exact fold of the fast preset, step semantics."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from taljax import geometry
+from taljax.models import tal as T
+
+# The issue's bound on the folded fast step against the unfolded model.
+FOLD_TOL = 1e-5
+# float32 network arithmetic.
+F32_TOL = 1e-5
+
+
+def _conv(cin, cout, k):
+    return cin * cout * k * k + cout
+
+
+def _dense(i, o):
+    return i * o + o
+
+
+def _expected_counts(preset, ta_hidden=64):
+    e_m = (_conv(1, 8, 3) + 2 * 8 + _conv(8, 16, 5) + 2 * 16 + _conv(16, 18, 5) + _conv(18, 64, 3)
+           + _conv(64, 128, 3) + _conv(128, 160, 3))
+    if preset == "reference":
+        e_ta = _dense(4, ta_hidden) + 2 * ta_hidden + _dense(ta_hidden, 5760) + 2 * 5760
+        fusion = _dense(5760, 2304) + 2 * 2304
+    else:
+        e_ta = _dense(4, ta_hidden) + 2 * ta_hidden + _dense(ta_hidden, 5760)
+        fusion = _dense(160, 64)
+    d_tp = _conv(64, 32, 3) + _conv(32, 16, 3) + _conv(16, 8, 3) + _conv(8, 1, 3)
+    heads = (_dense(2304, 128) + _dense(128, 16) + _dense(6, 8) + _dense(8, 16) + _dense(2, 8) + _dense(8, 16)
+             + _dense(48, 16) + _dense(16, 4) + _dense(48, 16) + _dense(16, 2))
+    return {"e_m": e_m, "e_ta": e_ta, "fusion": fusion, "d_tp": d_tp, "e_sa+p_kd": heads,
+            "total": e_m + e_ta + fusion + d_tp + heads}
+
+
+@pytest.fixture(scope="module", params=T.PRESETS)
+def model(request):
+    m = T.TAL(T.preset(request.param))
+    return m, m.init(jax.random.PRNGKey(0))
+
+
+def test_exact_parameter_counts(model):
+    m, v = model
+    counts = T.param_counts(v)
+    assert counts == _expected_counts(m.config.preset)
+    if m.config.preset == "reference":
+        assert counts["total"] == 14_267_113                         # the reference's ~14.3 M
+        assert counts["fusion"] / counts["total"] > 0.9              # the dense fusion dominates
+    else:
+        assert counts["total"] == 987_945
+        assert counts["total"] * 4 < 10 * 2**20                       # a float32 checkpoint under 10 MB
+
+
+def test_shapes_of_every_intermediate(model):
+    m, v = model
+    rng = np.random.default_rng(0)
+    h = jnp.asarray(0.2 * rng.standard_normal((3, 64, 64)), jnp.float32)
+    pm = jnp.asarray(rng.uniform(-1, 1, (3, 3)), jnp.float32)
+    z_m, _ = m.map_embedding(v, h)
+    assert z_m.shape == (3, 6, 6, 160)
+    hid = m._apply(v, "e_ta_hidden", m.query(pm))
+    assert hid.shape == (3, 64)
+    a = m._apply(v, "e_ta_out", hid)
+    assert a.shape == (3, 6, 6, 160)
+    assert m.terrain(v, z_m, pm).shape == (3, 6, 6, 64)
+    patch, _ = m.reconstruct(v, h, pm)
+    assert patch.shape == (3, 13, 9)
+    assert m.predict_normalised(v, z_m, pm, jnp.zeros((3, 6)), jnp.zeros((3, 2))).shape == (3, 6)
+    ctx = m.embed_map(v, h[0], jnp.zeros(2))
+    assert m.step(v, ctx, T.initial_state(jnp.zeros(6)), jnp.zeros(2)).shape == (12,)
+
+
+def test_encoder_plan_reaches_6x6_for_the_real_robot_map():
+    plan = T.encoder_plan(T.preset("reference", map_cells=360))
+    assert [p[2] for p in plan] == [1, 2, 2, 2, 2, 2]               # 360 -> 180 -> 90 -> 45 -> 23 -> 12 -> 6
+    m = T.TAL(T.preset("reference", map_cells=360))
+    v = m.init(jax.random.PRNGKey(1))
+    z, _ = m.map_embedding(v, jnp.zeros((1, 360, 360)))
+    assert z.shape == (1, 6, 6, 160)
+    assert T.param_counts(v)["total"] == 14_267_113                  # counts do not depend on map size
+    with pytest.raises(ValueError, match="too small"):
+        T.preset("fast", map_cells=8)
+
+
+def test_fast_fold_is_exact():
+    m = T.TAL(T.preset("fast"))
+    v = m.init(jax.random.PRNGKey(3))
+    # Non-trivial normalisation so the fold is checked with it in place.
+    v["norm"] = {**v["norm"], "state_mean": jnp.full(6, 0.01), "state_std": jnp.full(6, 0.3),
+                 "control_mean": jnp.array([0.2, 0.0]), "control_std": jnp.array([0.4, 0.6])}
+    rng = np.random.default_rng(2)
+    h = jnp.asarray(0.3 * rng.standard_normal((64, 64)), jnp.float32)
+    center = jnp.array([0.5, -0.4])
+    ctx = jax.jit(m.embed_map)(v, h, center)
+    assert ctx["M"].shape == (64, 128) and ctx["c"].shape == (128,)
+    n = 256
+    poses = np.stack([rng.uniform(-1, 1, n) + 0.5, rng.uniform(-1, 1, n) - 0.4, rng.normal(0, 0.05, n),
+                      rng.normal(0, 0.1, n), rng.normal(0, 0.1, n), rng.uniform(-np.pi, np.pi, n)], 1)
+    xs = jnp.asarray(np.concatenate([poses, 0.05 * rng.standard_normal((n, 6))], 1), jnp.float32)
+    us = jnp.asarray(rng.uniform(-1, 1, (n, 2)), jnp.float32)
+    folded = jax.jit(jax.vmap(m.step, in_axes=(None, None, 0, 0)))(v, ctx, xs, us)
+    z_m, _ = m.map_embedding(v, h[None])
+    pm = jnp.stack([xs[:, 0] - center[0], xs[:, 1] - center[1], xs[:, 5]], 1)
+    d = m.predict_normalised(v, jnp.broadcast_to(z_m, (n,) + z_m.shape[1:]), pm, xs[:, 6:], us)
+    unfolded = d * v["norm"]["delta_std"] + v["norm"]["delta_mean"]
+    assert np.abs(np.asarray(folded[:, 6:]) - np.asarray(unfolded)).max() < FOLD_TOL
+
+
+def test_step_integrates_the_increment_in_the_heading_frame(model):
+    m, v = model
+    # Zero output spread: the increment is exactly the normalisation mean.
+    delta = jnp.array([0.05, 0.01, 0.002, 0.1, -0.2, 0.03])
+    v = dict(v, norm={**v["norm"], "delta_mean": delta, "delta_std": jnp.zeros(6)})
+    ctx = m.embed_map(v, jnp.zeros((64, 64)), jnp.zeros(2))
+    pose = jnp.array([0.3, -0.2, 0.1, 0.0, 0.0, 2.0])
+    x1 = m.step(v, ctx, T.initial_state(pose), jnp.array([0.5, 0.1]))
+    assert np.allclose(np.asarray(x1[6:]), np.asarray(delta), atol=F32_TOL)
+    expected = geometry.apply_heading_delta(np.asarray(pose, np.float64), np.asarray(delta, np.float64))
+    assert np.allclose(np.asarray(x1[:6]), expected, atol=F32_TOL)
+    assert float(x1[3]) == pytest.approx(0.1, abs=F32_TOL)        # roll and pitch are absolute
+
+
+def test_terrain_enters_relative_to_the_map_centre(model):
+    m, v = model
+    rng = np.random.default_rng(4)
+    h = jnp.asarray(0.2 * rng.standard_normal((64, 64)), jnp.float32)
+    x = T.initial_state(jnp.array([0.1, 0.1, 0.0, 0.0, 0.0, 0.5]))
+    u = jnp.array([0.6, 0.2])
+    a = m.step(v, m.embed_map(v, h, jnp.zeros(2)), x, u)
+    b = m.step(v, m.embed_map(v, h + 0.7, jnp.zeros(2)), x, u)     # the same terrain, 0.7 m higher
+    assert np.allclose(np.asarray(a), np.asarray(b), atol=F32_TOL)
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="unknown TAL preset"):
+        T.preset("huge")
+    with pytest.raises(ValueError, match="160 channels"):
+        T.TAL(dataclasses.replace(T.preset("fast"), encoder_channels=(8, 16, 18, 64, 128, 100)))
+
+
+def test_cli_model_info(capsys):
+    import json
+
+    from taljax import cli
+
+    assert cli.main(["model", "info", "fast", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["params"] == _expected_counts("fast")
+    assert cli.main(["model", "info", "huge"]) == 2
+    assert "unknown TAL preset" in capsys.readouterr().err
