@@ -93,11 +93,34 @@ def build_parser() -> argparse.ArgumentParser:
     di.add_argument("dir")
     di.add_argument("--json", action="store_true", help="machine-readable output")
 
+    tr = sub.add_parser("train", help="train TAL: stage 1 (tal, patches) then stage 2 (kd, transitions)")
+    tsub = tr.add_subparsers(dest="train_command", required=True, parser_class=_Parser)
+    for name, hlp in (("tal", "stage 1: map and terrain-attentive encoders, fusion, patch decoder"),
+                      ("kd", "stage 2: kinodynamics heads on a frozen stage-1 model")):
+        t = tsub.add_parser(name, help=hlp)
+        t.add_argument("--data", required=True, help="data set directory (taljax dataset build)")
+        t.add_argument("--out", required=True, help="run directory (checkpoint.msgpack, metrics.json)")
+        if name == "tal":
+            t.add_argument("--preset", choices=("fast", "reference"), default="fast", help="model preset")
+        else:
+            t.add_argument("--tal", required=True, help="stage-1 run directory or checkpoint")
+        t.add_argument("--epochs", type=_jobs, default=4 if name == "tal" else 30, help="epochs")
+        t.add_argument("--max-steps", type=_jobs, default=None, help="stop after this many steps")
+        t.add_argument("--lr", type=_positive, default=1e-3, help="peak learning rate (default: 1e-3)")
+        t.add_argument("--batch", type=_jobs, default=None,
+                       help="batch: maps per batch (tal, default 16) or transitions (kd, default 256)")
+        t.add_argument("--seed", type=_seed, default=0, help="initialisation and batch order seed")
+        t.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
+        t.add_argument("--no-progress", action="store_true", help="no progress bar")
+
     mo = sub.add_parser("model", help="inspect models")
     msub = mo.add_subparsers(dest="model_command", required=True, parser_class=_Parser)
-    mi = msub.add_parser("info", help="parameter count of every component of a TAL preset")
-    mi.add_argument("preset", help="reference or fast")
+    mi = msub.add_parser("info", help="parameter counts of a TAL preset or checkpoint (with its data and losses)")
+    mi.add_argument("preset", metavar="PRESET|CHECKPOINT", help="reference, fast, or a checkpoint file / run directory")
     mi.add_argument("--map-cells", type=_jobs, default=64, help="map size in cells (default: 64)")
+    me = msub.add_parser("export", help="copy a run's checkpoint without its resume state (the file to ship)")
+    me.add_argument("run", help="run directory or checkpoint")
+    me.add_argument("out", help="output checkpoint file")
     mi.add_argument("--json", action="store_true", help="machine-readable output")
 
     b = sub.add_parser("bag", help="inspect bags")
@@ -203,20 +226,84 @@ def _dataset_info(args) -> int:
 def _model_info(args) -> int:
     import jax
 
+    from taljax import checkpoint
     from taljax.models import tal
 
-    try:
-        cfg = tal.preset(args.preset, map_cells=args.map_cells)
-    except ValueError as e:
-        return _fail(str(e))
-    counts = tal.param_counts(tal.TAL(cfg).init(jax.random.PRNGKey(0)))
-    if args.json:
-        print(json.dumps({"preset": cfg.preset, "map_cells": cfg.map_cells, "params": counts}, indent=1))
+    meta = None
+    if args.preset in tal.PRESETS:
+        try:
+            cfg = tal.preset(args.preset, map_cells=args.map_cells)
+        except ValueError as e:
+            return _fail(str(e))
+        variables = tal.TAL(cfg).init(jax.random.PRNGKey(0))
     else:
-        print(f"TAL preset {cfg.preset} ({cfg.map_cells} x {cfg.map_cells} maps)")
-        for k, v in counts.items():
-            print(f"  {k:<10} {v:>12,d}")
-        print(f"  float32    {counts['total'] * 4 / 2**20:>10.1f} MiB")
+        path = os.path.join(args.preset, "checkpoint.msgpack") if os.path.isdir(args.preset) else args.preset
+        if not os.path.exists(path):
+            return _fail(f"{args.preset}: not a preset ({', '.join(tal.PRESETS)}) nor a checkpoint")
+        try:
+            ck = checkpoint.load(path)
+        except checkpoint.CheckpointError as e:
+            return _fail(str(e))
+        cfg, variables, meta = ck.config, ck.variables, ck.meta
+    counts = tal.param_counts(variables)
+    info = {"preset": cfg.preset, "map_cells": cfg.map_cells, "params": counts}
+    if meta is not None:
+        info.update({k: meta.get(k) for k in ("stage", "provenance", "stage1", "stage2", "steps")})
+    if args.json:
+        print(json.dumps(info, indent=1))
+        return 0
+    print(f"TAL preset {cfg.preset} ({cfg.map_cells} x {cfg.map_cells} maps)")
+    for k, v in counts.items():
+        print(f"  {k:<10} {v:>12,d}")
+    print(f"  float32    {counts['total'] * 4 / 2**20:>10.1f} MiB")
+    if meta is not None:
+        prov = meta.get("provenance", {})
+        print(f"  trained:   stage {meta.get('stage')}, {meta.get('steps')} steps on {prov.get('data')} "
+              f"({prov.get('transitions_train')} train transitions, {prov.get('patches_train')} patches)")
+        if meta.get("stage1"):
+            s1 = meta["stage1"]
+            print(f"  stage 1:   test patch RMSE {s1['patch_rmse_m'] * 100:.2f} cm "
+                  f"(mean patch {s1['mean_patch_rmse_m'] * 100:.2f} cm)")
+        if meta.get("stage2"):
+            s2 = meta["stage2"]
+            print("  stage 2:   test one-step MAE " + ", ".join(
+                f"{d} {s2['mae'][d]:.4f} (cv {s2['mae_constant_velocity'][d]:.4f})" for d in s2["mae"]))
+    return 0
+
+
+def _model_export(args) -> int:
+    from taljax import checkpoint
+
+    try:
+        c = checkpoint.export(args.run, args.out)
+    except checkpoint.CheckpointError as e:
+        return _fail(str(e))
+    print(f"{args.out}: {os.path.getsize(args.out) / 2**20:.2f} MiB, preset {c.config.preset}, "
+          f"stage {c.meta.get('stage')}")
+    return 0
+
+
+def _train(args) -> int:
+    from taljax import train
+
+    kw = {"epochs": args.epochs, "max_steps": args.max_steps, "lr": args.lr, "seed": args.seed}
+    if args.batch is not None:
+        kw["maps_per_batch" if args.train_command == "tal" else "batch_size"] = args.batch
+    cfg = train.TrainConfig(stage=args.train_command, **kw)
+    try:
+        r = train.train(args.data, args.out, stage=args.train_command, preset=getattr(args, "preset", "fast"),
+                        tal_run=getattr(args, "tal", None), cfg=cfg, resume=args.resume,
+                        show_progress=not args.no_progress)
+    except (train.TrainError, ValueError) as e:
+        return _fail(str(e), 1 if isinstance(e, train.TrainError) and "loss became" in str(e) else 2)
+    print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps on {r['devices']} device(s))")
+    t = r["test"]
+    if "stage1" in t:
+        print(f"test patch RMSE {t['stage1']['patch_rmse_m'] * 100:.2f} cm "
+              f"(predicting the mean patch: {t['stage1']['mean_patch_rmse_m'] * 100:.2f} cm)")
+    if "stage2" in t:
+        for d, v in t["stage2"]["mae"].items():
+            print(f"test one-step MAE {d:<6} {v:.5f}   constant velocity {t['stage2']['mae_constant_velocity'][d]:.5f}")
     return 0
 
 
@@ -227,8 +314,12 @@ def main(argv=None) -> int:
             return _simulate(args)
         if args.command == "bag" and args.bag_command == "info":
             return _bag_info(args)
+        if args.command == "model" and args.model_command == "export":
+            return _model_export(args)
         if args.command == "model":
             return _model_info(args)
+        if args.command == "train":
+            return _train(args)
         if args.command == "dataset":
             return _dataset_build(args) if args.dataset_command == "build" else _dataset_info(args)
     except KeyboardInterrupt:

@@ -181,12 +181,15 @@ class PatchDecoder(nn.Module):
     def __call__(self, m):
         x = m
         chans = self.config.decoder_channels
+        n_l, n_w = self.config.patch_shape
+        # Upsample by 2 only while the patch needs it (6 -> 12 for a 13 x 9 patch, 6 -> 48
+        # for the real robot's 75 x 50): decoding finer than the patch is wasted work.
+        n_up = int(np.clip(math.floor(math.log2(max(n_l, n_w) / TERRAIN[0])), 0, len(chans) - 1))
         for i, f in enumerate(chans):
-            s = 2 if i < 2 else 1
+            s = 2 if i < n_up else 1
             x = nn.ConvTranspose(f, (3, 3), strides=(s, s), padding="SAME", name=f"convT{i + 1}")(x)
             if i < len(chans) - 1:
                 x = nn.leaky_relu(x)
-        n_l, n_w = self.config.patch_shape
         x = jax.image.resize(x, x.shape[:-3] + (n_l, n_w, 1), method="linear")
         return x[..., 0]
 

@@ -1,0 +1,149 @@
+"""Versioned checkpoints: variables + frozen config + normalisation + provenance, one file.
+
+A checkpoint is one msgpack file (flax serialisation) holding::
+
+    {"format": "taljax-checkpoint", "format_version": 1, "model": "tal",
+     "config": {...TALConfig...}, "variables": {params, batch_stats, norm},
+     "meta": "<JSON: stage, data provenance, metrics>", "train_state": {...} (optional)}
+
+Writes are atomic (temporary name, then rename). Loading checks the format, version,
+model and preset, and that every array has the shape the config implies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import json
+import os
+import tempfile
+from typing import Any
+
+import jax
+import numpy as np
+from flax import serialization
+
+from taljax.models import tal
+
+FORMAT = "taljax-checkpoint"
+FORMAT_VERSION = 1
+DEFAULT_NAME = "tal_fast.msgpack"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used here, with the reason."""
+
+
+@dataclasses.dataclass
+class Checkpoint:
+    config: tal.TALConfig
+    variables: dict[str, Any]
+    meta: dict[str, Any]
+    train_state: dict[str, Any] | None = None
+
+    @property
+    def model(self) -> tal.TAL:
+        return tal.TAL(self.config)
+
+
+def _np(tree):
+    return jax.tree_util.tree_map(lambda x: np.asarray(x), tree)
+
+
+def save(path: str | os.PathLike, config: tal.TALConfig, variables: dict, meta: dict,
+         train_state: dict | None = None) -> None:
+    """Write a checkpoint atomically."""
+    path = os.fspath(path)
+    blob = {"format": FORMAT, "format_version": FORMAT_VERSION, "model": "tal",
+            "config": json.dumps(dataclasses.asdict(config)), "variables": _np(variables),
+            "meta": json.dumps(meta)}
+    if train_state is not None:
+        blob["train_state"] = _np(train_state)
+    data = serialization.msgpack_serialize(blob)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".ckpt-", dir=d)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _config_from(d: dict) -> tal.TALConfig:
+    fields = {f.name for f in dataclasses.fields(tal.TALConfig)}
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields}
+    return tal.TALConfig(**d)
+
+
+def load(path: str | os.PathLike, preset: str | None = None) -> Checkpoint:
+    """Read and validate a checkpoint; ``preset`` (if given) must match."""
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            blob = serialization.msgpack_restore(f.read())
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such checkpoint") from None
+    except Exception as e:
+        raise CheckpointError(f"{path}: not a taljax checkpoint ({type(e).__name__})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a taljax checkpoint")
+    if blob.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format version {blob.get('format_version')}, "
+                              f"this taljax reads {FORMAT_VERSION}")
+    if blob.get("model") != "tal":
+        raise CheckpointError(f"{path}: a {blob.get('model')!r} checkpoint, expected 'tal'")
+    config = _config_from(json.loads(blob["config"]))
+    if preset is not None and config.preset != preset:
+        raise CheckpointError(f"{path}: a checkpoint of preset {config.preset!r}, expected {preset!r}")
+    try:
+        config.validate()
+    except ValueError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+    # Every array must have the shape this config implies.
+    expected = jax.eval_shape(tal.TAL(config).init, jax.random.PRNGKey(0))
+    got = blob["variables"]
+    exp_flat = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(expected)}
+    got_flat = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(got)}
+    if exp_flat.keys() != got_flat.keys():
+        missing = sorted(set(exp_flat) - set(got_flat))[:3]
+        raise CheckpointError(f"{path}: variables do not match preset {config.preset!r} (missing {missing})")
+    bad = [k for k in exp_flat if tuple(exp_flat[k]) != tuple(got_flat[k])]
+    if bad:
+        raise CheckpointError(f"{path}: variable {bad[0]} has shape {got_flat[bad[0]]}, "
+                              f"preset {config.preset!r} needs {exp_flat[bad[0]]}")
+    variables = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), got)
+    return Checkpoint(config, variables, json.loads(blob["meta"]), blob.get("train_state"))
+
+
+def export(src: str | os.PathLike, dst: str | os.PathLike) -> Checkpoint:
+    """Copy a run's checkpoint without its resume state (optimiser moments): the file to ship."""
+    src = os.fspath(src)
+    if os.path.isdir(src):
+        src = os.path.join(src, "checkpoint.msgpack")
+    c = load(src)
+    save(dst, c.config, c.variables, c.meta)
+    return load(dst)
+
+
+def check_dataset(config: tal.TALConfig, manifest: dict) -> None:
+    """Raise if a data set's map or patch geometry does not match the model's."""
+    g = manifest["map_geometry"]
+    p = tuple(manifest["patch_geometry"]["shape"])
+    if g["cells"] != config.map_cells or abs(g["length"] - config.map_length) > 1e-9:
+        raise CheckpointError(f"data set maps are {g['cells']} cells over {g['length']} m; the model expects "
+                              f"{config.map_cells} cells over {config.map_length} m")
+    if p != tuple(config.patch_shape):
+        raise CheckpointError(f"data set patches are {p}; the model decodes {tuple(config.patch_shape)}")
+
+
+def default_path() -> str:
+    """The pretrained ``fast`` checkpoint shipped inside the package."""
+    return str(importlib.resources.files("taljax") / "checkpoints" / DEFAULT_NAME)
+
+
+def load_default() -> Checkpoint:
+    return load(default_path(), preset="fast")

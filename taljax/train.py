@@ -1,0 +1,408 @@
+"""Two-stage TAL training with the hand-written optimiser (:mod:`taljax.optim`).
+
+* Stage 1 (``tal``): ``e_m``, ``e_ta``, fusion and ``d_tp`` end to end on the patch set,
+  MSE of the reconstructed footprint patch (heights relative to the map's centre cell,
+  in units of ``norm["map_scale"]``). Batches are grouped by map: ``maps_per_batch`` maps
+  with all their patches, so the map encoder runs once per map in the batch.
+* Stage 2 (``kd``): ``e_m``, ``e_ta`` and fusion frozen; the map branch, ``e_sa`` and
+  ``p_kd`` trained on transitions, MSE of the normalised increment
+  (:func:`taljax.geometry.heading_delta`). ``e_m`` is frozen, so its embeddings are
+  computed once per map before training and gathered by index.
+
+The jit boundary is :func:`train_step` (and the evaluation functions); batches are
+fixed-shape numpy arrays made on the host. Data parallel: a 1-D mesh over all visible
+devices, the batch axis sharded and everything else replicated, so more devices (or
+hosts, after ``jax.distributed.initialize``) need no code change. Batch order is a pure
+function of ``(seed, epoch)``, so ``resume`` continues exactly where a run stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from taljax import checkpoint as ckpt
+from taljax import geometry, optim
+from taljax.dataset import Dataset, DatasetView
+from taljax.models import tal
+
+STAGES = ("tal", "kd")
+DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+class TrainError(RuntimeError):
+    """Training cannot go on (bad input, or a non-finite loss); the message says why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static training configuration."""
+
+    stage: str = "tal"
+    epochs: int = 10
+    max_steps: int | None = None
+    batch_size: int = 256            # stage 2: transitions per batch
+    maps_per_batch: int = 16         # stage 1: maps per batch (each with all its patches)
+    lr: float = 1e-3
+    warmup_steps: int = 100
+    final_lr_fraction: float = 0.05
+    clip_norm: float = 1.0
+    weight_decay: float = 0.0
+    seed: int = 0
+
+    def validate(self, n_devices: int) -> None:
+        if self.stage not in STAGES:
+            raise TrainError(f"unknown stage {self.stage!r}; choose from {', '.join(STAGES)}")
+        if self.epochs < 1 or (self.max_steps is not None and self.max_steps < 1):
+            raise TrainError("epochs and max steps must be >= 1")
+        per = self.maps_per_batch if self.stage == "tal" else self.batch_size
+        if per % n_devices:
+            raise TrainError(f"batch of {per} does not split over {n_devices} devices")
+
+
+class TrainState(NamedTuple):
+    """What changes during training: trained params, optimiser state, BatchNorm statistics."""
+
+    params: dict
+    opt: optim.AdamState
+    batch_stats: dict
+
+
+# ---------------------------------------------------------------------------------------
+# Losses and the jitted step
+
+def _variables(model_vars, train_params, batch_stats):
+    return {"params": {**model_vars["params"], **train_params}, "batch_stats": batch_stats,
+            "norm": model_vars["norm"]}
+
+
+def stage1_loss(model: tal.TAL, frozen, train_params, batch_stats, batch):
+    """MSE (normalised heights) of reconstructed patches. batch: heights [Bm, n, n],
+    poses [Bm, J, 3], target [Bm, J, n_l, n_w] (metres relative to the centre cell)."""
+    v = _variables(frozen, train_params, batch_stats)
+    bm, j = batch["poses"].shape[:2]
+    z_m, new_stats = model.map_embedding(v, batch["heights"], train=True)
+    z = jnp.repeat(z_m, j, axis=0)
+    m_t = model.terrain(v, z, batch["poses"].reshape(bm * j, 3))
+    pred = model._apply(v, "d_tp", m_t).reshape(batch["target"].shape)
+    err = pred - batch["target"] / v["norm"]["map_scale"]
+    return jnp.mean(jnp.square(err)), new_stats
+
+
+def stage2_loss(model: tal.TAL, frozen, train_params, z_all, batch):
+    """MSE of the normalised increment. batch: map_index [B], pose_map [B, 3], prev [B, 6],
+    control [B, 2], target [B, 6] (normalised heading deltas)."""
+    v = _variables(frozen, train_params, frozen["batch_stats"])
+    pred = model.predict_normalised(v, z_all[batch["map_index"]], batch["pose_map"], batch["prev"], batch["control"])
+    return jnp.mean(jnp.square(pred - batch["target"]))
+
+
+@functools.partial(jax.jit, static_argnames=("model", "cfg", "total_steps"))
+def train_step(state: TrainState, frozen, batch, z_all, model: tal.TAL, cfg: TrainConfig, total_steps: int):
+    """One optimisation step (the jit boundary). Returns (state, metrics).
+
+    ``total_steps`` is the schedule's length (static: it shapes the learning-rate curve).
+    """
+    if cfg.stage == "tal":
+        (loss, new_stats), grads = jax.value_and_grad(
+            lambda p: stage1_loss(model, frozen, p, state.batch_stats, batch), has_aux=True)(state.params)
+        batch_stats = {"e_m": new_stats}
+    else:
+        loss, grads = jax.value_and_grad(lambda p: stage2_loss(model, frozen, p, z_all, batch))(state.params)
+        batch_stats = state.batch_stats
+    grads, gnorm = optim.clip_by_global_norm(grads, cfg.clip_norm)
+    lr = optim.warmup_cosine(state.opt.count, cfg.lr, cfg.warmup_steps, total_steps, cfg.final_lr_fraction)
+    params, opt = optim.adam_update(grads, state.opt, state.params, lr,
+                                    optim.AdamConfig(weight_decay=cfg.weight_decay))
+    return TrainState(params, opt, batch_stats), {"loss": loss, "grad_norm": gnorm, "lr": lr}
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def embed_maps(model: tal.TAL, variables, heights):
+    """Frozen ``e_m`` on ``[B, n, n]`` maps -> ``[B, 6, 6, 160]``."""
+    return model.map_embedding(variables, heights)[0]
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def reconstruct_eval(model: tal.TAL, variables, heights, poses):
+    """Stage-1 predictions (metres relative to the centre cell): ``[Bm, J, n_l, n_w]``."""
+    bm, j = poses.shape[:2]
+    z_m = model.map_embedding(variables, heights)[0]
+    m_t = model.terrain(variables, jnp.repeat(z_m, j, axis=0), poses.reshape(bm * j, 3))
+    n_l, n_w = model.config.patch_shape
+    return (model._apply(variables, "d_tp", m_t) * variables["norm"]["map_scale"]).reshape(bm, j, n_l, n_w)
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def predict_eval(model: tal.TAL, variables, z_m, pose_map, prev, control):
+    """Stage-2 increments in physical units ``[B, 6]``."""
+    d = model.predict_normalised(variables, z_m, pose_map, prev, control)
+    return d * variables["norm"]["delta_std"] + variables["norm"]["delta_mean"]
+
+
+# ---------------------------------------------------------------------------------------
+# Host-side batches
+
+def _centre(heights):
+    n = heights.shape[-1]
+    return heights[..., n // 2, n // 2]
+
+
+def patch_groups(view: DatasetView) -> np.ndarray:
+    """``[G, J]`` patch indices of this view, one row per map (patches are stored map-major)."""
+    a = view.ds.arrays
+    idx = np.sort(view.patches)
+    j = view.ds.config.patches_per_map
+    if len(idx) % j:
+        raise TrainError("patch set is not grouped by map (rebuild the data set)")
+    groups = idx.reshape(-1, j)
+    maps = np.asarray(a["patch_map"])[groups]
+    if not np.all(maps == maps[:, :1]):
+        raise TrainError("patch set is not grouped by map (rebuild the data set)")
+    return groups
+
+
+def stage1_batch(ds: Dataset, groups: np.ndarray) -> dict[str, np.ndarray]:
+    a = ds.arrays
+    maps = np.asarray(a["patch_map"])[groups[:, 0]]
+    heights = np.asarray(a["map_heights"][np.sort(maps)])[np.argsort(np.argsort(maps))]
+    flat = groups.reshape(-1)
+    patch = np.asarray(a["patch_patch"][flat]).reshape(groups.shape + a["patch_patch"].shape[1:])
+    return {"heights": heights.astype(np.float32),
+            "poses": np.asarray(a["patch_pose"][flat]).reshape(groups.shape + (3,)).astype(np.float32),
+            "target": (patch - _centre(heights)[:, None, None, None]).astype(np.float32)}
+
+
+def stage2_batch(view: DatasetView, idx: np.ndarray, norm) -> dict[str, np.ndarray]:
+    t = view.transition_arrays(idx)
+    prev = geometry.heading_delta(t["pose_prev"], t["pose"])
+    target = (geometry.heading_delta(t["pose"], t["pose_next"]) - np.asarray(norm["delta_mean"])) / np.asarray(
+        norm["delta_std"])
+    return {"map_index": t["map_index"].astype(np.int32), "pose_map": t["pose_map"][:, [0, 1, 5]].astype(np.float32),
+            "prev": prev.astype(np.float32), "control": t["control"].astype(np.float32),
+            "target": target.astype(np.float32)}
+
+
+def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
+    """The permutation of epoch ``epoch``: a pure function of (seed, epoch), so resumes are exact."""
+    return np.random.default_rng([seed, epoch]).permutation(n)
+
+
+# ---------------------------------------------------------------------------------------
+# Evaluation
+
+def mean_train_patch(ds: Dataset) -> np.ndarray:
+    """The train split's mean patch target (relative to the map centre), ``[n_l, n_w]``."""
+    tr = patch_groups(ds.train)
+    total = 0.0
+    for k in range(0, len(tr), 256):  # streamed over the memory-mapped arrays
+        total = total + stage1_batch(ds, tr[k:k + 256])["target"].sum(axis=(0, 1))
+    return total / tr.size
+
+
+def evaluate_stage1(model, variables, ds: Dataset, mean_patch: np.ndarray, split: str = "test",
+                    batch_maps: int = 32) -> dict[str, float]:
+    """Patch RMSE (m) on a split, and that of predicting the train split's mean patch."""
+    groups = patch_groups(ds.view(split))
+    se = se_mean = 0.0
+    count = 0
+    for k in range(0, len(groups), batch_maps):
+        b = stage1_batch(ds, groups[k:k + batch_maps])
+        n = len(b["heights"])
+        pad = lambda x: np.concatenate([x, np.repeat(x[-1:], batch_maps - n, axis=0)]) if n < batch_maps else x
+        # Fixed shapes (the last batch padded): one compilation for the whole evaluation.
+        pred = np.asarray(reconstruct_eval(model, variables, jnp.asarray(pad(b["heights"])),
+                                           jnp.asarray(pad(b["poses"]))))[:n]
+        se += float(np.sum(np.square(pred - b["target"])))
+        se_mean += float(np.sum(np.square(mean_patch - b["target"])))
+        count += b["target"].size
+    return {"patch_rmse_m": math.sqrt(se / count), "mean_patch_rmse_m": math.sqrt(se_mean / count),
+            "patches": int(groups.size)}
+
+
+def evaluate_stage2(model, variables, z_all, ds: Dataset, split: str = "test", batch: int = 1024) -> dict[str, Any]:
+    """One-step mean absolute error per DoF (m, rad) on a split, TAL and constant velocity."""
+    view = ds.view(split)
+    err_m, err_cv = [], []
+    for k in range(0, len(view), batch):
+        idx = view.transitions[k:k + batch]
+        n = len(idx)
+        t = view.transition_arrays(np.concatenate([idx, np.repeat(idx[-1:], batch - n)]))  # fixed shape
+        prev = geometry.heading_delta(t["pose_prev"], t["pose"])
+        d = np.asarray(predict_eval(model, variables, z_all[jnp.asarray(t["map_index"])],
+                                    jnp.asarray(t["pose_map"][:, [0, 1, 5]], jnp.float32),
+                                    jnp.asarray(prev, jnp.float32), jnp.asarray(t["control"], jnp.float32)))[:n]
+        t = {key: val[:n] for key, val in t.items()}
+        prev = prev[:n]
+        for pred, out in ((geometry.apply_heading_delta(t["pose"], d), err_m),
+                          (geometry.apply_heading_delta(t["pose"], prev), err_cv)):
+            e = pred - t["pose_next"]
+            e[:, 3:] = geometry.wrap_angle(e[:, 3:])
+            out.append(np.abs(e))
+    em, ec = np.concatenate(err_m), np.concatenate(err_cv)
+    return {"transitions": int(len(em)),
+            "mae": {d: float(em[:, i].mean()) for i, d in enumerate(DOFS)},
+            "mae_constant_velocity": {d: float(ec[:, i].mean()) for i, d in enumerate(DOFS)}}
+
+
+# ---------------------------------------------------------------------------------------
+# The training loop
+
+def _mesh():
+    return Mesh(np.array(jax.devices()), ("data",))
+
+
+def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run: str | None = None,
+          cfg: TrainConfig | None = None, resume: bool = False, show_progress: bool = True) -> dict:
+    """Train one stage; writes ``out/checkpoint.msgpack`` and ``out/metrics.json``; returns the metrics.
+
+    Stage ``kd`` starts from the stage-1 checkpoint in ``tal_run``.
+    """
+    from tqdm import tqdm
+
+    cfg = cfg or TrainConfig(stage=stage)
+    cfg = dataclasses.replace(cfg, stage=stage)
+    mesh = _mesh()
+    n_dev = mesh.devices.size
+    cfg.validate(n_dev)
+    ds = Dataset.load(data)
+    os.makedirs(out, exist_ok=True)
+    ck_path = os.path.join(out, "checkpoint.msgpack")
+    provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
+                  "transitions_train": len(ds.train), "patches_train": int(len(ds.train.patches))}
+
+    if resume:
+        if not os.path.exists(ck_path):
+            raise TrainError(f"--resume: no checkpoint in {out}")
+        start = ckpt.load(ck_path)
+        config, variables, meta = start.config, start.variables, start.meta
+        if meta.get("stage") != stage or start.train_state is None:
+            raise TrainError(f"{ck_path}: not a resumable stage-{stage} checkpoint")
+        # Continue with the run's own settings; only where to stop may change.
+        saved = {k: v for k, v in meta["train_config"].items() if k != "max_steps"}
+        cfg = TrainConfig(**saved, max_steps=cfg.max_steps)
+    elif stage == "kd":
+        if tal_run is None:
+            raise TrainError("stage kd needs the stage-1 run (--tal RUN)")
+        start = ckpt.load(os.path.join(tal_run, "checkpoint.msgpack") if os.path.isdir(tal_run) else tal_run)
+        if start.meta.get("stage") not in ("tal", "kd"):
+            raise TrainError(f"{tal_run}: not a trained TAL checkpoint")
+        config, variables, meta = start.config, start.variables, {"stage1": start.meta.get("stage1")}
+    else:
+        n = ds.config.map_cells
+        config = tal.preset(preset, map_cells=n, map_length=ds.config.map_length,
+                            patch_shape=tuple(ds.manifest["patch_geometry"]["shape"]))
+        variables = tal.TAL(config).init(jax.random.PRNGKey(cfg.seed))
+        variables["norm"] = tal.norm_from_stats(ds.stats)
+        meta = {}
+    try:
+        ckpt.check_dataset(config, ds.manifest)
+    except ckpt.CheckpointError as e:
+        raise TrainError(str(e)) from None
+    model = tal.TAL(config)
+    variables = jax.tree_util.tree_map(jnp.asarray, variables)
+    trained = tal.STAGE1 if stage == "tal" else tal.STAGE2
+    train_params = {k: variables["params"][k] for k in trained}
+    frozen = {"params": {k: v for k, v in variables["params"].items() if k not in trained},
+              "batch_stats": variables["batch_stats"], "norm": variables["norm"]}
+
+    if stage == "tal":
+        groups = patch_groups(ds.train)
+        per_epoch = len(groups) // cfg.maps_per_batch
+        n_items = len(groups)
+        z_all = jnp.zeros((1,))
+        mean_patch = mean_train_patch(ds)
+    else:
+        per_epoch = len(ds.train) // cfg.batch_size
+        n_items = len(ds.train)
+        heights = ds.arrays["map_heights"]
+        z_all = jnp.concatenate([embed_maps(model, variables, jnp.asarray(np.asarray(heights[k:k + 256])))
+                                 for k in range(0, len(heights), 256)])
+    if per_epoch < 1:
+        raise TrainError(f"the train split is smaller than one batch ({n_items} items)")
+    # The schedule spans the configured epochs; --max-steps only stops early, so a run cut
+    # short and resumed follows the same learning-rate curve as one that never stopped.
+    total = cfg.epochs * per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * per_epoch)
+    schedule_len = max(cfg.epochs * per_epoch, cfg.warmup_steps + 1)
+
+    state = TrainState(train_params, optim.adam_init(train_params), frozen["batch_stats"])
+    step0, history = 0, []
+    if resume:
+        ts = start.train_state
+        state = TrainState(train_params, optim.AdamState(jnp.asarray(ts["count"], jnp.int32),
+                                                         jax.tree_util.tree_map(jnp.asarray, ts["mu"]),
+                                                         jax.tree_util.tree_map(jnp.asarray, ts["nu"])),
+                           frozen["batch_stats"])
+        step0, history = int(ts["count"]), meta.get("history", [])
+    repl = NamedSharding(mesh, PartitionSpec())
+    shard = NamedSharding(mesh, PartitionSpec("data"))
+    state = jax.device_put(state, repl)
+    frozen = jax.device_put(frozen, repl)
+    z_all = jax.device_put(z_all, repl)
+
+    def save(step, metrics_now):
+        v = {"params": {**jax.device_get(frozen["params"]), **jax.device_get(state.params)},
+             "batch_stats": jax.device_get(state.batch_stats), "norm": jax.device_get(frozen["norm"])}
+        m = {**meta, "stage": stage, "provenance": provenance, "train_config": dataclasses.asdict(cfg),
+             "history": history, "steps": step, **metrics_now}
+        ts = {"count": np.asarray(state.opt.count), "mu": jax.device_get(state.opt.mu),
+              "nu": jax.device_get(state.opt.nu)}
+        ckpt.save(ck_path, config, v, m, ts)
+        return v, m
+
+    bar = tqdm(total=total, initial=step0, unit="step", desc=f"stage {stage} ({config.preset})",
+               disable=not show_progress, dynamic_ncols=True)
+    step, t_last, seen = step0, time.perf_counter(), 0
+    per_item = cfg.maps_per_batch if stage == "tal" else cfg.batch_size
+    metrics_now: dict = {}
+    try:
+        while step < total:
+            epoch, offset = divmod(step, per_epoch)
+            order = epoch_order(n_items, cfg.seed, epoch)
+            for b in range(offset, per_epoch):
+                if step >= total:
+                    break
+                sel = np.sort(order[b * per_item:(b + 1) * per_item])
+                host = (stage1_batch(ds, groups[sel]) if stage == "tal"
+                        else stage2_batch(ds.train, ds.train.transitions[sel], frozen["norm"]))
+                batch = jax.device_put(host, shard)
+                state, m = train_step(state, frozen, batch, z_all, model, cfg, schedule_len)
+                loss = float(m["loss"])
+                if not math.isfinite(loss):
+                    raise TrainError(f"loss became {loss} at step {step + 1}; stopped, the last good "
+                                     f"checkpoint is kept in {ck_path}" if os.path.exists(ck_path) else
+                                     f"loss became {loss} at step {step + 1}; stopped before any checkpoint")
+                step += 1
+                seen += per_item
+                now = time.perf_counter()
+                if now - t_last > 1.0:
+                    bar.set_postfix(loss=f"{loss:.4f}", items_per_s=f"{seen / (now - t_last):.0f}")
+                    t_last, seen = now, 0
+                bar.update()
+            # End of an epoch (or of the run): evaluate on the test split and checkpoint.
+            v = {"params": {**frozen["params"], **state.params}, "batch_stats": state.batch_stats,
+                 "norm": frozen["norm"]}
+            if stage == "tal":
+                ev = evaluate_stage1(model, v, ds, mean_patch)
+            else:
+                ev = evaluate_stage2(model, v, z_all, ds)
+            history.append({"step": step, "epoch": step / per_epoch, "train_loss": loss, "test": ev})
+            metrics_now = {("stage1" if stage == "tal" else "stage2"): ev}
+            save(step, metrics_now)
+    finally:
+        bar.close()
+    result = {"checkpoint": ck_path, "stage": stage, "preset": config.preset, "steps": step,
+              "devices": n_dev, "test": metrics_now, "history": history}
+    with open(os.path.join(out, "metrics.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    return result

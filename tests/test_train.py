@@ -1,0 +1,173 @@
+"""Two-stage training: it runs and learns on small data, resumes exactly, is the same on two
+devices as on one, stops on a NaN loss, and checkpoints reject what they cannot serve."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from taljax import checkpoint as ckpt
+from taljax import dataset as D
+from taljax import record, train
+from taljax.models import tal
+
+# Cross-device reductions sum in another order: float32 round-off only.
+DEVICE_TOL = 1e-5
+SMALL1 = train.TrainConfig(stage="tal", epochs=1, max_steps=6, maps_per_batch=4, warmup_steps=2, lr=2e-3)
+SMALL2 = train.TrainConfig(stage="kd", epochs=1, max_steps=6, batch_size=32, warmup_steps=2, lr=2e-3)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("train")
+    specs = record.plan("rocks", 1.0, seed=21) + record.plan("planar", 1.0, seed=21)
+    record.record(specs, str(d / "bags"), jobs=2, show_progress=False)
+    D.build([str(d / "bags")], str(d / "data"), cfg=D.DatasetConfig(block_s=10.0), show_progress=False)
+    return d
+
+
+@pytest.fixture(scope="module")
+def stage1(data):
+    out = str(data / "run1")
+    r = train.train(str(data / "data"), out, "tal", cfg=SMALL1, show_progress=False)
+    return out, r
+
+
+def _params(path):
+    return jax.tree_util.tree_leaves(ckpt.load(path).variables["params"])
+
+
+def test_stage1_runs_and_checkpoints(stage1):
+    out, r = stage1
+    assert r["steps"] == 6 and os.path.exists(r["checkpoint"])
+    s1 = r["test"]["stage1"]
+    assert np.isfinite(s1["patch_rmse_m"]) and s1["patches"] > 0
+    c = ckpt.load(r["checkpoint"], preset="fast")
+    assert c.meta["stage"] == "tal" and c.meta["provenance"]["patches_train"] > 0
+    with open(os.path.join(out, "metrics.json")) as f:
+        assert json.load(f)["steps"] == 6
+
+
+def test_stage2_trains_only_the_heads(data, stage1):
+    out1, _ = stage1
+    r = train.train(str(data / "data"), str(data / "run2"), "kd", tal_run=out1, cfg=SMALL2, show_progress=False)
+    a, b = ckpt.load(os.path.join(out1, "checkpoint.msgpack")), ckpt.load(r["checkpoint"])
+    for name in a.variables["params"]:
+        same = all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a.variables["params"][name]),
+                                                         jax.tree_util.tree_leaves(b.variables["params"][name])))
+        assert same == (name not in tal.STAGE2), name                 # frozen exactly / trained
+    s2 = r["test"]["stage2"]
+    assert set(s2["mae"]) == set(train.DOFS) and s2["transitions"] > 0
+
+
+def test_resume_continues_exactly(data, tmp_path):
+    straight = str(tmp_path / "straight")
+    train.train(str(data / "data"), straight, "tal", cfg=SMALL1, show_progress=False)
+    cut = str(tmp_path / "cut")
+    train.train(str(data / "data"), cut, "tal", cfg=dataclasses.replace(SMALL1, max_steps=3), show_progress=False)
+    r = train.train(str(data / "data"), cut, "tal", cfg=SMALL1, resume=True, show_progress=False)
+    assert r["steps"] == 6
+    for x, y in zip(_params(os.path.join(straight, "checkpoint.msgpack")), _params(r["checkpoint"])):
+        assert np.array_equal(x, y)
+    with pytest.raises(train.TrainError, match="no checkpoint"):
+        train.train(str(data / "data"), str(tmp_path / "none"), "tal", cfg=SMALL1, resume=True, show_progress=False)
+
+
+_DEVICE_SCRIPT = """
+import json, sys
+import jax, numpy as np
+from taljax import train, checkpoint
+cfg = train.TrainConfig(stage=sys.argv[3], epochs=1, max_steps=4, maps_per_batch=4, batch_size=32, warmup_steps=2)
+r = train.train(sys.argv[1], sys.argv[2], sys.argv[3], tal_run=sys.argv[4] if len(sys.argv) > 4 else None,
+                cfg=cfg, show_progress=False)
+print(json.dumps({"devices": r["devices"]}))
+"""
+
+
+@pytest.mark.parametrize("stage", ["tal", "kd"])
+def test_two_devices_match_one(data, stage1, tmp_path, stage):
+    outs = {}
+    for n in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
+        out = str(tmp_path / f"dev{n}")
+        args = [sys.executable, "-c", _DEVICE_SCRIPT, str(data / "data"), out, stage]
+        if stage == "kd":
+            args.append(stage1[0])
+        p = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        assert json.loads(p.stdout.strip().splitlines()[-1])["devices"] == n
+        outs[n] = _params(os.path.join(out, "checkpoint.msgpack"))
+    for x, y in zip(outs[1], outs[2]):
+        assert np.allclose(x, y, rtol=DEVICE_TOL, atol=DEVICE_TOL)
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(data, stage1, tmp_path):
+    out = str(tmp_path / "nan")
+    train.train(str(data / "data"), out, "tal", cfg=dataclasses.replace(SMALL1, max_steps=2), show_progress=False)
+    before = open(os.path.join(out, "checkpoint.msgpack"), "rb").read()
+    explode = dataclasses.replace(SMALL1, lr=1e30, clip_norm=1e30, warmup_steps=0)
+    with pytest.raises(train.TrainError, match="loss became .* the last good checkpoint is kept"):
+        train.train(str(data / "data"), out, "tal", cfg=explode, show_progress=False)
+    assert open(os.path.join(out, "checkpoint.msgpack"), "rb").read() == before
+
+
+def test_checkpoint_validation(stage1, tmp_path):
+    path = stage1[1]["checkpoint"]
+    c = ckpt.load(path)
+    with pytest.raises(ckpt.CheckpointError, match="preset 'fast', expected 'reference'"):
+        ckpt.load(path, preset="reference")
+    # Another format version.
+    from flax import serialization
+
+    blob = serialization.msgpack_restore(open(path, "rb").read())
+    blob["format_version"] = 99
+    (tmp_path / "v99.msgpack").write_bytes(serialization.msgpack_serialize(blob))
+    with pytest.raises(ckpt.CheckpointError, match="format version 99"):
+        ckpt.load(tmp_path / "v99.msgpack")
+    # Variables of another preset under this config.
+    blob["format_version"] = ckpt.FORMAT_VERSION
+    blob["config"] = json.dumps({**json.loads(blob["config"]), "preset": "reference"})
+    (tmp_path / "mixed.msgpack").write_bytes(serialization.msgpack_serialize(blob))
+    with pytest.raises(ckpt.CheckpointError, match="do not match preset 'reference'"):
+        ckpt.load(tmp_path / "mixed.msgpack")
+    (tmp_path / "junk.msgpack").write_bytes(b"\x00junk")
+    with pytest.raises(ckpt.CheckpointError, match="not a taljax checkpoint"):
+        ckpt.load(tmp_path / "junk.msgpack")
+    # Round trip.
+    ckpt.save(tmp_path / "copy.msgpack", c.config, c.variables, c.meta)
+    d = ckpt.load(tmp_path / "copy.msgpack")
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(c.variables),
+                                                     jax.tree_util.tree_leaves(d.variables)))
+
+
+def test_dataset_geometry_must_match_the_model(data, stage1, tmp_path):
+    D.build([str(data / "bags")], str(tmp_path / "d48"), cfg=D.DatasetConfig(map_cells=48), show_progress=False)
+    with pytest.raises(train.TrainError, match="data set maps are 48 cells over 2.88 m; the model expects 64"):
+        train.train(str(tmp_path / "d48"), str(tmp_path / "r"), "kd", tal_run=stage1[0], cfg=SMALL2,
+                    show_progress=False)
+
+
+def test_cli_train_both_stages_and_model_info(data, tmp_path):
+    exe = [sys.executable, "-m", "taljax"]
+    r = subprocess.run(exe + ["train", "tal", "--data", str(data / "data"), "--out", str(tmp_path / "a"),
+                              "--max-steps", "2", "--batch", "4", "--no-progress"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "checkpoint:" in r.stdout and "test patch RMSE" in r.stdout
+    r = subprocess.run(exe + ["train", "kd", "--tal", str(tmp_path / "a"), "--data", str(data / "data"),
+                              "--out", str(tmp_path / "b"), "--max-steps", "2", "--batch", "32", "--no-progress"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "constant velocity" in r.stdout
+    r = subprocess.run(exe + ["model", "info", str(tmp_path / "b"), "--json"], capture_output=True, text=True,
+                       timeout=120)
+    info = json.loads(r.stdout)
+    assert info["stage"] == "kd" and info["params"]["total"] == 987_945 and "mae" in info["stage2"]
+    r = subprocess.run(exe + ["train", "kd", "--data", str(data / "data"), "--out", str(tmp_path / "c"),
+                              "--tal", str(tmp_path / "missing")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no such checkpoint" in r.stderr
