@@ -23,6 +23,7 @@ import jax
 import numpy as np
 from flax import serialization
 
+from taljax._fs import publish
 from taljax.models import tal
 
 FORMAT = "taljax-checkpoint"
@@ -66,6 +67,7 @@ def save(path: str | os.PathLike, config: tal.TALConfig, variables: dict, meta: 
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        publish(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

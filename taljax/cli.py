@@ -104,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
             t.add_argument("--preset", choices=("fast", "reference"), default="fast", help="model preset")
         else:
             t.add_argument("--tal", required=True, help="stage-1 run directory or checkpoint")
-        t.add_argument("--epochs", type=_jobs, default=4 if name == "tal" else 30, help="epochs")
+        t.add_argument("--epochs", type=_jobs, default=4 if name == "tal" else 60,
+                       help="epochs (default: 4 for tal, 60 for kd)")
         t.add_argument("--max-steps", type=_jobs, default=None, help="stop after this many steps")
         t.add_argument("--lr", type=_positive, default=1e-3, help="peak learning rate (default: 1e-3)")
         t.add_argument("--batch", type=_jobs, default=None,

@@ -52,6 +52,7 @@ import cv2
 import numpy as np
 
 from taljax import geometry
+from taljax._fs import publish
 from taljax.bag import REAL_TOPICS, SIM_TOPICS, BagError, Topics, check_topics, iter_bag, read_metadata
 from taljax.patches import PatchGeometry, extract_patch_cv2
 from taljax.terrain import ElevationMap
@@ -487,6 +488,7 @@ def build(inputs: list[str], out: str, topics: Topics = SIM_TOPICS, cfg: Dataset
         if not parts:
             raise DatasetError("no usable bags" + (f" ({len(skipped)} skipped)" if skipped else ""))
         manifest = _assemble(parts, skipped, tmp, topics, cfg)
+        publish(tmp, directory=True)
         if os.path.exists(out):
             old = out + ".old-" + os.path.basename(tmp)
             os.replace(out, old)
@@ -550,12 +552,16 @@ def _assemble(parts: list[BagPart], skipped: list, d: str, topics: Topics, cfg: 
     rel = (M["heights"][T["map"][sample_ticks]] - T["pose"][sample_ticks, 2][:, None, None])[
         M["known"][T["map"][sample_ticks]]]
     pt = P["split"] == 0
-    stats = {"delta": _stats(delta), "state": _stats(prev), "control": _stats(T["control"][ti]),
+    change = delta.copy()  # roll and pitch as changes, not absolute values
+    change[:, 3:5] = geometry.wrap_angle(T["pose"][ti + 1, 3:5] - T["pose"][ti, 3:5])
+    stats = {"delta": _stats(delta), "change": _stats(change), "state": _stats(prev),
+             "control": _stats(T["control"][ti]),
              "pose_map": _stats(T["pose_map"][ti]), "map_height_rel_robot": _stats(rel.reshape(-1, 1)),
              "map_height": _stats(M["heights"][train_maps][M["known"][train_maps]].reshape(-1, 1)),
              "patch": _stats(P["patch"][pt].reshape(-1, 1)) if pt.any() else None,
              "note": ("delta/state: [dx, dy (heading frame), dz, roll, pitch, dyaw] per transition "
-                      "(geometry.heading_delta); from the train split only")}
+                      "(geometry.heading_delta); change: the same with roll and pitch as changes; "
+                      "from the train split only")}
 
     arrays = {**{f"tick_{k}": v for k, v in T.items()}, **{f"trans_{k}": v for k, v in tr.items()},
               **{f"map_{k}": v for k, v in M.items()}, **{f"patch_{k}": v for k, v in P.items()}}

@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from taljax._fs import publish
+
 FORMAT_VERSION = 1
 KINDS = ("rocks", "planar")  # what `taljax simulate --terrain` accepts
 
@@ -114,6 +116,7 @@ class Terrain:
                         {"format_version": FORMAT_VERSION, "kind": self.kind,
                          "seed": self.seed, "params": self.params})),
                 )
+            publish(tmp)
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):

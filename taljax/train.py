@@ -59,10 +59,16 @@ class TrainConfig:
     clip_norm: float = 1.0
     weight_decay: float = 0.0
     seed: int = 0
+    # Stage 2 loss on the normalised residual: "huber" (delta 1) is robust to the heavy
+    # tails of rock driving (drops, rollovers) and tracks the mean absolute error the
+    # experiments report; "mse" is the plain alternative. Stage 1 is always MSE (the paper).
+    kd_loss: str = "huber"
 
     def validate(self, n_devices: int) -> None:
         if self.stage not in STAGES:
             raise TrainError(f"unknown stage {self.stage!r}; choose from {', '.join(STAGES)}")
+        if self.kd_loss not in ("huber", "mse"):
+            raise TrainError(f"unknown stage-2 loss {self.kd_loss!r}; choose huber or mse")
         if self.epochs < 1 or (self.max_steps is not None and self.max_steps < 1):
             raise TrainError("epochs and max steps must be >= 1")
         per = self.maps_per_batch if self.stage == "tal" else self.batch_size
@@ -99,12 +105,19 @@ def stage1_loss(model: tal.TAL, frozen, train_params, batch_stats, batch):
     return jnp.mean(jnp.square(err)), new_stats
 
 
-def stage2_loss(model: tal.TAL, frozen, train_params, z_all, batch):
-    """MSE of the normalised increment. batch: map_index [B], pose_map [B, 3], prev [B, 6],
-    control [B, 2], target [B, 6] (normalised heading deltas)."""
+def stage2_loss(model: tal.TAL, frozen, train_params, z_all, batch, kind: str = "huber"):
+    """Loss on the normalised residual (Huber with delta 1, or MSE). batch: map_index [B],
+    pose_map [B, 3], prev [B, 6], control [B, 2], target [B, 6] (normalised residuals)."""
     v = _variables(frozen, train_params, frozen["batch_stats"])
     pred = model.predict_normalised(v, z_all[batch["map_index"]], batch["pose_map"], batch["prev"], batch["control"])
-    return jnp.mean(jnp.square(pred - batch["target"]))
+    e = pred - batch["target"]
+    return jnp.mean(jnp.square(e)) if kind == "mse" else jnp.mean(huber(e))
+
+
+def huber(e, delta: float = 1.0):
+    """Elementwise Huber loss: ``e^2 / 2`` within ``delta``, linear beyond (continuous slope)."""
+    a = jnp.abs(e)
+    return jnp.where(a <= delta, 0.5 * jnp.square(e), delta * (a - 0.5 * delta))
 
 
 @functools.partial(jax.jit, static_argnames=("model", "cfg", "total_steps"))
@@ -118,7 +131,8 @@ def train_step(state: TrainState, frozen, batch, z_all, model: tal.TAL, cfg: Tra
             lambda p: stage1_loss(model, frozen, p, state.batch_stats, batch), has_aux=True)(state.params)
         batch_stats = {"e_m": new_stats}
     else:
-        loss, grads = jax.value_and_grad(lambda p: stage2_loss(model, frozen, p, z_all, batch))(state.params)
+        loss, grads = jax.value_and_grad(lambda p: stage2_loss(model, frozen, p, z_all, batch, cfg.kd_loss))(
+            state.params)
         batch_stats = state.batch_stats
     grads, gnorm = optim.clip_by_global_norm(grads, cfg.clip_norm)
     lr = optim.warmup_cosine(state.opt.count, cfg.lr, cfg.warmup_steps, total_steps, cfg.final_lr_fraction)
@@ -144,10 +158,10 @@ def reconstruct_eval(model: tal.TAL, variables, heights, poses):
 
 
 @functools.partial(jax.jit, static_argnames=("model",))
-def predict_eval(model: tal.TAL, variables, z_m, pose_map, prev, control):
-    """Stage-2 increments in physical units ``[B, 6]``."""
+def predict_eval(model: tal.TAL, variables, z_m, pose_map, prev, control, pose):
+    """Stage-2 increments ``[B, 6]`` in the reference form (absolute roll and pitch)."""
     d = model.predict_normalised(variables, z_m, pose_map, prev, control)
-    return d * variables["norm"]["delta_std"] + variables["norm"]["delta_mean"]
+    return tal.to_increment(variables, d, pose, prev)
 
 
 # ---------------------------------------------------------------------------------------
@@ -183,10 +197,33 @@ def stage1_batch(ds: Dataset, groups: np.ndarray) -> dict[str, np.ndarray]:
             "target": (patch - _centre(heights)[:, None, None, None]).astype(np.float32)}
 
 
+def residual_target(pose, pose_next, prev):
+    """Stage-2 target ``[..., 6]`` before normalisation (the inverse of
+    :func:`taljax.models.tal.to_increment`): the increment minus the last one for dx, dy,
+    dz, dyaw; the wrapped change for roll and pitch."""
+    d = geometry.heading_delta(pose, pose_next)
+    r = d.copy()
+    r[..., :3] -= prev[..., :3]
+    r[..., 5] = geometry.wrap_angle(d[..., 5] - prev[..., 5])
+    r[..., 3:5] = geometry.wrap_angle(pose_next[..., 3:5] - pose[..., 3:5])
+    return r
+
+
+def residual_stats(view: DatasetView, chunk: int = 8192) -> dict[str, np.ndarray]:
+    """Mean and std of :func:`residual_target` over a split (stage 2's output normalisation)."""
+    rs = []
+    for k in range(0, len(view), chunk):
+        t = view.transition_arrays(view.transitions[k:k + chunk])
+        rs.append(residual_target(t["pose"], t["pose_next"], geometry.heading_delta(t["pose_prev"], t["pose"])))
+    r = np.concatenate(rs)
+    return {"delta_mean": r.mean(axis=0).astype(np.float32), "delta_std": np.maximum(r.std(axis=0), 1e-8).astype(
+        np.float32)}
+
+
 def stage2_batch(view: DatasetView, idx: np.ndarray, norm) -> dict[str, np.ndarray]:
     t = view.transition_arrays(idx)
     prev = geometry.heading_delta(t["pose_prev"], t["pose"])
-    target = (geometry.heading_delta(t["pose"], t["pose_next"]) - np.asarray(norm["delta_mean"])) / np.asarray(
+    target = (residual_target(t["pose"], t["pose_next"], prev) - np.asarray(norm["delta_mean"])) / np.asarray(
         norm["delta_std"])
     return {"map_index": t["map_index"].astype(np.int32), "pose_map": t["pose_map"][:, [0, 1, 5]].astype(np.float32),
             "prev": prev.astype(np.float32), "control": t["control"].astype(np.float32),
@@ -241,7 +278,8 @@ def evaluate_stage2(model, variables, z_all, ds: Dataset, split: str = "test", b
         prev = geometry.heading_delta(t["pose_prev"], t["pose"])
         d = np.asarray(predict_eval(model, variables, z_all[jnp.asarray(t["map_index"])],
                                     jnp.asarray(t["pose_map"][:, [0, 1, 5]], jnp.float32),
-                                    jnp.asarray(prev, jnp.float32), jnp.asarray(t["control"], jnp.float32)))[:n]
+                                    jnp.asarray(prev, jnp.float32), jnp.asarray(t["control"], jnp.float32),
+                                    jnp.asarray(t["pose"], jnp.float32)))[:n]
         t = {key: val[:n] for key, val in t.items()}
         prev = prev[:n]
         for pred, out in ((geometry.apply_heading_delta(t["pose"], d), err_m),
@@ -298,6 +336,10 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
         if start.meta.get("stage") not in ("tal", "kd"):
             raise TrainError(f"{tal_run}: not a trained TAL checkpoint")
         config, variables, meta = start.config, start.variables, {"stage1": start.meta.get("stage1")}
+        # Stage 2's output normalisation comes from its own training data; the map scale
+        # stays the one the frozen encoder was trained with.
+        variables = {**variables, "norm": {**tal.norm_from_stats(ds.stats), **residual_stats(ds.train),
+                                           "map_scale": jnp.asarray(variables["norm"]["map_scale"])}}
     else:
         n = ds.config.map_cells
         config = tal.preset(preset, map_cells=n, map_length=ds.config.map_length,

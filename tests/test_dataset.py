@@ -322,6 +322,14 @@ def test_empty_bag_and_all_nan_maps(tmp_path):
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".")]
 
 
+def test_dataset_directory_has_normal_permissions(circle_ds):
+    import stat
+
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(os.stat(circle_ds[1].path).st_mode) == 0o777 & ~mask  # not mkdtemp's 0700
+
+
 def test_existing_output_and_unknown_inputs(tmp_path):
     _write_synthetic(str(tmp_path / "g.mcap"), duration=2.0)
     (tmp_path / "ds").mkdir()

@@ -109,22 +109,25 @@ def test_fast_fold_is_exact():
     z_m, _ = m.map_embedding(v, h[None])
     pm = jnp.stack([xs[:, 0] - center[0], xs[:, 1] - center[1], xs[:, 5]], 1)
     d = m.predict_normalised(v, jnp.broadcast_to(z_m, (n,) + z_m.shape[1:]), pm, xs[:, 6:], us)
-    unfolded = d * v["norm"]["delta_std"] + v["norm"]["delta_mean"]
+    unfolded = T.to_increment(v, d, xs[:, :6], xs[:, 6:])
     assert np.abs(np.asarray(folded[:, 6:]) - np.asarray(unfolded)).max() < FOLD_TOL
 
 
 def test_step_integrates_the_increment_in_the_heading_frame(model):
     m, v = model
-    # Zero output spread: the increment is exactly the normalisation mean.
-    delta = jnp.array([0.05, 0.01, 0.002, 0.1, -0.2, 0.03])
-    v = dict(v, norm={**v["norm"], "delta_mean": delta, "delta_std": jnp.zeros(6)})
+    # Zero output spread: the network's output is exactly the normalisation mean, a
+    # residual on the last increment (dx, dy, dz, dyaw) and on the attitude (roll, pitch).
+    resid = jnp.array([0.05, 0.01, 0.002, 0.1, -0.2, 0.03])
+    v = dict(v, norm={**v["norm"], "delta_mean": resid, "delta_std": jnp.zeros(6)})
     ctx = m.embed_map(v, jnp.zeros((64, 64)), jnp.zeros(2))
-    pose = jnp.array([0.3, -0.2, 0.1, 0.0, 0.0, 2.0])
-    x1 = m.step(v, ctx, T.initial_state(pose), jnp.array([0.5, 0.1]))
-    assert np.allclose(np.asarray(x1[6:]), np.asarray(delta), atol=F32_TOL)
-    expected = geometry.apply_heading_delta(np.asarray(pose, np.float64), np.asarray(delta, np.float64))
+    pose = jnp.array([0.3, -0.2, 0.1, 0.15, -0.05, 2.0])
+    last = jnp.array([0.02, -0.01, 0.001, 0.15, -0.05, 0.01])
+    x1 = m.step(v, ctx, T.initial_state(pose, last), jnp.array([0.5, 0.1]))
+    delta = np.array([0.05 + 0.02, 0.01 - 0.01, 0.002 + 0.001, 0.15 + 0.1, -0.05 - 0.2, 0.03 + 0.01])
+    assert np.allclose(np.asarray(x1[6:]), delta, atol=F32_TOL)
+    expected = geometry.apply_heading_delta(np.asarray(pose, np.float64), delta)
     assert np.allclose(np.asarray(x1[:6]), expected, atol=F32_TOL)
-    assert float(x1[3]) == pytest.approx(0.1, abs=F32_TOL)        # roll and pitch are absolute
+    assert float(x1[3]) == pytest.approx(0.25, abs=F32_TOL)
 
 
 def test_terrain_enters_relative_to_the_map_centre(model):
@@ -154,4 +157,4 @@ def test_cli_model_info(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["params"] == _expected_counts("fast")
     assert cli.main(["model", "info", "huge"]) == 2
-    assert "unknown TAL preset" in capsys.readouterr().err
+    assert "huge: not a preset (reference, fast) nor a checkpoint" in capsys.readouterr().err

@@ -76,3 +76,13 @@ def test_bad_terrain_input():
         T.make("moon")
     with pytest.raises(T.TerrainError, match="resolution"):
         T.Terrain(np.zeros((3, 3)), 0.0, (0, 0))
+
+
+def test_saved_file_has_normal_permissions(tmp_path):
+    import os
+    import stat
+
+    T.planar(size=(1.0, 1.0)).save(tmp_path / "p.npz")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(os.stat(tmp_path / "p.npz").st_mode) == 0o666 & ~mask  # not tempfile's 0600

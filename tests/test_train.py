@@ -138,8 +138,13 @@ def test_checkpoint_validation(stage1, tmp_path):
     (tmp_path / "junk.msgpack").write_bytes(b"\x00junk")
     with pytest.raises(ckpt.CheckpointError, match="not a taljax checkpoint"):
         ckpt.load(tmp_path / "junk.msgpack")
-    # Round trip.
+    # Round trip, with normal file permissions (not tempfile's 0600).
+    import stat
+
     ckpt.save(tmp_path / "copy.msgpack", c.config, c.variables, c.meta)
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(os.stat(tmp_path / "copy.msgpack").st_mode) == 0o666 & ~mask
     d = ckpt.load(tmp_path / "copy.msgpack")
     assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(c.variables),
                                                      jax.tree_util.tree_leaves(d.variables)))
@@ -171,3 +176,11 @@ def test_cli_train_both_stages_and_model_info(data, tmp_path):
     r = subprocess.run(exe + ["train", "kd", "--data", str(data / "data"), "--out", str(tmp_path / "c"),
                               "--tal", str(tmp_path / "missing")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no such checkpoint" in r.stderr
+
+
+def test_huber_matches_its_definition():
+    e = np.linspace(-3, 3, 61)
+    ref = np.where(np.abs(e) <= 1.0, 0.5 * e ** 2, np.abs(e) - 0.5)
+    assert np.allclose(np.asarray(train.huber(e)), ref, atol=1e-6)
+    g = np.asarray(jax.vmap(jax.grad(train.huber))(jax.numpy.asarray(e)))
+    assert np.allclose(g, np.clip(e, -1, 1), atol=1e-6)   # slope capped at delta: robust to outliers

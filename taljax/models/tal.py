@@ -25,7 +25,9 @@ Presets (:func:`preset`):
 Variables are a dict ``{"params", "batch_stats", "norm"}``; ``norm`` holds the data set's
 normalisation statistics (not trained). The model state is ``x = [pose (6), last
 increment (6)]`` (:func:`taljax.geometry.heading_delta`); outputs follow the reference:
-an SE(2) increment in the heading frame for x, y, z, yaw and absolute roll and pitch.
+an SE(2) increment in the heading frame for x, y, z, yaw and absolute roll and pitch
+(the network itself predicts a residual on constant velocity and steady attitude:
+:func:`to_increment`).
 
 Conventions: maps ``[n, n]`` with the first index along +x (:mod:`taljax.terrain`), in the
 map frame (origin at the map centre); heights enter relative to the map's centre cell,
@@ -247,9 +249,13 @@ def default_norm() -> dict[str, jnp.ndarray]:
 
 
 def norm_from_stats(stats: dict) -> dict[str, jnp.ndarray]:
-    """Normalisation from a data set's ``stats.json`` (:mod:`taljax.dataset`)."""
-    return {"delta_mean": jnp.asarray(stats["delta"]["mean"], jnp.float32),
-            "delta_std": jnp.asarray(stats["delta"]["std"], jnp.float32),
+    """Normalisation from a data set's ``stats.json`` (:mod:`taljax.dataset`).
+
+    The network's output is normalised with the ``change`` statistics: increments with
+    roll and pitch as *changes* (see :meth:`TAL.step`).
+    """
+    return {"delta_mean": jnp.asarray(stats["change"]["mean"], jnp.float32),
+            "delta_std": jnp.asarray(stats["change"]["std"], jnp.float32),
             "state_mean": jnp.asarray(stats["state"]["mean"], jnp.float32),
             "state_std": jnp.asarray(stats["state"]["std"], jnp.float32),
             "control_mean": jnp.asarray(stats["control"]["mean"], jnp.float32),
@@ -384,9 +390,23 @@ class TAL:
             d_n = self._heads(variables, pre[None], prev[None], u[None])[0]
         else:
             d_n = self.predict_normalised(variables, ctx["z_m"][None], pm[None], prev[None], u[None])[0]
-        nm = variables["norm"]
-        delta = d_n * nm["delta_std"] + nm["delta_mean"]
+        delta = to_increment(variables, d_n, pose, prev)
         return jnp.concatenate([geometry.apply_heading_delta(pose, delta), delta])
+
+
+def to_increment(variables, d_n, pose, prev):
+    """Network output -> the reference's increment form ``[..., 6]`` (absolute roll, pitch).
+
+    The network predicts a residual on "keep going as before": the changes of dx, dy, dz,
+    dyaw from the last increment ``prev`` and of roll and pitch from the current ``pose``
+    (normalised by ``norm["delta_mean"/"delta_std"]``). Constant velocity and a steady
+    attitude are then its zero; absolute targets (roll spread over +-pi by rollovers) and
+    raw increments are harder to learn to that precision.
+    """
+    nm = variables["norm"]
+    r = d_n * nm["delta_std"] + nm["delta_mean"]
+    return jnp.concatenate([r[..., :3] + prev[..., :3], r[..., 3:5] + pose[..., 3:5], r[..., 5:] + prev[..., 5:]],
+                           axis=-1)
 
 
 def initial_state(pose, prev_delta=None):

@@ -1,0 +1,56 @@
+"""The pretrained fast checkpoint shipped in the package: present, small, valid, and better
+than the constant-velocity floor, on its own test split and on freshly recorded data."""
+
+import os
+
+import numpy as np
+import pytest
+
+from taljax import checkpoint as ckpt
+from taljax import dataset as D
+from taljax import record, train
+from taljax.models import tal
+
+MAX_BYTES = 10 * 2**20  # the brief's limit for a shipped checkpoint
+
+
+def test_shipped_checkpoint_is_valid_and_small():
+    path = ckpt.default_path()
+    assert os.path.isfile(path), "the package ships taljax/checkpoints/tal_fast.msgpack"
+    assert os.path.getsize(path) <= MAX_BYTES
+    c = ckpt.load_default()
+    assert c.config.preset == "fast" and c.meta["stage"] == "kd" and c.train_state is None
+    assert tal.param_counts(c.variables)["total"] == 987_945
+    assert c.meta["provenance"]["transitions_train"] > 30_000     # trained on the paper preset's data
+
+
+def test_training_metrics_beat_the_baselines():
+    m = ckpt.load_default().meta
+    s1, s2 = m["stage1"], m["stage2"]
+    assert s1["patch_rmse_m"] < 0.7 * s1["mean_patch_rmse_m"]          # well below the mean patch
+    for dof in train.DOFS:
+        assert s2["mae"][dof] < s2["mae_constant_velocity"][dof], dof  # every DoF beats the floor
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory):
+    """Data the checkpoint never saw: new rock layouts and driving (seed 777)."""
+    d = tmp_path_factory.mktemp("fresh")
+    specs = record.plan("rocks", 1.5, seed=777) + record.plan("planar", 1.0, seed=777)
+    record.record(specs, str(d / "bags"), jobs=2, show_progress=False)
+    D.build([str(d / "bags")], str(d / "data"), show_progress=False)
+    return D.Dataset.load(str(d / "data"))
+
+
+def test_beats_constant_velocity_on_unseen_data(fresh):
+    c = ckpt.load_default()
+    model = c.model
+    import jax.numpy as jnp
+
+    heights = np.asarray(fresh.arrays["map_heights"])
+    z_all = jnp.concatenate([train.embed_maps(model, c.variables, jnp.asarray(heights[k:k + 256]))
+                             for k in range(0, len(heights), 256)])
+    ev = train.evaluate_stage2(model, c.variables, z_all, fresh, split="all")
+    assert ev["transitions"] > 1000
+    for dof in ("x", "y", "yaw"):
+        assert ev["mae"][dof] < ev["mae_constant_velocity"][dof], (dof, ev)
