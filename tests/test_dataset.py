@@ -10,7 +10,7 @@ import pytest
 
 from taljax import bag, dataset as D, geometry, record
 from taljax import terrain as T
-from taljax.patches import extract_patch_cv2, footprint_points
+from taljax.patches import footprint_points
 from taljax.sim.perception import ElevationMapper, MapConfig
 from taljax.sim.world import VehicleState
 

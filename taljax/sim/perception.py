@@ -101,7 +101,6 @@ class ElevationMapper:
         """``[n, n]`` cells of the window at memory offset (a, b) seen by the camera now."""
         cfg, res, n = self.config, self.config.resolution, self.config.cells
         x, y, z, roll, pitch, yaw = pose
-        cy, sy = math.cos(yaw), math.sin(yaw)
         cam = np.array(cfg.camera_position)
         # Camera position in the world (the small effect of roll/pitch on it is kept).
         pc = np.array([x, y, z]) + matrix_from_euler(roll, pitch, yaw) @ cam

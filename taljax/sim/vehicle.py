@@ -130,7 +130,6 @@ def build_mjcf(params: VehicleParams, terrain: Terrain, timestep: float = 0.004)
     size, pos, _ = _hfield_layout(terrain)
     r = p.wheel_radius
     L2, T2 = p.wheelbase / 2, p.track / 2
-    corner_m = p.wheel_mass + p.upright_mass
     # Suspension: stiffness from the static sag under a quarter of the sprung weight;
     # the spring reference sits one sag below rest so that rest is at q = 0.
     load = p.chassis_mass * GRAVITY / 4
