@@ -16,14 +16,13 @@ import dataclasses
 import importlib.resources
 import json
 import os
-import tempfile
 from typing import Any
 
 import jax
 import numpy as np
 from flax import serialization
 
-from taljax._fs import publish
+from taljax._fs import atomic_file
 from taljax.models import tal
 
 FORMAT = "taljax-checkpoint"
@@ -61,18 +60,8 @@ def save(path: str | os.PathLike, config: tal.TALConfig, variables: dict, meta: 
     if train_state is not None:
         blob["train_state"] = _np(train_state)
     data = serialization.msgpack_serialize(blob)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".ckpt-", dir=d)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        publish(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_file(path) as f:
+        f.write(data)
 
 
 def _config_from(d: dict) -> tal.TALConfig:

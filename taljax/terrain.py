@@ -18,12 +18,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from typing import Any
 
 import numpy as np
 
-from taljax._fs import publish
+from taljax._fs import atomic_file
 
 FORMAT_VERSION = 1
 KINDS = ("rocks", "planar")  # what `taljax simulate --terrain` accepts
@@ -102,26 +101,16 @@ class Terrain:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write to ``.npz`` (heights plus metadata); atomic: a temp file renamed at the end."""
-        path = os.fspath(path)
-        d = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=d)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(
-                    f,
-                    heights=self.heights,
-                    resolution=np.float64(self.resolution),
-                    origin=np.asarray(self.origin, dtype=np.float64),
-                    meta=np.asarray(json.dumps(
-                        {"format_version": FORMAT_VERSION, "kind": self.kind,
-                         "seed": self.seed, "params": self.params})),
-                )
-            publish(tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_file(os.fspath(path)) as f:
+            np.savez_compressed(
+                f,
+                heights=self.heights,
+                resolution=np.float64(self.resolution),
+                origin=np.asarray(self.origin, dtype=np.float64),
+                meta=np.asarray(json.dumps(
+                    {"format_version": FORMAT_VERSION, "kind": self.kind,
+                     "seed": self.seed, "params": self.params})),
+            )
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Terrain":
