@@ -296,7 +296,7 @@ def _train(args) -> int:
                         tal_run=getattr(args, "tal", None), cfg=cfg, resume=args.resume,
                         show_progress=not args.no_progress)
     except (train.TrainError, ValueError) as e:
-        return _fail(str(e), 1 if isinstance(e, train.TrainError) and "loss became" in str(e) else 2)
+        return _fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
     print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps on {r['devices']} device(s))")
     t = r["test"]
     if "stage1" in t:

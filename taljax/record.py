@@ -108,7 +108,7 @@ def record_bag(spec: BagSpec, path: str, progress: Callable[[float], None] | Non
     meta = {"spec": spec.to_json(), "terrain_params": ter.params, "topics": dataclasses.asdict(SIM_TOPICS),
             "format": "taljax-sim-bag/1"}
 
-    def reset(t_reason=None):
+    def reset():
         x, y, yaw = driver.start_pose()
         st = sim.reset(x, y, yaw)
         driver.reset(sim.time)

@@ -44,6 +44,10 @@ class TrainError(RuntimeError):
     """Training cannot go on (bad input, or a non-finite loss); the message says why."""
 
 
+class NonFiniteLoss(TrainError):
+    """The loss became NaN or infinite; the last good checkpoint is kept."""
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Static training configuration."""
@@ -247,6 +251,11 @@ def mean_train_patch(ds: Dataset) -> np.ndarray:
     return total / tr.size
 
 
+def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
+    """``x`` with its last row repeated up to ``n`` rows."""
+    return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)]) if len(x) < n else x
+
+
 def evaluate_stage1(model, variables, ds: Dataset, mean_patch: np.ndarray, split: str = "test",
                     batch_maps: int = 32) -> dict[str, float]:
     """Patch RMSE (m) on a split, and that of predicting the train split's mean patch."""
@@ -256,10 +265,9 @@ def evaluate_stage1(model, variables, ds: Dataset, mean_patch: np.ndarray, split
     for k in range(0, len(groups), batch_maps):
         b = stage1_batch(ds, groups[k:k + batch_maps])
         n = len(b["heights"])
-        pad = lambda x: np.concatenate([x, np.repeat(x[-1:], batch_maps - n, axis=0)]) if n < batch_maps else x
         # Fixed shapes (the last batch padded): one compilation for the whole evaluation.
-        pred = np.asarray(reconstruct_eval(model, variables, jnp.asarray(pad(b["heights"])),
-                                           jnp.asarray(pad(b["poses"]))))[:n]
+        pred = np.asarray(reconstruct_eval(model, variables, jnp.asarray(_pad_rows(b["heights"], batch_maps)),
+                                           jnp.asarray(_pad_rows(b["poses"], batch_maps))))[:n]
         se += float(np.sum(np.square(pred - b["target"])))
         se_mean += float(np.sum(np.square(mean_patch - b["target"])))
         count += b["target"].size
@@ -421,7 +429,7 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
                 state, m = train_step(state, frozen, batch, z_all, model, cfg, schedule_len)
                 loss = float(m["loss"])
                 if not math.isfinite(loss):
-                    raise TrainError(f"loss became {loss} at step {step + 1}; stopped, the last good "
+                    raise NonFiniteLoss(f"loss became {loss} at step {step + 1}; stopped, the last good "
                                      f"checkpoint is kept in {ck_path}" if os.path.exists(ck_path) else
                                      f"loss became {loss} at step {step + 1}; stopped before any checkpoint")
                 step += 1

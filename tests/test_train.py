@@ -184,3 +184,13 @@ def test_huber_matches_its_definition():
     assert np.allclose(np.asarray(train.huber(e)), ref, atol=1e-6)
     g = np.asarray(jax.vmap(jax.grad(train.huber))(jax.numpy.asarray(e)))
     assert np.allclose(g, np.clip(e, -1, 1), atol=1e-6)   # slope capped at delta: robust to outliers
+
+
+def test_cli_export_rejects_a_non_checkpoint(tmp_path, capsys):
+    from taljax import cli
+
+    (tmp_path / "junk.msgpack").write_bytes(b"\x00junk")
+    assert cli.main(["model", "export", str(tmp_path / "junk.msgpack"), str(tmp_path / "out.msgpack")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "not a taljax checkpoint" in err and "\n" not in err
+    assert not (tmp_path / "out.msgpack").exists()               # nothing half-written
