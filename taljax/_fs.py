@@ -20,14 +20,14 @@ def publish(path: str, directory: bool = False) -> None:
 
 
 @contextlib.contextmanager
-def atomic_file(path: str):
-    """Open a temporary file beside ``path`` for binary writing; on success it gets normal
+def atomic_file(path: str, mode: str = "wb"):
+    """Open a temporary file beside ``path`` for writing (``mode`` "wb" or "w"); on success it gets normal
     permissions and is renamed to ``path``, on any error it is deleted (``path`` untouched)."""
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".partial", dir=d)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with os.fdopen(fd, mode) as f:
             yield f
         publish(tmp)
         os.replace(tmp, path)

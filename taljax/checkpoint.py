@@ -2,12 +2,12 @@
 
 A checkpoint is one msgpack file (flax serialisation) holding::
 
-    {"format": "taljax-checkpoint", "format_version": 1, "model": "tal",
-     "config": {...TALConfig...}, "variables": {params, batch_stats, norm},
+    {"format": "taljax-checkpoint", "format_version": 1, "model": "tal" | "wmvct" | "explicit" | ...,
+     "config": {...the model's config...}, "variables": {params, batch_stats, norm},
      "meta": "<JSON: stage, data provenance, metrics>", "train_state": {...} (optional)}
 
 Writes are atomic (temporary name, then rename). Loading checks the format, version,
-model and preset, and that every array has the shape the config implies.
+model kind and (TAL) preset, and that every array has the shape the config implies.
 """
 
 from __future__ import annotations
@@ -23,11 +23,15 @@ import numpy as np
 from flax import serialization
 
 from taljax._fs import atomic_file
+from taljax import models
 from taljax.models import tal
 
 FORMAT = "taljax-checkpoint"
 FORMAT_VERSION = 1
 DEFAULT_NAME = "tal_fast.msgpack"
+# The shipped checkpoints, by name (files in taljax/checkpoints/, each with a JSON of the
+# commands that made it and its test metrics).
+SHIPPED = {"tal_fast": "tal_fast.msgpack", "wmvct": "wmvct.msgpack", "explicit": "explicit.msgpack"}
 
 
 class CheckpointError(ValueError):
@@ -36,25 +40,30 @@ class CheckpointError(ValueError):
 
 @dataclasses.dataclass
 class Checkpoint:
-    config: tal.TALConfig
+    config: Any                      # TALConfig, WMVCTConfig or ExplicitConfig
     variables: dict[str, Any]
     meta: dict[str, Any]
     train_state: dict[str, Any] | None = None
 
     @property
-    def model(self) -> tal.TAL:
-        return tal.TAL(self.config)
+    def model(self):
+        """The model object (:func:`taljax.models.from_config`)."""
+        return models.from_config(self.config)
+
+    @property
+    def kind(self) -> str:
+        return self.model.name
 
 
 def _np(tree):
     return jax.tree_util.tree_map(lambda x: np.asarray(x), tree)
 
 
-def save(path: str | os.PathLike, config: tal.TALConfig, variables: dict, meta: dict,
+def save(path: str | os.PathLike, config, variables: dict, meta: dict,
          train_state: dict | None = None) -> None:
-    """Write a checkpoint atomically."""
+    """Write a checkpoint atomically (the model kind follows from ``config``)."""
     path = os.fspath(path)
-    blob = {"format": FORMAT, "format_version": FORMAT_VERSION, "model": "tal",
+    blob = {"format": FORMAT, "format_version": FORMAT_VERSION, "model": models.from_config(config).name,
             "config": json.dumps(dataclasses.asdict(config)), "variables": _np(variables),
             "meta": json.dumps(meta)}
     if train_state is not None:
@@ -64,14 +73,14 @@ def save(path: str | os.PathLike, config: tal.TALConfig, variables: dict, meta: 
         f.write(data)
 
 
-def _config_from(d: dict) -> tal.TALConfig:
-    fields = {f.name for f in dataclasses.fields(tal.TALConfig)}
+def _config_from(cls, d: dict):
+    fields = {f.name for f in dataclasses.fields(cls)}
     d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields}
-    return tal.TALConfig(**d)
+    return cls(**d)
 
 
-def load(path: str | os.PathLike, preset: str | None = None) -> Checkpoint:
-    """Read and validate a checkpoint; ``preset`` (if given) must match."""
+def load(path: str | os.PathLike, preset: str | None = None, model: str | None = None) -> Checkpoint:
+    """Read and validate a checkpoint; ``model`` (kind) and ``preset`` (TAL), if given, must match."""
     path = os.fspath(path)
     try:
         with open(path, "rb") as f:
@@ -85,9 +94,17 @@ def load(path: str | os.PathLike, preset: str | None = None) -> Checkpoint:
     if blob.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format version {blob.get('format_version')}, "
                               f"this taljax reads {FORMAT_VERSION}")
-    if blob.get("model") != "tal":
-        raise CheckpointError(f"{path}: a {blob.get('model')!r} checkpoint, expected 'tal'")
-    config = _config_from(json.loads(blob["config"]))
+    kind = blob.get("model")
+    if kind not in models.CONFIGS:
+        raise CheckpointError(f"{path}: unknown model kind {kind!r}")
+    if model is not None and kind != model:
+        raise CheckpointError(f"{path}: a {kind!r} checkpoint, expected {model!r}")
+    if preset is not None and kind != "tal":
+        raise CheckpointError(f"{path}: a {kind!r} checkpoint, expected 'tal' (preset {preset!r})")
+    try:
+        config = _config_from(models.CONFIGS[kind], json.loads(blob["config"]))
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: bad model config ({e})") from None
     if preset is not None and config.preset != preset:
         raise CheckpointError(f"{path}: a checkpoint of preset {config.preset!r}, expected {preset!r}")
     try:
@@ -95,19 +112,23 @@ def load(path: str | os.PathLike, preset: str | None = None) -> Checkpoint:
     except ValueError as e:
         raise CheckpointError(f"{path}: {e}") from None
     # Every array must have the shape this config implies.
-    expected = jax.eval_shape(tal.TAL(config).init, jax.random.PRNGKey(0))
+    expected = jax.eval_shape(models.from_config(config).init, jax.random.PRNGKey(0))
     got = blob["variables"]
     exp_flat = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(expected)}
     got_flat = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(got)}
     if exp_flat.keys() != got_flat.keys():
         missing = sorted(set(exp_flat) - set(got_flat))[:3]
-        raise CheckpointError(f"{path}: variables do not match preset {config.preset!r} (missing {missing})")
+        raise CheckpointError(f"{path}: variables do not match the {_what(config)} (missing {missing})")
     bad = [k for k in exp_flat if tuple(exp_flat[k]) != tuple(got_flat[k])]
     if bad:
         raise CheckpointError(f"{path}: variable {bad[0]} has shape {got_flat[bad[0]]}, "
-                              f"preset {config.preset!r} needs {exp_flat[bad[0]]}")
+                              f"the {_what(config)} needs {exp_flat[bad[0]]}")
     variables = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), got)
     return Checkpoint(config, variables, json.loads(blob["meta"]), blob.get("train_state"))
+
+
+def _what(config) -> str:
+    return f"preset {config.preset!r}" if isinstance(config, tal.TALConfig) else models.from_config(config).name + " model"
 
 
 def export(src: str | os.PathLike, dst: str | os.PathLike) -> Checkpoint:
@@ -120,7 +141,7 @@ def export(src: str | os.PathLike, dst: str | os.PathLike) -> Checkpoint:
     return load(dst)
 
 
-def check_dataset(config: tal.TALConfig, manifest: dict) -> None:
+def check_dataset(config, manifest: dict) -> None:
     """Raise if a data set's map or patch geometry does not match the model's."""
     g = manifest["map_geometry"]
     p = tuple(manifest["patch_geometry"]["shape"])
@@ -131,9 +152,11 @@ def check_dataset(config: tal.TALConfig, manifest: dict) -> None:
         raise CheckpointError(f"data set patches are {p}; the model decodes {tuple(config.patch_shape)}")
 
 
-def default_path() -> str:
-    """The pretrained ``fast`` checkpoint shipped inside the package."""
-    return str(importlib.resources.files("taljax") / "checkpoints" / DEFAULT_NAME)
+def default_path(name: str = "tal_fast") -> str:
+    """A checkpoint shipped inside the package (default: the pretrained TAL ``fast``)."""
+    if name not in SHIPPED:
+        raise CheckpointError(f"no shipped checkpoint {name!r}; shipped: {', '.join(SHIPPED)}")
+    return str(importlib.resources.files("taljax") / "checkpoints" / SHIPPED[name])
 
 
 def load_default() -> Checkpoint:

@@ -93,8 +93,19 @@ def build_parser() -> argparse.ArgumentParser:
     di.add_argument("dir")
     di.add_argument("--json", action="store_true", help="machine-readable output")
 
-    tr = sub.add_parser("train", help="train TAL: stage 1 (tal, patches) then stage 2 (kd, transitions)")
+    tr = sub.add_parser("train", help="train TAL (stage 1 tal, then stage 2 kd) or a baseline (wmvct, explicit)")
     tsub = tr.add_subparsers(dest="train_command", required=True, parser_class=_Parser)
+    for name, hlp in (("wmvct", "the WMVCT baseline: fitted Ackermann gains and ride height, attitude MLP"),
+                      ("explicit", "the explicit-patch model: TAL's heads on the real footprint patch")):
+        t = tsub.add_parser(name, help=hlp)
+        t.add_argument("--data", required=True, help="data set directory (taljax dataset build)")
+        t.add_argument("--out", required=True, help="run directory (checkpoint.msgpack, metrics.json)")
+        t.add_argument("--epochs", type=_jobs, default=30 if name == "wmvct" else 60,
+                       help="epochs (default: 30 for wmvct, 60 for explicit)")
+        t.add_argument("--lr", type=_positive, default=1e-3, help="peak learning rate (default: 1e-3)")
+        t.add_argument("--batch", type=_jobs, default=256, help="transitions per batch (default: 256)")
+        t.add_argument("--seed", type=_seed, default=0, help="initialisation and batch order seed")
+        t.add_argument("--no-progress", action="store_true", help="no progress bar")
     for name, hlp in (("tal", "stage 1: map and terrain-attentive encoders, fusion, patch decoder"),
                       ("kd", "stage 2: kinodynamics heads on a frozen stage-1 model")):
         t = tsub.add_parser(name, help=hlp)
@@ -116,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     mo = sub.add_parser("model", help="inspect models")
     msub = mo.add_subparsers(dest="model_command", required=True, parser_class=_Parser)
-    mi = msub.add_parser("info", help="parameter counts of a TAL preset or checkpoint (with its data and losses)")
+    mi = msub.add_parser("info", help="parameter counts of a TAL preset or of any checkpoint (with its data and losses)")
     mi.add_argument("preset", metavar="PRESET|CHECKPOINT", help="reference, fast, or a checkpoint file / run directory")
     mi.add_argument("--map-cells", type=_jobs, default=64, help="map size in cells (default: 64)")
     me = msub.add_parser("export", help="copy a run's checkpoint without its resume state (the file to ship)")
@@ -246,6 +257,8 @@ def _model_info(args) -> int:
         except checkpoint.CheckpointError as e:
             return _fail(str(e))
         cfg, variables, meta = ck.config, ck.variables, ck.meta
+        if ck.kind != "tal":
+            return _baseline_info(ck, args.json)
     counts = tal.param_counts(variables)
     info = {"preset": cfg.preset, "map_cells": cfg.map_cells, "params": counts}
     if meta is not None:
@@ -272,6 +285,24 @@ def _model_info(args) -> int:
     return 0
 
 
+def _baseline_info(ck, as_json: bool) -> int:
+    import jax
+    import numpy as np
+
+    n = sum(int(np.prod(np.shape(x))) for x in jax.tree_util.tree_leaves(ck.variables.get("params", {})))
+    info = {"model": ck.kind, "map_cells": ck.config.map_cells, "params": {"total": n},
+            **{k: ck.meta.get(k) for k in ("stage", "provenance", "gains", "steps", "test")}}
+    if as_json:
+        print(json.dumps(info, indent=1))
+        return 0
+    print(f"{ck.kind} model ({ck.config.map_cells} x {ck.config.map_cells} maps), {n:,d} trained parameters")
+    if ck.meta.get("gains"):
+        print("  gains:     " + ", ".join(f"{k} {v:.4f}" for k, v in ck.meta["gains"].items()))
+    if ck.meta.get("test"):
+        print("  test one-step MAE " + ", ".join(f"{d} {v:.4f}" for d, v in ck.meta["test"]["mae"].items()))
+    return 0
+
+
 def _model_export(args) -> int:
     from taljax import checkpoint
 
@@ -279,13 +310,24 @@ def _model_export(args) -> int:
         c = checkpoint.export(args.run, args.out)
     except checkpoint.CheckpointError as e:
         return _fail(str(e))
-    print(f"{args.out}: {os.path.getsize(args.out) / 2**20:.2f} MiB, preset {c.config.preset}, "
-          f"stage {c.meta.get('stage')}")
+    what = f"preset {c.config.preset}" if c.kind == "tal" else f"model {c.kind}"
+    print(f"{args.out}: {os.path.getsize(args.out) / 2**20:.2f} MiB, {what}, stage {c.meta.get('stage')}")
     return 0
 
 
 def _train(args) -> int:
     from taljax import train
+
+    if args.train_command in train.BASELINES:
+        cfg = train.BaselineConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed)
+        try:
+            r = train.train_baseline(args.train_command, args.data, args.out, cfg, show_progress=not args.no_progress)
+        except (train.TrainError, ValueError) as e:
+            return _fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
+        print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps)")
+        for d, v in r["test"]["mae"].items():
+            print(f"test one-step MAE {d:<6} {v:.5f}")
+        return 0
 
     kw = {"epochs": args.epochs, "max_steps": args.max_steps, "lr": args.lr, "seed": args.seed}
     if args.batch is not None:

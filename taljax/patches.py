@@ -77,14 +77,9 @@ def extract_patch_cv2(heights: np.ndarray, geom: PatchGeometry, x: float, y: flo
                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
 
 
-def extract_patch(heights, geom: PatchGeometry, pose):
-    """JAX: footprint patch ``[n_l, n_w]`` of ``heights`` ``[n_x, n_y]`` at ``pose = (x, y, yaw)``.
-
-    Pure and jittable (``geom`` static); ``vmap`` over poses or maps as needed.
-    """
-    heights = jnp.asarray(heights)
+def _bilinear(heights, fi, fj):
+    """JAX: bilinear heights at fractional indices (edge value beyond the map)."""
     nx, ny = heights.shape
-    fi, fj = _source_coords((nx, ny), geom, pose[0], pose[1], pose[2], jnp)
     fi = jnp.clip(fi, 0.0, nx - 1.0)
     fj = jnp.clip(fj, 0.0, ny - 1.0)
     i0 = jnp.clip(jnp.floor(fi).astype(jnp.int32), 0, nx - 2)
@@ -95,6 +90,28 @@ def extract_patch(heights, geom: PatchGeometry, pose):
     h01 = heights[i0, j0 + 1]
     h11 = heights[i0 + 1, j0 + 1]
     return (1 - ti) * (1 - tj) * h00 + ti * (1 - tj) * h10 + (1 - ti) * tj * h01 + ti * tj * h11
+
+
+def extract_patch(heights, geom: PatchGeometry, pose):
+    """JAX: footprint patch ``[n_l, n_w]`` of ``heights`` ``[n_x, n_y]`` at ``pose = (x, y, yaw)``.
+
+    Pure and jittable (``geom`` static); ``vmap`` over poses or maps as needed.
+    """
+    heights = jnp.asarray(heights)
+    fi, fj = _source_coords(heights.shape, geom, pose[0], pose[1], pose[2], jnp)
+    return _bilinear(heights, fi, fj)
+
+
+def map_height(heights, resolution: float, xy):
+    """JAX: height (m) of ``heights`` ``[n_x, n_y]`` at map-frame point(s) ``xy`` ``[..., 2]``.
+
+    Same geometry as the patches (cell centres, bilinear, edge value beyond the map).
+    """
+    heights = jnp.asarray(heights)
+    nx, ny = heights.shape
+    fi = xy[..., 0] / resolution + (nx - 1) / 2
+    fj = xy[..., 1] / resolution + (ny - 1) / 2
+    return _bilinear(heights, fi, fj)
 
 
 def footprint_points(geom: PatchGeometry, x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:

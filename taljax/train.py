@@ -330,7 +330,7 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
     if resume:
         if not os.path.exists(ck_path):
             raise TrainError(f"--resume: no checkpoint in {out}")
-        start = ckpt.load(ck_path)
+        start = ckpt.load(ck_path, model="tal")
         config, variables, meta = start.config, start.variables, start.meta
         if meta.get("stage") != stage or start.train_state is None:
             raise TrainError(f"{ck_path}: not a resumable stage-{stage} checkpoint")
@@ -340,7 +340,8 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
     elif stage == "kd":
         if tal_run is None:
             raise TrainError("stage kd needs the stage-1 run (--tal RUN)")
-        start = ckpt.load(os.path.join(tal_run, "checkpoint.msgpack") if os.path.isdir(tal_run) else tal_run)
+        start = ckpt.load(os.path.join(tal_run, "checkpoint.msgpack") if os.path.isdir(tal_run) else tal_run,
+                          model="tal")
         if start.meta.get("stage") not in ("tal", "kd"):
             raise TrainError(f"{tal_run}: not a trained TAL checkpoint")
         config, variables, meta = start.config, start.variables, {"stage1": start.meta.get("stage1")}
@@ -453,6 +454,178 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
         bar.close()
     result = {"checkpoint": ck_path, "stage": stage, "preset": config.preset, "steps": step,
               "devices": n_dev, "test": metrics_now, "history": history}
+    with open(os.path.join(out, "metrics.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    return result
+
+
+# ---------------------------------------------------------------------------------------
+# Baselines: the WMVCT model and the explicit-patch model
+
+BASELINES = ("wmvct", "explicit")
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineConfig:
+    """Static training configuration of a baseline (one stage, on transitions)."""
+
+    epochs: int = 60
+    batch_size: int = 256
+    lr: float = 1e-3
+    warmup_steps: int = 100
+    final_lr_fraction: float = 0.05
+    clip_norm: float = 1.0
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise TrainError("epochs and batch size must be >= 1")
+
+
+def transition_inputs(view: DatasetView, resolution: float, patch_shape, chunk: int = 2048) -> dict[str, np.ndarray]:
+    """Per-transition model inputs for the baselines, from the map in force at each tick:
+
+    ``patch_now`` / ``patch_next`` ``[N, n_l, n_w]`` (metres) at the current and the next
+    pose, ``ref`` ``[N]`` the map's centre-cell height, ``ground_next`` ``[N]`` the map
+    height under the next pose, and the transition arrays.
+    """
+    from taljax import patches
+
+    n_l, n_w = patch_shape
+    geom = patches.PatchGeometry(resolution, n_l * resolution, n_w * resolution)
+    cut = jax.jit(jax.vmap(lambda h, p: patches.extract_patch(h, geom, p)))
+    ground = jax.jit(jax.vmap(lambda h, xy: patches.map_height(h, resolution, xy)))
+    a = view.ds.arrays
+    out: dict[str, list] = {k: [] for k in ("patch_now", "patch_next", "ref", "ground_next", "pose_prev", "pose",
+                                            "pose_next", "control")}
+    for k in range(0, len(view), chunk):
+        idx = view.transitions[k:k + chunk]
+        t = view.transition_arrays(idx)
+        n = len(idx)
+        mi = t["map_index"]
+        h = np.asarray(a["map_heights"][np.sort(mi)])[np.argsort(np.argsort(mi))].astype(np.float32)
+        c = np.asarray(a["map_center"][mi], np.float32)
+        now = np.stack([t["pose"][:, 0] - c[:, 0], t["pose"][:, 1] - c[:, 1], t["pose"][:, 5]], -1)
+        nxt = np.stack([t["pose_next"][:, 0] - c[:, 0], t["pose_next"][:, 1] - c[:, 1], t["pose_next"][:, 5]], -1)
+        hp = jnp.asarray(_pad_rows(h, chunk))
+        out["patch_now"].append(np.asarray(cut(hp, jnp.asarray(_pad_rows(now.astype(np.float32), chunk))))[:n])
+        out["patch_next"].append(np.asarray(cut(hp, jnp.asarray(_pad_rows(nxt.astype(np.float32), chunk))))[:n])
+        out["ground_next"].append(np.asarray(ground(hp, jnp.asarray(_pad_rows(nxt[:, :2].astype(np.float32),
+                                                                               chunk))))[:n])
+        m = h.shape[-1] // 2
+        out["ref"].append(h[:, m, m])
+        for key in ("pose_prev", "pose", "pose_next", "control"):
+            out[key].append(t[key])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def _baseline_loss(model, params, variables, batch):
+    v = {**variables, "params": params}
+    if model.name == "wmvct":
+        roll, pitch = model.attitude(v, batch["patch"])
+        return jnp.mean(jnp.square(roll - batch["target"][:, 0]) + jnp.square(pitch - batch["target"][:, 1]))
+    pred = model.predict_normalised(v, batch["patch"], batch["prev"], batch["control"])
+    return jnp.mean(huber(pred - batch["target"]))
+
+
+@functools.partial(jax.jit, static_argnames=("model", "cfg", "total_steps"))
+def baseline_step(params, opt: optim.AdamState, variables, batch, model, cfg: BaselineConfig, total_steps: int):
+    """One optimisation step of a baseline's learned part (the jit boundary)."""
+    loss, grads = jax.value_and_grad(lambda p: _baseline_loss(model, p, variables, batch))(params)
+    grads, gnorm = optim.clip_by_global_norm(grads, cfg.clip_norm)
+    lr = optim.warmup_cosine(opt.count, cfg.lr, cfg.warmup_steps, total_steps, cfg.final_lr_fraction)
+    params, opt = optim.adam_update(grads, opt, params, lr, optim.AdamConfig())
+    return params, opt, {"loss": loss, "grad_norm": gnorm}
+
+
+def _baseline_arrays(model, inp: dict, norm) -> dict[str, np.ndarray]:
+    """Training inputs and targets for a baseline from :func:`transition_inputs`."""
+    if model.name == "wmvct":
+        return {"patch": inp["patch_next"].astype(np.float32), "target": inp["pose_next"][:, 3:5].astype(np.float32)}
+    prev = geometry.heading_delta(inp["pose_prev"], inp["pose"])
+    target = (residual_target(inp["pose"], inp["pose_next"], prev) - np.asarray(norm["delta_mean"])) / np.asarray(
+        norm["delta_std"])
+    return {"patch": (inp["patch_now"] - inp["ref"][:, None, None]).astype(np.float32),
+            "prev": prev.astype(np.float32), "control": inp["control"].astype(np.float32),
+            "target": target.astype(np.float32)}
+
+
+def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = None,
+                   show_progress: bool = True) -> dict:
+    """Fit the WMVCT model (``kind="wmvct"``) or train the explicit-patch model (``"explicit"``).
+
+    WMVCT: Ackermann gains by least squares and the ride height as the mean of z above the
+    map (closed form, :func:`taljax.models.wmvct.fit_ackermann`), then the attitude MLP on
+    (patch at the next pose -> its roll and pitch), MSE. Explicit-patch: the map branch and
+    heads on TAL's residual targets, Huber, as TAL's stage 2. Writes ``out/checkpoint.msgpack``
+    and ``out/metrics.json`` (test one-step MAE per DoF); returns the metrics.
+    """
+    from tqdm import tqdm
+
+    from taljax import evaluation
+    from taljax.models import explicit, wmvct
+
+    if kind not in BASELINES:
+        raise TrainError(f"unknown baseline {kind!r}; choose from {', '.join(BASELINES)}")
+    cfg = cfg or BaselineConfig()
+    cfg.validate()
+    ds = Dataset.load(data)
+    dc = ds.config
+    shape = tuple(ds.manifest["patch_geometry"]["shape"])
+    if kind == "wmvct":
+        config = wmvct.WMVCTConfig(dc.map_cells, dc.map_length, shape)
+        model = wmvct.WMVCT(config)
+    else:
+        config = explicit.ExplicitConfig(dc.map_cells, dc.map_length, shape)
+        model = explicit.ExplicitPatch(config)
+    res = dc.map_length / dc.map_cells
+    inp = transition_inputs(ds.train, res, shape)
+    if len(inp["pose"]) < cfg.batch_size:
+        raise TrainError(f"the train split is smaller than one batch ({len(inp['pose'])} transitions)")
+    variables = jax.tree_util.tree_map(jnp.asarray, model.init(jax.random.PRNGKey(cfg.seed)))
+    meta: dict[str, Any] = {"stage": kind}
+    if kind == "wmvct":
+        gains = wmvct.fit_ackermann(inp["pose"], inp["pose_next"], inp["control"])
+        gains["ride"] = float(np.mean(inp["pose_next"][:, 2] - inp["ground_next"]))
+        rel = inp["patch_next"] - inp["patch_next"].mean(axis=(1, 2), keepdims=True)
+        variables["gains"] = {k: jnp.float32(v) for k, v in gains.items()}
+        variables["norm"] = {"patch_scale": jnp.float32(max(float(rel.std()), 1e-4))}
+        meta["gains"] = gains
+    else:
+        variables["norm"] = {**tal.norm_from_stats(ds.stats), **residual_stats(ds.train)}
+    variables = jax.tree_util.tree_map(jnp.asarray, variables)
+    arrays = _baseline_arrays(model, inp, variables["norm"])
+    n = len(arrays["target"])
+    per_epoch = n // cfg.batch_size
+    total = cfg.epochs * per_epoch
+    params = variables["params"]
+    opt = optim.adam_init(params)
+    fixed = {k: v for k, v in variables.items() if k != "params"}
+    loss = float("nan")
+    with tqdm(total=total, unit="step", desc=f"train {kind}", disable=not show_progress, dynamic_ncols=True) as bar:
+        for epoch in range(cfg.epochs):
+            order = epoch_order(n, cfg.seed, epoch)
+            for b in range(per_epoch):
+                sel = np.sort(order[b * cfg.batch_size:(b + 1) * cfg.batch_size])
+                batch = {k: jnp.asarray(v[sel]) for k, v in arrays.items()}
+                params, opt, m = baseline_step(params, opt, fixed, batch, model, cfg, max(total, cfg.warmup_steps + 1))
+                bar.update()
+            loss = float(m["loss"])
+            if not math.isfinite(loss):
+                raise NonFiniteLoss(f"loss became {loss} in epoch {epoch + 1}; stopped before any checkpoint")
+            bar.set_postfix(loss=f"{loss:.4f}")
+    variables = {**fixed, "params": params}
+    pred, true = evaluation.one_step(model, variables, ds.test)
+    err = evaluation.pose_errors(pred, true)
+    ev = {"transitions": int(len(err)), "mae": {d: float(err[:, i].mean()) for i, d in enumerate(DOFS)}}
+    os.makedirs(out, exist_ok=True)
+    ck_path = os.path.join(out, "checkpoint.msgpack")
+    provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
+                  "transitions_train": len(ds.train)}
+    meta.update({"provenance": provenance, "train_config": dataclasses.asdict(cfg), "steps": total,
+                 "final_train_loss": loss, "test": ev})
+    ckpt.save(ck_path, config, jax.device_get(variables), meta)
+    result = {"checkpoint": ck_path, "stage": kind, "steps": total, "test": ev}
     with open(os.path.join(out, "metrics.json"), "w") as f:
         json.dump(result, f, indent=1)
     return result

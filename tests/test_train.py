@@ -13,7 +13,7 @@ import pytest
 
 from taljax import checkpoint as ckpt
 from taljax import dataset as D
-from taljax import record, train
+from taljax import train
 from taljax.models import tal
 
 # Cross-device reductions sum in another order: float32 round-off only.
@@ -23,12 +23,8 @@ SMALL2 = train.TrainConfig(stage="kd", epochs=1, max_steps=6, batch_size=32, war
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    d = tmp_path_factory.mktemp("train")
-    specs = record.plan("rocks", 1.0, seed=21) + record.plan("planar", 1.0, seed=21)
-    record.record(specs, str(d / "bags"), jobs=2, show_progress=False)
-    D.build([str(d / "bags")], str(d / "data"), cfg=D.DatasetConfig(block_s=10.0), show_progress=False)
-    return d
+def data(small_data):
+    return small_data
 
 
 @pytest.fixture(scope="module")

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from taljax import geometry
+from taljax.models.base import advance, initial_state  # noqa: F401  (initial_state: re-exported)
 
 PRESETS = ("reference", "fast")
 EMBED = (6, 6, 160)     # z_m and the attention weights
@@ -390,8 +390,7 @@ class TAL:
             d_n = self._heads(variables, pre[None], prev[None], u[None])[0]
         else:
             d_n = self.predict_normalised(variables, ctx["z_m"][None], pm[None], prev[None], u[None])[0]
-        delta = to_increment(variables, d_n, pose, prev)
-        return jnp.concatenate([geometry.apply_heading_delta(pose, delta), delta])
+        return advance(pose, to_increment(variables, d_n, pose, prev))
 
 
 def to_increment(variables, d_n, pose, prev):
@@ -407,14 +406,6 @@ def to_increment(variables, d_n, pose, prev):
     r = d_n * nm["delta_std"] + nm["delta_mean"]
     return jnp.concatenate([r[..., :3] + prev[..., :3], r[..., 3:5] + pose[..., 3:5], r[..., 5:] + prev[..., 5:]],
                            axis=-1)
-
-
-def initial_state(pose, prev_delta=None):
-    """Model state ``[12]`` from a pose ``[6]`` (and the last increment, default zero motion)."""
-    pose = jnp.asarray(pose, jnp.float32)
-    if prev_delta is None:
-        prev_delta = jnp.concatenate([jnp.zeros(3), pose[3:5], jnp.zeros(1)])
-    return jnp.concatenate([pose, jnp.asarray(prev_delta, jnp.float32)])
 
 
 def param_counts(variables) -> dict[str, int]:

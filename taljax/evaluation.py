@@ -1,0 +1,118 @@
+"""Prediction error of any model (:mod:`taljax.models.base` protocol) on a data set.
+
+* :func:`one_step`: each transition from its true state, with the map in force at its tick.
+* :func:`open_loop`: from each start, the recorded controls for ``horizon`` steps, the map
+  fixed at the start (what a planner sees), the model fed its own predictions.
+* :func:`pose_errors`, :func:`error_stats`, :func:`reduction`: absolute errors per DoF
+  (x, y, z in metres; roll, pitch, yaw in radians, wrapped), their mean and standard
+  deviation, and the paper's per-DoF reduction averaged over the six DoFs.
+
+The jit boundaries are :func:`step_batch` and :func:`rollout_batch`; batches are padded to
+a fixed size on the host, so an evaluation compiles once per model.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from taljax import geometry
+from taljax.dataset import DatasetView
+from taljax.models import base
+
+DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+def _contexts(model, variables, heights, centers):
+    return jax.vmap(model.embed_map, in_axes=(None, 0, 0))(variables, heights, centers)
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def step_batch(model, variables, heights, centers, x, u):
+    """One step for ``B`` samples, each with its own map: ``heights [B, n, n]``, ``centers
+    [B, 2]``, states ``x [B, 12]``, controls ``u [B, 2]`` -> ``[B, 12]``."""
+    ctx = _contexts(model, variables, heights, centers)
+    return jax.vmap(model.step, in_axes=(None, 0, 0, 0))(variables, ctx, x, u)
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def rollout_batch(model, variables, heights, centers, x0, controls):
+    """Open-loop rollouts: ``x0 [B, 12]``, ``controls [B, H, 2]`` -> states ``[B, H, 12]``."""
+    ctx = _contexts(model, variables, heights, centers)
+    return jax.vmap(base.rollout, in_axes=(None, None, 0, 0, 0))(model, variables, ctx, x0, controls)
+
+
+def _pad(a: np.ndarray, n: int) -> np.ndarray:
+    return np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)]) if len(a) < n else a
+
+
+def _start_state(pose_prev: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Model states ``[B, 12]``: pose and the increment that led to it."""
+    return np.concatenate([pose, geometry.heading_delta(pose_prev, pose)], axis=-1).astype(np.float32)
+
+
+def one_step(model, variables, view: DatasetView, batch: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted and true next poses ``[N, 6]`` for every transition of ``view``."""
+    a = view.ds.arrays
+    preds, trues = [], []
+    for k in range(0, len(view), batch):
+        idx = view.transitions[k:k + batch]
+        t = view.transition_arrays(idx)
+        n = len(idx)
+        mi = t["map_index"]
+        heights = np.asarray(a["map_heights"][np.sort(mi)])[np.argsort(np.argsort(mi))]
+        x = _start_state(t["pose_prev"], t["pose"])
+        out = step_batch(model, variables, jnp.asarray(_pad(heights, batch)),
+                         jnp.asarray(_pad(np.asarray(a["map_center"][mi], np.float32), batch)),
+                         jnp.asarray(_pad(x, batch)), jnp.asarray(_pad(t["control"].astype(np.float32), batch)))
+        preds.append(np.asarray(out)[:n, :6])
+        trues.append(t["pose_next"])
+    return np.concatenate(preds).astype(np.float64), np.concatenate(trues).astype(np.float64)
+
+
+def open_loop(model, variables, view: DatasetView, starts: np.ndarray, horizon: int,
+              batch: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted and true poses ``[S, H, 6]`` from tick indices ``starts`` (see
+    :meth:`taljax.dataset.DatasetView.sequence_starts`), the map fixed at the start."""
+    a = view.ds.arrays
+    pose_all = a["tick_pose"]
+    has_prev = np.zeros(len(pose_all), bool)
+    has_prev[np.asarray(a["trans_tick"])] = np.asarray(a["trans_has_prev"])
+    preds, trues = [], []
+    for k in range(0, len(starts), batch):
+        s = np.asarray(starts[k:k + batch])
+        n = len(s)
+        steps = s[:, None] + np.arange(horizon + 1)[None, :]
+        poses = np.asarray(pose_all[steps.reshape(-1)]).reshape(n, horizon + 1, 6)
+        prev = np.where(has_prev[s][:, None], np.asarray(pose_all[np.maximum(s - 1, 0)]), poses[:, 0])
+        controls = np.asarray(a["tick_control"][steps[:, :-1].reshape(-1)]).reshape(n, horizon, 2)
+        mi = np.asarray(a["tick_map"][s])
+        heights = np.asarray(a["map_heights"][np.sort(mi)])[np.argsort(np.argsort(mi))]
+        out = rollout_batch(model, variables, jnp.asarray(_pad(heights, batch)),
+                            jnp.asarray(_pad(np.asarray(a["map_center"][mi], np.float32), batch)),
+                            jnp.asarray(_pad(_start_state(prev, poses[:, 0]), batch)),
+                            jnp.asarray(_pad(controls.astype(np.float32), batch)))
+        preds.append(np.asarray(out)[:n, :, :6])
+        trues.append(poses[:, 1:])
+    return np.concatenate(preds).astype(np.float64), np.concatenate(trues).astype(np.float64)
+
+
+def pose_errors(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """Absolute errors ``[..., 6]``: metres for x, y, z, wrapped radians for roll, pitch, yaw."""
+    e = np.asarray(pred, np.float64) - np.asarray(true, np.float64)
+    e[..., 3:] = geometry.wrap_angle(e[..., 3:])
+    return np.abs(e)
+
+
+def error_stats(err: np.ndarray) -> dict[str, dict[str, float]]:
+    """``{dof: {"mean", "std"}}`` of absolute errors ``[N, 6]`` (population std)."""
+    return {d: {"mean": float(err[:, i].mean()), "std": float(err[:, i].std())} for i, d in enumerate(DOFS)}
+
+
+def reduction(stats: dict, baseline: dict) -> dict[str, float]:
+    """The paper's reduction against a baseline: ``1 - model / baseline`` per DoF, averaged
+    over the six DoFs, for the mean and for the standard deviation (fractions, not %)."""
+    return {k: float(np.mean([1.0 - stats[d][k] / baseline[d][k] for d in DOFS])) for k in ("mean", "std")}
