@@ -373,11 +373,16 @@ class TAL:
         bf = p["fusion"]["conv1x1"]["bias"]              # [64]
         wm = p["map_dense1"]["kernel"].reshape(TERRAIN + (-1,))   # [6, 6, 64, 128]
         bm = p["map_dense1"]["bias"]
-        # pre = sum_{cell, c'} wm[cell, c', k] (sum_c wf[c, c'] a[cell, c] z[cell, c] + bf[c']) + bm[k]
-        g = jnp.einsum("cd,ijdk->ijck", wf, wm) * z_m[..., None]          # [6, 6, 160, 128]
-        g = g.reshape(-1, g.shape[-1])                                     # [5760, 128]
-        ctx["M"] = w2 @ g                                                  # [F, 128]
-        ctx["c"] = b2 @ g + jnp.einsum("d,ijdk->k", bf, wm) + bm           # [128]
+        # pre[k] = sum_{p, d} wm[p, d, k] (sum_c wf[c, d] a[p, c] z[p, c] + bf[d]) + bm[k] over cells p,
+        # and a = h @ w2 + b2. Contract over c first, then (p, d): 2 x 21 M multiply-adds,
+        # half of forming the map-specific [5760, 128] matrix first.
+        n_f = w2.shape[0]
+        zc = z_m.reshape(-1, EMBED[2])                                     # [36, 160]
+        wm_p = wm.reshape(zc.shape[0], TERRAIN[2], -1)                     # [36, 64, 128]
+        a_w = jnp.einsum("fpc,cd->fpd", w2.reshape(n_f, *zc.shape) * zc, wf)   # [F, 36, 64]
+        a_b = (b2.reshape(zc.shape) * zc) @ wf                             # [36, 64]
+        ctx["M"] = jnp.einsum("fpd,pdk->fk", a_w, wm_p)                    # [F, 128]
+        ctx["c"] = jnp.einsum("pd,pdk->k", a_b + bf, wm_p) + bm            # [128]
         return ctx
 
     def step(self, variables, ctx, x, u):

@@ -1,0 +1,185 @@
+"""Planning frequency of the jitted MPPI planner (:func:`taljax.mppi.plan`) for every model.
+
+For each model (TAL reference, TAL fast, WMVCT, explicit-patch, kinematic) at 400 samples
+x 20 steps, then scaling with samples (100 to 6400, horizon 20) and horizon (10 to 80, 400
+samples): median wall time of repeated plans after compilation (``block_until_ready``),
+the compile time, XLA's temporary buffer size and the process's peak RSS, and the
+achieved FLOP/s next to that of a large float32 matrix product measured in the same run.
+
+FLOPs per plan are counted from XLA's cost analysis of the loop-free pieces (one batched
+model step and the map embedding; XLA does not multiply a while loop's body by its trip
+count): ``iterations * (K + 1) * H * step + embed``. The cost function is not counted.
+
+TAL reference uses freshly initialised variables unless ``--reference`` names a
+checkpoint (the cost of a plan does not depend on the values); its scaling rows stop at
+800 samples and 40 steps (a 6400-sample plan takes about a minute on 2 cores).
+
+    python benchmarks/planning_frequency.py [--quick] [--json FILE] [--reference CKPT]
+
+Prints a table; writes one JSON row per measurement
+(``{"model", "samples", "horizon", "hz", "compile_s", ...}``) to ``--json``
+(default ``benchmarks/results/planning_frequency.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _util import PeakMemory  # noqa: E402
+
+from taljax import checkpoint as ckpt  # noqa: E402
+from taljax import models, mppi  # noqa: E402
+
+SAMPLES = (100, 200, 400, 800, 1600, 3200, 6400)
+HORIZONS = (10, 20, 40, 80)
+REFERENCE_LIMIT = (800, 40)   # largest samples, horizon measured for TAL reference
+
+
+def load_models(reference: str | None):
+    out = {}
+    if reference:
+        c = ckpt.load(reference, preset="reference")
+        out["tal_reference"] = (c.model, c.variables)
+    else:
+        m = models.TAL(models.preset("reference"))
+        out["tal_reference"] = (m, m.init(jax.random.PRNGKey(0)))
+    for name, file in (("tal_fast", "tal_fast"), ("wmvct", "wmvct"), ("explicit", "explicit")):
+        c = ckpt.load(ckpt.default_path(file))
+        out[name] = (c.model, c.variables)
+    k = models.kinematic()
+    out["kinematic"] = (k, k.init())
+    return {n: (m, jax.tree_util.tree_map(jnp.asarray, v)) for n, (m, v) in out.items()}
+
+
+def _obs(rng):
+    return mppi.observation(rng.normal(0, 0.05, (64, 64)), [0.0, 0.0], [0.0, 0.0, 0.06, 0.0, 0.0, 0.0], [1.5, 0.3])
+
+
+def _flops(compiled) -> float:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0]
+    return float(ca.get("flops", float("nan"))) if ca else float("nan")
+
+
+def plan_flops(model, variables, cfg: mppi.MPPIConfig, obs) -> float:
+    ctx = jax.jit(model.embed_map).lower(variables, obs.heights, obs.center)
+    embed = _flops(ctx.compile())
+    ctx_v = jax.jit(model.embed_map)(variables, obs.heights, obs.center)
+    x = jnp.tile(obs.state, (cfg.samples, 1))
+    u = jnp.zeros((cfg.samples, 2))
+    step = jax.jit(jax.vmap(model.step, in_axes=(None, None, 0, 0))).lower(variables, ctx_v, x, u).compile()
+    return cfg.iterations * (cfg.samples + 1) / cfg.samples * cfg.horizon * _flops(step) + embed
+
+
+def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)), jnp.float32)
+    f = jax.jit(lambda a: a @ a)
+    f(a).block_until_ready()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f(a).block_until_ready()
+        ts.append(time.perf_counter() - t)
+    return 2 * n ** 3 / statistics.median(ts) / 1e9
+
+
+def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget_s=8.0) -> dict:
+    cfg = mppi.MPPIConfig(samples=samples, horizon=horizon)
+    state = mppi.init_state(cfg, jax.random.PRNGKey(0))
+    obs = _obs(rng)
+    with PeakMemory() as mem:
+        t = time.perf_counter()
+        lowered = mppi.plan.lower(cfg, model, variables, state, obs)
+        compiled = lowered.compile()
+        compile_s = time.perf_counter() - t
+        u, state, _ = mppi.plan(cfg, model, variables, state, obs)     # warm the dispatch path
+        jax.block_until_ready(u)
+        ts = []
+        t_end = time.perf_counter() + budget_s
+        while len(ts) < min_repeats or (time.perf_counter() < t_end and len(ts) < 50):
+            t = time.perf_counter()
+            u, state, info = mppi.plan(cfg, model, variables, state, obs)
+            jax.block_until_ready((u, state, info))
+            ts.append(time.perf_counter() - t)
+    med = statistics.median(ts)
+    flops = plan_flops(model, variables, cfg, obs)
+    ma = compiled.memory_analysis()
+    temp = getattr(ma, "temp_size_in_bytes", None) if ma is not None else None
+    return {"model": name, "samples": samples, "horizon": horizon, "hz": 1.0 / med, "ms": med * 1e3,
+            "ms_p90": float(np.percentile(ts, 90)) * 1e3, "repeats": len(ts), "compile_s": compile_s,
+            "gflop_per_plan": flops / 1e9, "achieved_gflops": flops / med / 1e9,
+            "xla_temp_mib": temp / 2**20 if temp is not None else None, "peak_rss_mib": mem.peak / 2**20}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="only the 400 x 20 rows")
+    ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "planning_frequency.json"))
+    ap.add_argument("--reference", help="TAL reference checkpoint (default: freshly initialised)")
+    ap.add_argument("--models", help="comma-separated subset of the models")
+    args = ap.parse_args(argv)
+    try:
+        model_set = load_models(args.reference)
+    except ckpt.CheckpointError as e:
+        print(f"planning_frequency: error: {e}", file=sys.stderr)
+        return 2
+    if args.models:
+        want = args.models.split(",")
+        bad = [m for m in want if m not in model_set]
+        if bad:
+            print(f"planning_frequency: error: unknown model {bad[0]!r}; choose from {', '.join(model_set)}",
+                  file=sys.stderr)
+            return 2
+        model_set = {k: model_set[k] for k in want}
+    rng = np.random.default_rng(0)
+    mm_before = matmul_gflops()
+    points = [(400, 20)]
+    if not args.quick:
+        points += [(k, 20) for k in SAMPLES if k != 400] + [(400, h) for h in HORIZONS if h != 20]
+    rows = []
+    print(f"{'model':<14}{'K':>6}{'H':>5}{'Hz':>9}{'ms':>9}{'compile s':>11}{'GFLOP/plan':>12}{'GFLOP/s':>9}"
+          f"{'XLA temp MiB':>14}")
+    for name, (model, variables) in model_set.items():
+        for k, h in points:
+            if name == "tal_reference" and (k > REFERENCE_LIMIT[0] or h > REFERENCE_LIMIT[1]):
+                continue
+            r = measure(name, model, variables, k, h, rng)
+            rows.append(r)
+            temp = f"{r['xla_temp_mib']:.1f}" if r["xla_temp_mib"] is not None else "-"
+            print(f"{name:<14}{k:>6}{h:>5}{r['hz']:>9.1f}{r['ms']:>9.2f}{r['compile_s']:>11.2f}"
+                  f"{r['gflop_per_plan']:>12.3f}{r['achieved_gflops']:>9.1f}{temp:>14}", flush=True)
+    mm_after = matmul_gflops()
+    base = {r["model"]: r for r in rows if r["samples"] == 400 and r["horizon"] == 20}
+    summary = {"matmul_gflops": [mm_before, mm_after]}
+    if "tal_fast" in base and "tal_reference" in base:
+        summary["fast_over_reference"] = base["tal_fast"]["hz"] / base["tal_reference"]["hz"]
+    print(f"\n2048^3 float32 matmul: {mm_before:.1f} / {mm_after:.1f} GFLOP/s (start / end of the run)")
+    if "fast_over_reference" in summary:
+        print(f"TAL fast plans {summary['fast_over_reference']:.1f}x as often as TAL reference at 400 x 20 "
+              f"({base['tal_fast']['hz']:.1f} Hz vs {base['tal_reference']['hz']:.2f} Hz)")
+    out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "devices": [str(d) for d in
+                                                                                           jax.devices()],
+                       "jax": jax.__version__},
+           "command": "python benchmarks/planning_frequency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+           "summary": summary, "rows": rows}
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+    with open(args.json, "w") as f:
+        json.dump(out, f, indent=1)
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,211 @@
+"""MPPI: the known optimum of a quadratic problem, bounds, determinism, no recompiles, NaN
+guards, warm-start shift, one XLA program, and samples sharded over two devices."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from taljax import checkpoint as ckpt
+from taljax import models, mppi
+
+H = 8
+DT = 0.1
+R = 0.1          # control weight of the quadratic problem
+GOAL = np.array([0.3, -0.2])
+# MPPI's estimate is a softmax average over random samples: after 40 iterations of 2000
+# samples at a small temperature it lies within a few hundredths of the optimum.
+OPT_TOL = 0.04
+# Two devices reduce the sample axis in another order: float32 round-off only.
+DEVICE_TOL = 1e-5
+
+
+@dataclasses.dataclass(frozen=True)
+class Integrator:
+    """A 2-D single integrator in the model protocol: ``xy += u * dt``."""
+
+    name = "integrator"
+    nan_above: float | None = None   # return NaN when u[0] exceeds this (for the guard test)
+
+    def init(self, key=None):
+        return {}
+
+    def embed_map(self, variables, heights, center):
+        return {"center": center}
+
+    def step(self, variables, ctx, x, u):
+        xn = x.at[:2].add(u * DT)
+        if self.nan_above is not None:
+            xn = jnp.where(u[0] > self.nan_above, jnp.nan, xn)
+        return xn
+
+
+def quad_cost(config, x, u, obs):
+    return jnp.sum(jnp.square(x[:2] - obs.goal)) + R * jnp.sum(jnp.square(u))
+
+
+def no_terminal(config, x, obs):
+    return 0.0
+
+
+def analytic_optimum(x0, goal):
+    """argmin_U sum_t |p_t - g|^2 + R |u_t|^2 with p_t = x0 + dt sum_{s<t} u_s (per axis)."""
+    L = np.tril(np.ones((H, H))) * DT            # p_{t+1} = x0 + L[t] @ u
+    A = L.T @ L + R * np.eye(H)
+    return np.stack([np.linalg.solve(A, L.T @ np.full(H, goal[i] - x0[i])) for i in range(2)], -1)
+
+
+def _obs(xy=(0.0, 0.0), goal=GOAL, n=8):
+    return mppi.observation(np.zeros((n, n)), [0.0, 0.0], [xy[0], xy[1], 0, 0, 0, 0], goal)
+
+
+QCFG = mppi.MPPIConfig(samples=2000, horizon=H, noise_sigma=(0.3, 0.3), temperature=0.02, iterations=40,
+                       running_cost=quad_cost, terminal_cost=no_terminal)
+
+
+def test_converges_to_the_analytic_optimum_of_a_quadratic_problem():
+    want = analytic_optimum(np.zeros(2), GOAL)
+    assert np.abs(want).max() < 1.0  # inside the bounds: the unconstrained optimum is the answer
+    _, _, info = mppi.plan(QCFG, Integrator(), {}, mppi.init_state(QCFG, jax.random.PRNGKey(0)), _obs())
+    assert np.abs(np.asarray(info.sequence) - want).max() < OPT_TOL
+
+
+def test_bounds_hold_with_huge_noise():
+    cfg = dataclasses.replace(QCFG, noise_sigma=(50.0, 50.0), iterations=2, samples=64,
+                              u_min=(-0.3, -0.5), u_max=(0.2, 0.4))
+    state = mppi.MPPIState(jnp.full((H, 2), 7.0), jax.random.PRNGKey(1))   # out-of-bounds warm start
+    u, new, info = mppi.plan(cfg, Integrator(), {}, state, _obs(goal=np.array([5.0, -5.0])))
+    for a in (np.asarray(u)[None], np.asarray(new.nominal), np.asarray(info.controls).reshape(-1, 2)):
+        assert np.all(a >= np.float32(cfg.u_min)) and np.all(a <= np.float32(cfg.u_max))  # float32 bounds
+
+
+def test_deterministic_for_a_key_and_different_for_another():
+    cfg = dataclasses.replace(QCFG, iterations=1, samples=64)
+    a = mppi.plan(cfg, Integrator(), {}, mppi.init_state(cfg, jax.random.PRNGKey(3)), _obs())
+    b = mppi.plan(cfg, Integrator(), {}, mppi.init_state(cfg, jax.random.PRNGKey(3)), _obs())
+    c = mppi.plan(cfg, Integrator(), {}, mppi.init_state(cfg, jax.random.PRNGKey(4)), _obs())
+    assert np.array_equal(np.asarray(a[0]), np.asarray(b[0]))
+    assert not np.array_equal(np.asarray(a[0]), np.asarray(c[0]))
+
+
+def test_warm_start_shift_and_the_noise_free_sample():
+    cfg = dataclasses.replace(QCFG, iterations=1, samples=64)
+    nominal = jnp.linspace(-0.5, 0.5, 2 * H).reshape(H, 2)
+    u, new, info = mppi.plan(cfg, Integrator(), {}, mppi.MPPIState(nominal, jax.random.PRNGKey(0)), _obs())
+    seq = np.asarray(info.sequence)
+    assert np.array_equal(np.asarray(u), seq[0])
+    assert np.array_equal(np.asarray(new.nominal)[:-1], seq[1:])
+    assert np.array_equal(np.asarray(new.nominal)[-1], seq[-1])                  # tail repeats
+    assert np.array_equal(np.asarray(info.controls[0]), np.asarray(nominal))      # sample 0 = nominal
+    zero = dataclasses.replace(cfg, tail="zero")
+    _, new, _ = mppi.plan(zero, Integrator(), {}, mppi.MPPIState(nominal, jax.random.PRNGKey(0)), _obs())
+    assert np.array_equal(np.asarray(new.nominal)[-1], [0.0, 0.0])
+    assert not np.array_equal(np.asarray(new.key), np.asarray(jax.random.PRNGKey(0)))
+
+
+def test_weights_are_a_max_subtracted_softmax():
+    cfg = dataclasses.replace(QCFG, iterations=1, samples=64)
+    _, _, info = mppi.plan(cfg, Integrator(), {}, mppi.init_state(cfg, jax.random.PRNGKey(0)), _obs())
+    s = np.asarray(info.costs, np.float64)
+    w = np.exp(-(s - s.min()) / cfg.temperature)
+    assert np.allclose(np.asarray(info.weights), w / w.sum(), atol=1e-6)
+    assert np.isclose(np.asarray(info.weights).sum(), 1.0, atol=1e-6)
+
+
+def test_nan_samples_do_not_poison_the_control():
+    cfg = dataclasses.replace(QCFG, iterations=3, samples=256, noise_sigma=(0.5, 0.5))
+    u, new, info = mppi.plan(cfg, Integrator(nan_above=0.3), {}, mppi.init_state(cfg, jax.random.PRNGKey(0)), _obs())
+    assert np.any(~np.isfinite(np.asarray(info.costs)))
+    assert np.all(np.isfinite(np.asarray(u))) and np.all(np.isfinite(np.asarray(new.nominal)))
+    assert np.asarray(info.weights)[~np.isfinite(np.asarray(info.costs))].max() == 0.0
+    # Every sample NaN: the nominal is kept.
+    u, _, _ = mppi.plan(cfg, Integrator(nan_above=-2.0), {}, mppi.MPPIState(jnp.full((H, 2), 0.25),
+                                                                             jax.random.PRNGKey(0)), _obs())
+    assert np.allclose(np.asarray(u), 0.25)
+
+
+def _tal():
+    c = ckpt.load_default()
+    return c.model, jax.tree_util.tree_map(jnp.asarray, c.variables)
+
+
+SMALL_TAL = mppi.MPPIConfig(samples=32, horizon=6)
+
+
+def test_new_maps_states_and_goals_do_not_recompile():
+    model, v = _tal()
+    state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    before = None
+    for i in range(4):
+        obs = mppi.observation(rng.normal(0, 0.05, (64, 64)), rng.uniform(-1, 1, 2),
+                               [*rng.uniform(-1, 1, 2), 0.06, 0.0, 0.0, rng.uniform(-3, 3)], rng.uniform(-1, 1, 2))
+        u, state, info = mppi.plan(SMALL_TAL, model, v, state, obs)
+        if before is None:
+            before = mppi.plan._cache_size()
+        assert np.all(np.isfinite(np.asarray(u)))
+    assert mppi.plan._cache_size() == before
+    assert info.rollouts.shape == (32, 6, 6) and info.chosen.shape == (6, 6)
+
+
+def test_the_plan_is_one_xla_program():
+    model, v = _tal()
+    state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
+    obs = mppi.observation(np.zeros((64, 64)), [0, 0], [0, 0, 0.06, 0, 0, 0], [1, 0])
+    text = mppi.plan.lower(SMALL_TAL, model, v, state, obs).as_text()
+    assert text.count("func.func public @main") == 1
+    assert "while" in text                                     # lax.scan over steps
+    assert "callback" not in text                              # no host round trips
+
+
+@pytest.mark.parametrize("name", ["kinematic", "wmvct", "explicit"])
+def test_every_model_plugs_in(name):
+    if name == "kinematic":
+        model = models.kinematic()
+        v = model.init()
+    else:
+        c = ckpt.load(ckpt.default_path(name))
+        model, v = c.model, c.variables
+    obs = mppi.observation(np.zeros((64, 64)), [0, 0], [0, 0, 0.06, 0, 0, 0], [1.0, 0.0])
+    state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
+    for _ in range(3):
+        u, state, info = mppi.plan(SMALL_TAL, model, v, state, obs)
+    # Goal straight ahead on flat ground: drive forward.
+    assert float(u[0]) > 0.2 and np.all(np.isfinite(np.asarray(info.chosen)))
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="u_min < u_max"):
+        mppi.MPPIConfig(u_min=(1.0, -1.0)).validate()
+    with pytest.raises(ValueError, match="odd width"):
+        mppi.MPPIConfig(smoothing=2).validate()
+
+
+_DEVICE_SCRIPT = """
+import sys, jax, jax.numpy as jnp, numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_mppi import Integrator, QCFG, _obs
+import dataclasses
+from taljax import mppi
+cfg = dataclasses.replace(QCFG, iterations=3, samples=256)
+u, st, info = mppi.plan(cfg, Integrator(), {}, mppi.init_state(cfg, jax.random.PRNGKey(5)), _obs())
+print(len(jax.devices()), *np.asarray(info.sequence).ravel().tolist())
+"""
+
+
+def test_two_devices_give_the_same_plan():
+    out = []
+    for n in (1, 2):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}", "JAX_PLATFORMS": "cpu"}
+        r = subprocess.run([sys.executable, "-c", _DEVICE_SCRIPT, os.path.dirname(__file__)], env=env,
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        vals = r.stdout.split()
+        assert int(vals[0]) == n
+        out.append(np.array(vals[1:], float))
+    assert np.abs(out[0] - out[1]).max() < DEVICE_TOL
