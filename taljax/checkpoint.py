@@ -31,7 +31,8 @@ FORMAT_VERSION = 1
 DEFAULT_NAME = "tal_fast.msgpack"
 # The shipped checkpoints, by name (files in taljax/checkpoints/, each with a JSON of the
 # commands that made it and its test metrics).
-SHIPPED = {"tal_fast": "tal_fast.msgpack", "wmvct": "wmvct.msgpack", "explicit": "explicit.msgpack"}
+SHIPPED = {"tal_fast": "tal_fast.msgpack", "wmvct": "wmvct.msgpack", "explicit": "explicit.msgpack",
+           "bc": "bc.msgpack"}
 
 
 class CheckpointError(ValueError):

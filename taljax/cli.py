@@ -96,12 +96,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train TAL (stage 1 tal, then stage 2 kd) or a baseline (wmvct, explicit)")
     tsub = tr.add_subparsers(dest="train_command", required=True, parser_class=_Parser)
     for name, hlp in (("wmvct", "the WMVCT baseline: fitted Ackermann gains and ride height, attitude MLP"),
-                      ("explicit", "the explicit-patch model: TAL's heads on the real footprint patch")):
+                      ("explicit", "the explicit-patch model: TAL's heads on the real footprint patch"),
+                      ("bc", "the behaviour-cloning navigation policy (hindsight goals)")):
         t = tsub.add_parser(name, help=hlp)
         t.add_argument("--data", required=True, help="data set directory (taljax dataset build)")
         t.add_argument("--out", required=True, help="run directory (checkpoint.msgpack, metrics.json)")
-        t.add_argument("--epochs", type=_jobs, default=30 if name == "wmvct" else 60,
-                       help="epochs (default: 30 for wmvct, 60 for explicit)")
+        t.add_argument("--epochs", type=_jobs, default={"wmvct": 30, "explicit": 60, "bc": 30}[name],
+                       help="epochs (default: 30 for wmvct and bc, 60 for explicit)")
         t.add_argument("--lr", type=_positive, default=1e-3, help="peak learning rate (default: 1e-3)")
         t.add_argument("--batch", type=_jobs, default=256, help="transitions per batch (default: 256)")
         t.add_argument("--seed", type=_seed, default=0, help="initialisation and batch order seed")
@@ -124,6 +125,28 @@ def build_parser() -> argparse.ArgumentParser:
         t.add_argument("--seed", type=_seed, default=0, help="initialisation and batch order seed")
         t.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
         t.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    nv = sub.add_parser("navigate", help="closed-loop navigation trials across rock courses")
+    nv.add_argument("--planner", required=True, help="ol, rb, bc, wmvct, tal, tal_reference, mppi_wmvct, "
+                    "mppi_explicit, mppi_kinematic")
+    nv.add_argument("--trials", type=_jobs, default=10, help="number of trials (default: 10)")
+    nv.add_argument("--seed", type=_seed, default=1000, help="first course layout / noise seed (default: 1000)")
+    nv.add_argument("--course", choices=("tricky", "hard"), default="tricky",
+                    help="generated course when no --terrain is given (default: tricky)")
+    nv.add_argument("--terrain", help="a terrain file (.npz, `taljax simulate` writes them) to drive on instead")
+    nv.add_argument("--goal", type=float, nargs=2, metavar=("X", "Y"), help="goal (world x, y) instead of the course's")
+    nv.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                    help="lockstep: the simulation waits for the planner (default); realtime: it does not")
+    nv.add_argument("--compute-scale", type=_positive, default=1.0,
+                    help="realtime: multiply measured planning time (emulate a slower computer)")
+    nv.add_argument("--time-limit", type=_positive, default=60.0, help="seconds per trial (default: 60)")
+    nv.add_argument("--goal-tolerance", type=_positive, default=0.3, help="success radius, m (default: 0.3)")
+    nv.add_argument("--checkpoint", help="model checkpoint for the planner (default: the shipped one)")
+    nv.add_argument("--samples", type=_jobs, default=400, help="MPPI samples (default: 400)")
+    nv.add_argument("--horizon", type=_jobs, default=20, help="MPPI steps (default: 20)")
+    nv.add_argument("--jobs", type=_jobs, default=None, help="processes (default: all cores)")
+    nv.add_argument("--json", help="write the trials to this JSON file")
+    nv.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     mo = sub.add_parser("model", help="inspect models")
     msub = mo.add_subparsers(dest="model_command", required=True, parser_class=_Parser)
@@ -350,6 +373,34 @@ def _train(args) -> int:
     return 0
 
 
+def _navigate(args) -> int:
+    from taljax import checkpoint, navigate
+
+    cfg = navigate.TrialConfig(time_limit_s=args.time_limit, goal_tolerance=args.goal_tolerance, mode=args.mode,
+                               compute_scale=args.compute_scale, level=args.course)
+    try:
+        r = navigate.run_trials(args.planner, args.trials, args.seed, cfg, terrain_path=args.terrain,
+                                checkpoint=args.checkpoint, mppi_kw={"samples": args.samples, "horizon": args.horizon},
+                                jobs=args.jobs, goal=args.goal, show_progress=not args.no_progress)
+    except (navigate.NavigationError, checkpoint.CheckpointError, ValueError) as e:
+        return _fail(str(e))
+    print(f"{'seed':>6} {'outcome':<9}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}{'|pitch| mean/max':>18}"
+          f"{'plan Hz':>9}")
+    for t in r["trials"]:
+        print(f"{t['seed']:>6} {t['outcome']:<9}{t['time_s']:>8.1f}{t['path_length_m']:>8.2f}"
+              f"{t['roll_mean']:>9.3f}/{t['roll_max']:.2f}{t['pitch_mean']:>10.3f}/{t['pitch_max']:.2f}"
+              f"{t['planning_hz']:>9.1f}")
+    ts = f", time {r['time_s_mean']:.1f} +- {r['time_s_std']:.1f} s" if r["time_s_mean"] is not None else ""
+    print(f"{args.planner}: {r['successes']}/{r['n_trials']} successes{ts} ({args.mode}"
+          f"{f', compute x{args.compute_scale:g}' if args.mode == 'realtime' else ''}; {r['wall_s']:.0f} s wall)")
+    if args.json:
+        from taljax._fs import atomic_file
+
+        with atomic_file(args.json, "w") as f:
+            json.dump(r, f, indent=1)
+    return 0
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -363,6 +414,8 @@ def main(argv=None) -> int:
             return _model_info(args)
         if args.command == "train":
             return _train(args)
+        if args.command == "navigate":
+            return _navigate(args)
         if args.command == "dataset":
             return _dataset_build(args) if args.dataset_command == "build" else _dataset_info(args)
     except KeyboardInterrupt:

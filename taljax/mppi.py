@@ -32,7 +32,9 @@ Default cost (``running_cost=None``), per step after it, as the reference TAL pl
 ``goal_weight * (d / d0)^2`` with ``d`` the distance to the goal and ``d0`` the start
 distance (at least ``goal_scale`` m), ``roll_weight * |roll|`` and ``pitch_weight * |pitch|``
 each counted only above ``tilt_threshold`` rad, ``map_weight`` while outside the map (less
-a margin); terminal ``terminal_weight * (d_H / d0)^2``. User costs replace these:
+a margin), ``obstacle_weight`` while the map rises more than ``obstacle_rise`` m from under
+the robot to its bumper (the reference planner's obstacle term: a wall no model is asked
+to drive through; tilt on what *can* be climbed is the model's to predict); terminal ``terminal_weight * (d_H / d0)^2``. User costs replace these:
 ``running_cost(config, x_next [12], u [2], obs) -> []`` and ``terminal_cost(config, x_H, obs)``.
 
 If several devices are visible, the samples are sharded across them (``K`` must divide).
@@ -72,6 +74,9 @@ class MPPIConfig:
     pitch_weight: float = 1.0
     tilt_threshold: float = 0.17                      # rad
     map_weight: float = 100.0
+    obstacle_weight: float = 20.0
+    obstacle_rise: float = 0.1                        # m: a rise ahead the wheels cannot climb
+    obstacle_ahead: float = 0.5                       # m: probe ahead (bumper 0.26 m + room to turn)
     map_length: float = 2.88                          # m: side of the robot-centric map
     map_margin: float = 0.15                          # m
     terminal_weight: float = 5.0
@@ -135,16 +140,30 @@ def observation(heights, center, pose, goal, prev_delta=None) -> Observation:
                        initial_state(pose, prev_delta), jnp.asarray(goal, jnp.float32))
 
 
+def obstacle_rise(config: MPPIConfig, x, obs: Observation):
+    """Map rise (m) from under the pose ``x`` to ``obstacle_ahead`` in front of it (the
+    highest of three points across the bumper): a wall the wheels cannot climb."""
+    from taljax.patches import map_height
+
+    res = config.map_length / obs.heights.shape[0]
+    c, s = jnp.cos(x[5]), jnp.sin(x[5])
+    lat = jnp.array([-0.1, 0.0, 0.1])
+    pts = x[:2] + config.obstacle_ahead * jnp.stack([c, s]) + lat[:, None] * jnp.stack([-s, c]) - obs.center
+    under = map_height(obs.heights, res, x[:2] - obs.center)
+    return jnp.max(map_height(obs.heights, res, pts)) - under
+
+
 def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):
     d = jnp.linalg.norm(x[:2] - obs.goal)
     roll, pitch = jnp.abs(x[3]), jnp.abs(x[4])
     half = config.map_length / 2 - config.map_margin
     rel = jnp.abs(x[:2] - obs.center)
     outside = jnp.any(rel > half)
+    blocked = obstacle_rise(config, x, obs) > config.obstacle_rise
     return (config.goal_weight * jnp.square(d / d0)
             + config.roll_weight * jnp.where(roll > config.tilt_threshold, roll, 0.0)
             + config.pitch_weight * jnp.where(pitch > config.tilt_threshold, pitch, 0.0)
-            + config.map_weight * outside)
+            + config.map_weight * outside + config.obstacle_weight * blocked)
 
 
 def default_terminal_cost(config: MPPIConfig, x, obs: Observation, d0):

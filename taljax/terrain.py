@@ -204,22 +204,7 @@ def rocks(seed: int, size=WORLD_SIZE, resolution=DEFAULT_RESOLUTION,
         height = min(2.0 * a * rng.uniform(0.25, 0.9), 0.35)
         p = rng.choice([1.6, 2.0, 3.0, 5.0], p=[0.25, 0.35, 0.25, 0.15])  # 5: steep faces
         tilt = rng.normal(0.0, 0.35) if rng.uniform() < 0.5 else 0.0  # slanted top, m/m
-        i0 = max(int((cx - a - origin[0]) / resolution), 0)
-        i1 = min(int((cx + a - origin[0]) / resolution) + 2, nx)
-        j0 = max(int((cy - a - origin[1]) / resolution), 0)
-        j1 = min(int((cy + a - origin[1]) / resolution) + 2, ny)
-        X, Y = np.meshgrid(xs[i0:i1] - cx, ys[j0:j1] - cy, indexing="ij")
-        u = np.cos(theta) * X + np.sin(theta) * Y
-        v = -np.sin(theta) * X + np.cos(theta) * Y
-        rr = (np.abs(u / a) ** p + np.abs(v / b) ** p) ** (1.0 / p)
-        inside = rr < 1.0
-        if not inside.any():
-            continue
-        prof = height * np.clip(1.0 - rr ** p, 0.0, None) ** (1.0 / p) + tilt * u
-        prof = np.clip(prof, 0.0, None)
-        patch = h[i0:i1, j0:j1]
-        base = np.percentile(patch[inside], 35)  # rests on what is under it
-        patch[:] = np.where(inside, np.maximum(patch, base + prof), patch)
+        _place_rock(h, xs, ys, origin, resolution, cx, cy, a, b, theta, height, p, tilt)
 
     # Cap piles, and soften single-cell spikes that no real rock has.
     h = np.minimum(h, max_height)
@@ -227,6 +212,75 @@ def rocks(seed: int, size=WORLD_SIZE, resolution=DEFAULT_RESOLUTION,
     return Terrain(h.astype(np.float32), resolution, origin, kind="rocks", seed=int(seed),
                    params={"size": list(size), "testbed": [-bx, bx, -by, by],
                            "max_height": max_height, "n_rocks": n_rocks})
+
+
+def _place_rock(h, xs, ys, origin, resolution, cx, cy, a, b, theta, height, p, tilt) -> None:
+    """Add one super-ellipsoid rock (semi-axes ``a``, ``b``, exponent ``p``, top slanted by
+    ``tilt`` m/m along its long axis) resting on what lies beneath it, in place."""
+    nx, ny = h.shape
+    i0 = max(int((cx - a - origin[0]) / resolution), 0)
+    i1 = min(int((cx + a - origin[0]) / resolution) + 2, nx)
+    j0 = max(int((cy - a - origin[1]) / resolution), 0)
+    j1 = min(int((cy + a - origin[1]) / resolution) + 2, ny)
+    X, Y = np.meshgrid(xs[i0:i1] - cx, ys[j0:j1] - cy, indexing="ij")
+    u = np.cos(theta) * X + np.sin(theta) * Y
+    v = -np.sin(theta) * X + np.cos(theta) * Y
+    rr = (np.abs(u / a) ** p + np.abs(v / b) ** p) ** (1.0 / p)
+    inside = rr < 1.0
+    if not inside.any():
+        return
+    prof = height * np.clip(1.0 - rr ** p, 0.0, None) ** (1.0 / p) + tilt * u
+    prof = np.clip(prof, 0.0, None)
+    patch = h[i0:i1, j0:j1]
+    base = np.percentile(patch[inside], 35)  # rests on what is under it
+    patch[:] = np.where(inside, np.maximum(patch, base + prof), patch)
+
+
+COURSES = ("tricky", "hard")
+
+
+def course(seed: int, level: str = "tricky", size=WORLD_SIZE, resolution=DEFAULT_RESOLUTION) -> Terrain:
+    """A navigation course: the testbed with a crawlable rock field and "tricky corners".
+
+    The start lies before the testbed and the goal beyond it, both on the centre line
+    ``y = 0`` (``params["start"]``, ``params["goal"]``: world x, y, yaw). Along that direct
+    line sit big steep or slanted rocks (high roll, rollover or getting stuck when driven
+    over), each leaving a careful line beside it through the low field.
+
+    * ``tricky``: 80 rounded field rocks up to 0.06 m (crawlable: the tyres are 6 cm in
+      radius), 3 corner rocks 0.26-0.34 m high with steep faces and slanted tops;
+    * ``hard``: 160 field rocks up to 0.09 m, some box-like, 5 corner rocks 0.32-0.42 m
+      high, more slanted and wider (narrower careful lines).
+    """
+    if level not in COURSES:
+        raise TerrainError(f"unknown course level {level!r}; choose from {', '.join(COURSES)}")
+    hard = level == "hard"
+    rng = np.random.default_rng([seed, 7919 if hard else 7907])
+    nx, ny, origin = _grid(size, resolution)
+    h = np.zeros((nx, ny), np.float64)
+    xs = origin[0] + resolution * np.arange(nx)
+    ys = origin[1] + resolution * np.arange(ny)
+    bx, by = TESTBED_SIZE[0] / 2, TESTBED_SIZE[1] / 2
+    n_field, field_h, shapes = (160, 0.09, [1.6, 2.0, 3.0]) if hard else (80, 0.06, [1.6, 2.0])
+    for _ in range(n_field):
+        a = rng.uniform(0.04, 0.13)
+        _place_rock(h, xs, ys, origin, resolution, rng.uniform(-bx + a, bx - a), rng.uniform(-by + a, by - a), a,
+                    a * rng.uniform(0.6, 1.0), rng.uniform(0, np.pi), min(field_h, 2 * a * rng.uniform(0.3, 0.8)),
+                    rng.choice(shapes), 0.0)
+    n_corner = 5 if hard else 3
+    xc = np.linspace(-bx + 0.55, bx - 0.55, n_corner) + rng.uniform(-0.12, 0.12, n_corner)
+    for x in xc:
+        a = rng.uniform(0.22, 0.3) if hard else rng.uniform(0.18, 0.24)
+        height = rng.uniform(0.32, 0.42) if hard else rng.uniform(0.26, 0.34)
+        tilt = rng.choice([-1, 1]) * (rng.uniform(0.4, 0.7) if hard else rng.uniform(0.25, 0.5))
+        _place_rock(h, xs, ys, origin, resolution, x, rng.uniform(-0.08, 0.08), a, a * rng.uniform(0.8, 1.0),
+                    rng.uniform(0, np.pi), height, 5.0, tilt)
+    h = _box_blur(h, 1)
+    start = [-bx - 0.9, 0.0, 0.0]
+    goal = [bx + 0.9, 0.0]
+    return Terrain(h.astype(np.float32), resolution, origin, kind=level, seed=int(seed),
+                   params={"size": list(size), "testbed": [-bx, bx, -by, by], "start": start, "goal": goal,
+                           "corners": [float(x) for x in xc]})
 
 
 def _box_blur(h, r):
@@ -257,9 +311,11 @@ def slope(angle: float, axis: str = "y", size=(6.0, 3.0), resolution=DEFAULT_RES
 
 
 def make(kind: str, seed: int = 0, **kw) -> Terrain:
-    """Generator by name (the CLI's ``--terrain``)."""
+    """Generator by name (the CLI's ``--terrain``; ``tricky`` / ``hard``: navigation courses)."""
     if kind == "rocks":
         return rocks(seed, **kw)
+    if kind in COURSES:
+        return course(seed, kind, **kw)
     if kind == "planar":
         return planar(**kw)
     raise TerrainError(f"unknown terrain {kind!r}; choose from {', '.join(KINDS)}")

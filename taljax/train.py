@@ -462,7 +462,7 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
 # ---------------------------------------------------------------------------------------
 # Baselines: the WMVCT model and the explicit-patch model
 
-BASELINES = ("wmvct", "explicit")
+BASELINES = ("wmvct", "explicit", "bc")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -519,8 +519,37 @@ def transition_inputs(view: DatasetView, resolution: float, patch_shape, chunk: 
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
+def bc_examples(model, view: DatasetView, chunk: int = 2048) -> dict[str, np.ndarray]:
+    """Behaviour-cloning examples with hindsight goals: from every tick with
+    ``goal_ticks`` more in its block, the pose that many ticks later is the goal and the
+    recorded command the target. Returns ``features [N, F]`` and ``control [N, 2]``."""
+    a = view.ds.arrays
+    k = model.config.goal_ticks
+    starts = view.sequence_starts(k)
+    pose_all = np.asarray(a["tick_pose"])
+    has_prev = np.zeros(len(pose_all), bool)
+    has_prev[np.asarray(a["trans_tick"])] = np.asarray(a["trans_has_prev"])
+    feat = jax.jit(jax.vmap(model.features))
+    out = []
+    for c in range(0, len(starts), chunk):
+        s = starts[c:c + chunk]
+        n = len(s)
+        mi = np.asarray(a["tick_map"][s])
+        h = np.asarray(a["map_heights"][np.sort(mi)])[np.argsort(np.argsort(mi))].astype(np.float32)
+        pose = pose_all[s]
+        prev = geometry.heading_delta(np.where(has_prev[s][:, None], pose_all[np.maximum(s - 1, 0)], pose), pose)
+        args = [h, np.asarray(a["map_center"][mi]), pose, prev, pose_all[s + k, :2]]
+        args = [jnp.asarray(_pad_rows(np.asarray(x, np.float32), chunk)) for x in args]
+        out.append(np.asarray(feat(*args))[:n])
+    if not out:
+        raise TrainError(f"no {k}-tick sequences in the {view.split} split for behaviour cloning")
+    return {"features": np.concatenate(out), "control": np.asarray(a["tick_control"][starts], np.float32)}
+
+
 def _baseline_loss(model, params, variables, batch):
     v = {**variables, "params": params}
+    if model.name == "bc":
+        return jnp.mean(jnp.square(model.apply(v, batch["features"]) - batch["control"]))
     if model.name == "wmvct":
         roll, pitch = model.attitude(v, batch["patch"])
         return jnp.mean(jnp.square(roll - batch["target"][:, 0]) + jnp.square(pitch - batch["target"][:, 1]))
@@ -563,7 +592,7 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
     from tqdm import tqdm
 
     from taljax import evaluation
-    from taljax.models import explicit, wmvct
+    from taljax.models import bc, explicit, wmvct
 
     if kind not in BASELINES:
         raise TrainError(f"unknown baseline {kind!r}; choose from {', '.join(BASELINES)}")
@@ -575,16 +604,22 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
     if kind == "wmvct":
         config = wmvct.WMVCTConfig(dc.map_cells, dc.map_length, shape)
         model = wmvct.WMVCT(config)
+    elif kind == "bc":
+        config = bc.BCConfig(dc.map_cells, dc.map_length)
+        model = bc.BCPolicy(config)
     else:
         config = explicit.ExplicitConfig(dc.map_cells, dc.map_length, shape)
         model = explicit.ExplicitPatch(config)
     res = dc.map_length / dc.map_cells
-    inp = transition_inputs(ds.train, res, shape)
-    if len(inp["pose"]) < cfg.batch_size:
-        raise TrainError(f"the train split is smaller than one batch ({len(inp['pose'])} transitions)")
+    inp = transition_inputs(ds.train, res, shape) if kind != "bc" else bc_examples(model, ds.train)
+    n_have = len(inp["control"])
+    if n_have < cfg.batch_size:
+        raise TrainError(f"the train split is smaller than one batch ({n_have} examples)")
     variables = jax.tree_util.tree_map(jnp.asarray, model.init(jax.random.PRNGKey(cfg.seed)))
     meta: dict[str, Any] = {"stage": kind}
-    if kind == "wmvct":
+    if kind == "bc":
+        pass
+    elif kind == "wmvct":
         gains = wmvct.fit_ackermann(inp["pose"], inp["pose_next"], inp["control"])
         gains["ride"] = float(np.mean(inp["pose_next"][:, 2] - inp["ground_next"]))
         rel = inp["patch_next"] - inp["patch_next"].mean(axis=(1, 2), keepdims=True)
@@ -594,8 +629,8 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
     else:
         variables["norm"] = {**tal.norm_from_stats(ds.stats), **residual_stats(ds.train)}
     variables = jax.tree_util.tree_map(jnp.asarray, variables)
-    arrays = _baseline_arrays(model, inp, variables["norm"])
-    n = len(arrays["target"])
+    arrays = inp if kind == "bc" else _baseline_arrays(model, inp, variables["norm"])
+    n = len(next(iter(arrays.values())))
     per_epoch = n // cfg.batch_size
     total = cfg.epochs * per_epoch
     params = variables["params"]
@@ -615,9 +650,15 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
                 raise NonFiniteLoss(f"loss became {loss} in epoch {epoch + 1}; stopped before any checkpoint")
             bar.set_postfix(loss=f"{loss:.4f}")
     variables = {**fixed, "params": params}
-    pred, true = evaluation.one_step(model, variables, ds.test)
-    err = evaluation.pose_errors(pred, true)
-    ev = {"transitions": int(len(err)), "mae": {d: float(err[:, i].mean()) for i, d in enumerate(DOFS)}}
+    if kind == "bc":
+        ex = bc_examples(model, ds.test)
+        err = np.abs(np.asarray(model.apply(variables, jnp.asarray(ex["features"]))) - ex["control"])
+        ev = {"examples": int(len(err)), "mae": {"throttle": float(err[:, 0].mean()),
+                                                  "steering": float(err[:, 1].mean())}}
+    else:
+        pred, true = evaluation.one_step(model, variables, ds.test)
+        err = evaluation.pose_errors(pred, true)
+        ev = {"transitions": int(len(err)), "mae": {d: float(err[:, i].mean()) for i, d in enumerate(DOFS)}}
     os.makedirs(out, exist_ok=True)
     ck_path = os.path.join(out, "checkpoint.msgpack")
     provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],

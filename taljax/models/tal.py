@@ -273,6 +273,7 @@ class TAL:
     """
 
     config: TALConfig
+    name = "tal"
 
     def __post_init__(self):
         self.config.validate()

@@ -1,0 +1,282 @@
+"""Closed-loop navigation trials: a planner drives the simulated robot across a rock course.
+
+A trial: the robot starts before the testbed, the goal lies beyond it
+(:func:`taljax.terrain.course`, or any terrain file with a start and goal). Every 0.1 s the
+planner gets a :class:`taljax.planners.NavObservation` (odometry pose, the last increment,
+the latest 5 Hz elevation map from :class:`taljax.sim.perception.ElevationMapper`) and
+returns a command. Outcomes:
+
+* ``success``: within ``goal_tolerance`` m of the goal before ``time_limit_s``;
+* ``rollover``: |roll| or |pitch| beyond 75 degrees for 0.5 s (:class:`taljax.sim.driver.MonitorConfig`);
+* ``stuck``: less than 5 cm of progress in 5 s (same monitor as the data collection);
+* ``timeout``: none of these by the time limit (or the robot left the terrain grid upright;
+  leaving it tumbling is a rollover).
+
+Timing modes:
+
+* ``lockstep`` (default): the simulation waits for the planner; each command acts for 0.1 s.
+* ``realtime``: the simulation runs on while the planner computes; a command takes effect
+  only after the measured planning time times ``compute_scale`` (emulating a slower
+  onboard computer), and the next plan starts from the state at that moment. A planner
+  faster than the 10 Hz control rate waits for the next tick.
+
+Trials are seeded: trial ``i`` of ``run_trials(seed=s)`` drives course layout ``s + i`` with
+sensor noise and MPPI keys from the same number. Lockstep trials are reproducible
+exactly; realtime trials depend on measured compute times.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing as mp
+import os
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+
+from taljax import geometry
+from taljax import terrain as T
+from taljax.sim.driver import Monitor, MonitorConfig
+from taljax.sim.perception import ElevationMapper, MapConfig
+from taljax.sim.world import Simulator
+
+MODES = ("lockstep", "realtime")
+OUTCOMES = ("success", "rollover", "stuck", "timeout")
+TICK = 0.1  # s: the control period
+
+
+class NavigationError(ValueError):
+    """Bad trial input (terrain, goal, mode), with the reason."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialConfig:
+    time_limit_s: float = 60.0
+    goal_tolerance: float = 0.3
+    mode: str = "lockstep"
+    compute_scale: float = 1.0
+    level: str = "tricky"                  # course generator when no terrain file is given
+    map: MapConfig = MapConfig()
+    monitor: MonitorConfig = MonitorConfig()
+    record_plans: bool = False             # keep every plan's chosen trajectory (for pictures)
+
+    def validate(self) -> None:
+        if self.mode not in MODES:
+            raise NavigationError(f"unknown mode {self.mode!r}; choose from {', '.join(MODES)}")
+        if not (self.time_limit_s > 0 and self.goal_tolerance > 0 and self.compute_scale > 0):
+            raise NavigationError("time limit, goal tolerance and compute scale must be positive")
+        if self.level not in T.COURSES:
+            raise NavigationError(f"unknown course {self.level!r}; choose from {', '.join(T.COURSES)}")
+
+
+def start_and_goal(ter: T.Terrain, goal=None) -> tuple[np.ndarray, np.ndarray]:
+    """Start ``(x, y, yaw)`` and goal ``(x, y)``: the terrain's own, else before and beyond its
+    testbed (or its x extent) on the centre line; a given ``goal`` must lie on the terrain."""
+    x0, x1, y0, y1 = ter.extent
+    p = ter.params or {}
+    if "start" in p:
+        start = np.asarray(p["start"], float)
+    elif "testbed" in p:
+        start = np.array([p["testbed"][0] - 0.9, 0.5 * (p["testbed"][2] + p["testbed"][3]), 0.0])
+    else:
+        start = np.array([x0 + 1.0, 0.5 * (y0 + y1), 0.0])
+    if goal is None:
+        if "goal" in p:
+            goal = p["goal"]
+        elif "testbed" in p:
+            goal = [p["testbed"][1] + 0.9, start[1]]
+        else:
+            goal = [x1 - 1.0, start[1]]
+    goal = np.asarray(goal, float)
+    margin = 0.3
+    if not (x0 + margin <= goal[0] <= x1 - margin and y0 + margin <= goal[1] <= y1 - margin):
+        raise NavigationError(f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is outside the terrain "
+                              f"(x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f}, less {margin} m)")
+    if not (x0 + margin <= start[0] <= x1 - margin and y0 + margin <= start[1] <= y1 - margin):
+        raise NavigationError(f"start ({start[0]:.2f}, {start[1]:.2f}) is outside the terrain")
+    start[2] = math.atan2(goal[1] - start[1], goal[0] - start[0]) if "start" not in p else start[2]
+    return start, goal
+
+
+def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig(), goal=None) -> dict[str, Any]:
+    """Drive one trial; returns its record (outcome, time, path, attitude, planning rate)."""
+    from taljax.planners import NavObservation
+
+    cfg.validate()
+    start, goal = start_and_goal(ter, goal)
+    sim = Simulator(ter)
+    sim.reset(start[0], start[1], start[2])
+    mapper = ElevationMapper(ter, cfg.map, np.random.default_rng([seed, 17]))
+    monitor = Monitor(cfg.monitor)
+    state = sim.state()
+    pose = state.pose.copy()
+    t0 = sim.time
+    emap = mapper.observe(pose, 0.0)
+    obs = NavObservation(0.0, pose, geometry.heading_delta(pose, pose), emap, goal)
+    # Compile and warm up outside the clock: compile time is not planning time.
+    planner.reset(goal, seed)
+    planner.act(obs)
+    planner.reset(goal, seed)
+    monitor.reset(0.0)
+    map_period = 1.0 / cfg.map.rate_hz
+    clock = {"next_tick": TICK, "next_map": map_period, "emap": emap, "outcome": None, "reason": ""}
+    poses, times, compute, plans = [pose.copy()], [0.0], [], []
+    eps = 0.5 * sim.timestep
+
+    def on_tick(t, p):
+        """Bookkeeping at a control-tick boundary: map, record, monitor, end conditions."""
+        if t >= clock["next_map"] - eps:
+            clock["emap"] = mapper.observe(p, t)
+            clock["next_map"] += map_period
+        poses.append(p.copy())
+        times.append(t)
+        ev = monitor.update(t, p)
+        if not sim.is_finite():
+            clock["outcome"], clock["reason"] = "rollover", "simulation diverged"
+        elif ev is not None:
+            clock["outcome"] = ev
+        elif math.hypot(p[0] - goal[0], p[1] - goal[1]) <= cfg.goal_tolerance:
+            clock["outcome"] = "success"
+        elif not sim.in_bounds(0.3):
+            tumbling = max(abs(p[3]), abs(p[4])) > cfg.monitor.rollover_angle
+            clock["outcome"] = "rollover" if tumbling else "timeout"
+            clock["reason"] = "left the terrain" + (" tumbling" if tumbling else "")
+        elif t >= cfg.time_limit_s - eps:
+            clock["outcome"], clock["reason"] = "timeout", "time limit"
+
+    def advance(seconds):
+        """Run the simulation ``seconds`` on, handling every tick boundary crossed."""
+        end = sim.time - t0 + seconds
+        while clock["outcome"] is None and sim.time - t0 < end - eps:
+            now = sim.time - t0
+            sim.step_seconds(min(end, clock["next_tick"]) - now)
+            now = sim.time - t0
+            if now >= clock["next_tick"] - eps:
+                on_tick(now, sim.state().pose)
+                clock["next_tick"] += TICK
+
+    while clock["outcome"] is None:
+        p = sim.state().pose
+        prev = poses[-2] if len(poses) > 1 else p
+        obs = NavObservation(sim.time - t0, p, geometry.heading_delta(prev, poses[-1]), clock["emap"], goal)
+        c0 = time.perf_counter()
+        u = np.asarray(planner.act(obs), float)
+        dt_plan = time.perf_counter() - c0
+        compute.append(dt_plan)
+        if cfg.record_plans and hasattr(getattr(planner, "last_plan", None), "chosen"):
+            plans.append(np.asarray(planner.last_plan.chosen)[:, :3])
+        if cfg.mode == "lockstep":
+            sim.set_control(*u)
+            advance(TICK)
+            continue
+        # Realtime: the old command acts while the planner computes.
+        delay = dt_plan * cfg.compute_scale
+        advance(delay)
+        sim.set_control(*u)
+        # A planner faster than the control rate waits for the next tick.
+        wait = clock["next_tick"] - (sim.time - t0)
+        if delay < TICK and wait > eps:
+            advance(wait)
+    outcome, reason = clock["outcome"], clock["reason"]
+    P = np.asarray(poses)
+    seg = np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1)
+    roll, pitch = np.abs(P[:, 3]), np.abs(P[:, 4])
+    med = statistics.median(compute) if compute else float("nan")
+    eff = cfg.compute_scale * med if cfg.mode == "realtime" else med
+    rec = {"seed": int(seed), "outcome": outcome, "reason": reason, "time_s": float(times[-1]),
+           "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, :2] - goal))),
+           "roll_mean": float(roll.mean()), "roll_max": float(roll.max()), "pitch_mean": float(pitch.mean()),
+           "pitch_max": float(pitch.max()), "plans": len(compute), "compute_ms_median": med * 1e3,
+           "planning_hz": float(1.0 / max(eff, 1e-9)),
+           "control_hz": float(min(1.0 / TICK, 1.0 / max(eff, 1e-9))) if cfg.mode == "realtime" else 1.0 / TICK,
+           "start": start.tolist(), "goal": goal.tolist(), "path": P[:, :3].round(4).tolist()}
+    if cfg.record_plans:
+        rec["plans_xyz"] = [p.round(4).tolist() for p in plans]
+    return rec
+
+
+# ---------------------------------------------------------------------------------------
+# Many trials, on both cores
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(threads: int):
+    # One XLA thread pool per process, sized to its share of the cores.
+    os.environ.setdefault("XLA_FLAGS", f"--xla_cpu_multi_thread_eigen={'true' if threads > 1 else 'false'} "
+                                       f"intra_op_parallelism_threads={threads}")
+
+
+def _trial_job(args):
+    name, checkpoint, mppi_kw, terrain_path, seed, cfg, goal = args
+    from taljax import mppi, planners
+
+    key = (name, checkpoint, tuple(sorted(mppi_kw.items())))
+    if _WORKER.get("key") != key:
+        _WORKER["planner"] = planners.make(name, checkpoint, mppi.MPPIConfig(**mppi_kw))
+        _WORKER["key"] = key
+    ter = T.Terrain.load(terrain_path) if terrain_path else T.course(seed, cfg.level)
+    return run_trial(_WORKER["planner"], ter, seed, cfg, goal)
+
+
+def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
+               terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
+               jobs: int | None = None, goal=None, show_progress: bool = True) -> dict[str, Any]:
+    """``trials`` trials of one planner (layouts ``seed .. seed + trials - 1``) on ``jobs``
+    processes; returns ``{"planner", "successes", "trials": [...], ...}``."""
+    from tqdm import tqdm
+
+    from taljax import planners
+
+    cfg.validate()
+    if planner not in planners.PLANNERS:
+        raise NavigationError(f"unknown planner {planner!r}; choose from {', '.join(planners.PLANNERS)}")
+    if trials < 1:
+        raise NavigationError("trials must be >= 1")
+    if terrain_path is not None:
+        try:
+            ter = T.Terrain.load(terrain_path)
+        except (OSError, T.TerrainError, ValueError) as e:
+            raise NavigationError(f"{terrain_path}: cannot load the terrain ({e})") from None
+        start_and_goal(ter, goal)
+    else:
+        start_and_goal(T.course(seed, cfg.level), goal)
+    planners.make(planner, checkpoint) if planner == "tal_reference" else None  # fails early without one
+    jobs = max(1, min(jobs or os.cpu_count() or 1, trials))
+    # Realtime trials measure compute time: give each its own core.
+    args = [(planner, checkpoint, mppi_kw or {}, terrain_path, seed + i, cfg, goal) for i in range(trials)]
+    t0 = time.perf_counter()
+    results = []
+    bar = tqdm(total=trials, unit="trial", desc=f"navigate {planner}", disable=not show_progress)
+    if jobs == 1:
+        _init_worker(os.cpu_count() or 1)
+        for a in args:
+            results.append(_trial_job(a))
+            bar.update()
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(jobs, initializer=_init_worker, initargs=(max(1, (os.cpu_count() or 1) // jobs),)) as pool:
+            try:
+                for r in pool.imap(_trial_job, args):
+                    results.append(r)
+                    bar.update()
+            except KeyboardInterrupt:
+                pool.terminate()
+                raise
+    bar.close()
+    ok = [r for r in results if r["outcome"] == "success"]
+    times = [r["time_s"] for r in ok]
+    return {"planner": planner, "mode": cfg.mode, "compute_scale": cfg.compute_scale, "level": cfg.level,
+            "terrain": terrain_path, "seed": seed, "successes": len(ok), "n_trials": trials,
+            "outcomes": {o: sum(r["outcome"] == o for r in results) for o in OUTCOMES},
+            "time_s_mean": float(np.mean(times)) if times else None,
+            "time_s_std": float(np.std(times)) if times else None,
+            "roll_mean": float(np.mean([r["roll_mean"] for r in results])),
+            "pitch_mean": float(np.mean([r["pitch_mean"] for r in results])),
+            "roll_max": float(np.max([r["roll_max"] for r in results])),
+            "pitch_max": float(np.max([r["pitch_max"] for r in results])),
+            "planning_hz_median": float(np.median([r["planning_hz"] for r in results])),
+            "wall_s": time.perf_counter() - t0, "trials": results}

@@ -1,0 +1,263 @@
+"""Navigation planners behind one interface, from open loop to TAL-MPPI.
+
+Every planner has ``name``, ``reset(goal, seed)``, ``act(obs) -> control [2]`` (throttle,
+steering in [-1, 1]) and ``last_plan`` (what the view draws: for MPPI the
+:class:`taljax.mppi.PlanInfo`, for WMVCT the scored arcs; None otherwise). The observation
+(:class:`NavObservation`) is what the robot has: odometry pose, the increment over the last
+0.1 s, the latest elevation map (NaN = unknown) and the goal.
+
+* ``ol``: open loop: constant throttle, the steering that the initial heading error asks for.
+* ``rb``: rule based (Verti-Wheelers style): steer toward the goal; above a roll or pitch
+  threshold slow down and steer away from the tilt.
+* ``bc``: behaviour cloning (:mod:`taljax.models.bc`).
+* ``wmvct``: the WMVCT planner: 11 arcs of 5 steps of 0.2 m scored with the WMVCT model
+  (roll, pitch above 10 degrees, elevation change, steps too high to climb, leaving the
+  map, goal distance); the best arc is tracked by heading control at a constant low
+  throttle, replanning at 5 Hz.
+* ``tal`` (fast), ``tal_reference``, ``mppi_wmvct``, ``mppi_explicit``, ``mppi_kinematic``:
+  MPPI (:mod:`taljax.mppi`) with that model.
+
+Jit boundaries: :func:`taljax.mppi.plan`, :func:`score_arcs` and :func:`bc_control`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from taljax import checkpoint as ckpt
+from taljax import geometry, models, mppi, patches
+from taljax.dataset import fill_nearest
+from taljax.terrain import ElevationMap
+
+PLANNERS = ("ol", "rb", "bc", "wmvct", "tal", "tal_reference", "mppi_wmvct", "mppi_explicit", "mppi_kinematic")
+
+
+@dataclasses.dataclass
+class NavObservation:
+    time: float                 # s since the start of the trial
+    pose: np.ndarray            # [6] world pose (odometry)
+    prev_delta: np.ndarray      # [6] increment over the last 0.1 s (heading-delta form)
+    emap: ElevationMap          # robot-centric map, NaN where unknown
+    goal: np.ndarray            # [2] world x, y
+
+
+def filled_map(emap: ElevationMap, pose: np.ndarray, ride: float = 0.06) -> np.ndarray:
+    """The map with unknown cells filled by the nearest known one (the data sets' rule);
+    all unknown: flat at the ground under the robot."""
+    h = np.asarray(emap.heights, np.float32)
+    if not np.isfinite(h).any():
+        return np.full(h.shape, pose[2] - ride, np.float32)
+    return fill_nearest(h)[0].astype(np.float32)
+
+
+def _heading_error(pose, goal) -> float:
+    return float(geometry.wrap_angle(math.atan2(goal[1] - pose[1], goal[0] - pose[0]) - pose[5]))
+
+
+class OpenLoop:
+    name = "ol"
+    last_plan = None
+
+    def __init__(self, throttle: float = 0.5, gain: float = 1.5):
+        self.throttle, self.gain = throttle, gain
+        self._steer = None
+
+    def reset(self, goal, seed: int = 0):
+        self.goal, self._steer = np.asarray(goal, float), None
+
+    def act(self, obs: NavObservation):
+        if self._steer is None:
+            self._steer = float(np.clip(self.gain * _heading_error(obs.pose, obs.goal), -1, 1))
+        return np.array([self.throttle, self._steer])
+
+
+class RuleBased:
+    """Steer to the goal; react to tilt (positive roll raises the left side: steer right)."""
+
+    name = "rb"
+    last_plan = None
+
+    def __init__(self, throttle: float = 0.5, slow: float = 0.3, gain: float = 1.5,
+                 roll_limit: float = math.radians(20), pitch_limit: float = math.radians(20)):
+        self.throttle, self.slow, self.gain = throttle, slow, gain
+        self.roll_limit, self.pitch_limit = roll_limit, pitch_limit
+
+    def reset(self, goal, seed: int = 0):
+        self.goal = np.asarray(goal, float)
+
+    def act(self, obs: NavObservation):
+        roll, pitch = obs.pose[3], obs.pose[4]
+        steer = float(np.clip(self.gain * _heading_error(obs.pose, obs.goal), -1, 1))
+        throttle = self.throttle
+        if abs(roll) > self.roll_limit:
+            throttle, steer = self.slow, -math.copysign(0.8, roll)
+        elif abs(pitch) > self.pitch_limit:
+            throttle = self.slow
+        return np.array([throttle, steer])
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def bc_control(model, variables, heights, center, pose, prev_delta, goal):
+    return model.apply(variables, model.features(heights, center, pose, prev_delta, goal))
+
+
+class BehaviourCloning:
+    name = "bc"
+    last_plan = None
+
+    def __init__(self, model, variables):
+        self.model, self.variables = model, jax.tree_util.tree_map(jnp.asarray, variables)
+
+    def reset(self, goal, seed: int = 0):
+        self.goal = np.asarray(goal, float)
+
+    def act(self, obs: NavObservation):
+        h = filled_map(obs.emap, obs.pose)
+        u = bc_control(self.model, self.variables, jnp.asarray(h), jnp.asarray(obs.emap.center, jnp.float32),
+                       jnp.asarray(obs.pose, jnp.float32), jnp.asarray(obs.prev_delta, jnp.float32),
+                       jnp.asarray(obs.goal, jnp.float32))
+        return np.asarray(u, np.float64)
+
+
+@dataclasses.dataclass(frozen=True)
+class ArcConfig:
+    """The WMVCT planner's arcs and cost (static)."""
+
+    n_arcs: int = 11
+    steps: int = 5
+    step_length: float = 0.2            # m
+    tilt_limit: float = math.radians(10)
+    tilt_weight: float = 10.0
+    elevation_weight: float = 2.0       # per metre of |dz| along the arc
+    climb_limit: float = 0.12           # m: a rise per step beyond this gets the robot stuck
+    stuck_weight: float = 50.0
+    map_weight: float = 100.0
+    map_margin: float = 0.15
+    goal_weight: float = 4.0
+    throttle: float = 0.45
+    heading_gain: float = 2.0
+    replan_ticks: int = 2               # 5 Hz at the 10 Hz control rate
+
+
+@functools.partial(jax.jit, static_argnames=("model", "cfg"))
+def score_arcs(model, variables, heights, center, pose, goal, cfg: ArcConfig):
+    """Poses ``[A, S, 6]`` along the arcs and their costs ``[A]`` (the WMVCT planner's core)."""
+    g = variables["gains"]
+    steer = jnp.linspace(-1.0, 1.0, cfg.n_arcs)
+    kappa = jnp.where(steer >= 0, g["k_left"], g["k_right"]) * steer                  # [A] 1/m
+    s = cfg.step_length * jnp.arange(1, cfg.steps + 1)                                # [S] arc length
+    dyaw = kappa[:, None] * s[None, :]
+    safe = jnp.where(jnp.abs(kappa) < 1e-6, 1e-6, kappa)[:, None]
+    fwd = jnp.where(jnp.abs(kappa[:, None]) < 1e-6, s[None, :], jnp.sin(dyaw) / safe)
+    left = jnp.where(jnp.abs(kappa[:, None]) < 1e-6, 0.0, (1 - jnp.cos(dyaw)) / safe)
+    c, sn = jnp.cos(pose[5]), jnp.sin(pose[5])
+    x = pose[0] + c * fwd - sn * left
+    y = pose[1] + sn * fwd + c * left
+    yaw = pose[5] + dyaw
+    res = model.config.resolution
+    xy_map = jnp.stack([x - center[0], y - center[1]], -1)
+    z = patches.map_height(heights, res, xy_map) + g["ride"]
+    pm = jnp.stack([xy_map[..., 0], xy_map[..., 1], yaw], -1)
+    patch = jax.vmap(jax.vmap(lambda p: patches.extract_patch(heights, model.config.patch_geometry, p)))(pm)
+    roll, pitch = model.attitude(variables, patch)
+    z0 = patches.map_height(heights, res, pose[:2] - center) + g["ride"]
+    dz = jnp.diff(jnp.concatenate([jnp.full((cfg.n_arcs, 1), z0), z], 1), axis=1)
+    half = model.config.map_length / 2 - cfg.map_margin
+    outside = jnp.any(jnp.abs(xy_map) > half, axis=-1)
+    tilt = jax.nn.relu(jnp.abs(roll) - cfg.tilt_limit) + jax.nn.relu(jnp.abs(pitch) - cfg.tilt_limit)
+    d_goal = jnp.linalg.norm(jnp.stack([x[:, -1], y[:, -1]], -1) - goal, axis=-1)
+    cost = (cfg.tilt_weight * jnp.sum(tilt, 1) + cfg.elevation_weight * jnp.sum(jnp.abs(dz), 1)
+            + cfg.stuck_weight * jnp.any(dz > cfg.climb_limit, 1) + cfg.map_weight * jnp.any(outside, 1)
+            + cfg.goal_weight * d_goal)
+    poses = jnp.stack([x, y, z, roll, pitch, yaw], -1)
+    return poses, cost
+
+
+class WMVCTPlanner:
+    name = "wmvct"
+
+    def __init__(self, model, variables, cfg: ArcConfig = ArcConfig()):
+        self.model, self.variables, self.cfg = model, jax.tree_util.tree_map(jnp.asarray, variables), cfg
+        self.last_plan = None
+
+    def reset(self, goal, seed: int = 0):
+        self.goal = np.asarray(goal, float)
+        self._tick = 0
+        self._target = None
+        self.last_plan = None
+
+    def act(self, obs: NavObservation):
+        cfg = self.cfg
+        if self._tick % cfg.replan_ticks == 0 or self._target is None:
+            h = filled_map(obs.emap, obs.pose)
+            poses, cost = score_arcs(self.model, self.variables, jnp.asarray(h),
+                                     jnp.asarray(obs.emap.center, jnp.float32), jnp.asarray(obs.pose, jnp.float32),
+                                     jnp.asarray(obs.goal, jnp.float32), cfg)
+            poses, cost = np.asarray(poses), np.asarray(cost)
+            best = int(np.argmin(cost))
+            self._target = poses[best, -1, :2]
+            self.last_plan = {"arcs": poses, "costs": cost, "best": best}
+        self._tick += 1
+        err = _heading_error(obs.pose, self._target)
+        return np.array([cfg.throttle, float(np.clip(cfg.heading_gain * err, -1, 1))])
+
+
+class MPPIPlanner:
+    def __init__(self, name: str, model, variables, config: mppi.MPPIConfig = mppi.MPPIConfig()):
+        config.validate()
+        self.name, self.model, self.config = name, model, config
+        self.variables = jax.tree_util.tree_map(jnp.asarray, variables)
+        self.last_plan = None
+
+    def reset(self, goal, seed: int = 0):
+        self.goal = np.asarray(goal, float)
+        self.state = mppi.init_state(self.config, jax.random.PRNGKey(seed))
+        self.last_plan = None
+
+    def act(self, obs: NavObservation):
+        h = filled_map(obs.emap, obs.pose)
+        o = mppi.observation(h, obs.emap.center, obs.pose, obs.goal, obs.prev_delta)
+        u, self.state, info = mppi.plan(self.config, self.model, self.variables, self.state, o)
+        self.last_plan = info
+        return np.asarray(u, np.float64)
+
+
+def _load(name: str, path: str | None, kind: str, preset: str | None = None):
+    c = ckpt.load(path or ckpt.default_path(name), model=kind, preset=preset)
+    return c.model, c.variables
+
+
+def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None) -> Any:
+    """A planner by name; ``checkpoint`` overrides the shipped model (required for
+    ``tal_reference``, whose checkpoint is too large to ship: freshly initialised otherwise
+    only for timing, never for results)."""
+    cfg = mppi_config or mppi.MPPIConfig()
+    if name == "ol":
+        return OpenLoop()
+    if name == "rb":
+        return RuleBased()
+    if name == "bc":
+        return BehaviourCloning(*_load("bc", checkpoint, "bc"))
+    if name == "wmvct":
+        return WMVCTPlanner(*_load("wmvct", checkpoint, "wmvct"))
+    if name == "tal":
+        return MPPIPlanner(name, *_load("tal_fast", checkpoint, "tal", "fast"), cfg)
+    if name == "tal_reference":
+        if checkpoint is None:
+            raise ckpt.CheckpointError("tal_reference needs --checkpoint (a trained reference TAL; not shipped)")
+        return MPPIPlanner(name, *_load("tal_fast", checkpoint, "tal", "reference"), cfg)
+    if name == "mppi_wmvct":
+        return MPPIPlanner(name, *_load("wmvct", checkpoint, "wmvct"), cfg)
+    if name == "mppi_explicit":
+        return MPPIPlanner(name, *_load("explicit", checkpoint, "explicit"), cfg)
+    if name == "mppi_kinematic":
+        k = models.kinematic()
+        return MPPIPlanner(name, k, k.init(), cfg)
+    raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")

@@ -1,0 +1,113 @@
+"""Navigation: every planner reaches a goal on flat ground; success, rollover, stuck and
+timeout are told apart on scripted cases; trials repeat exactly by seed; realtime mode
+delays commands by the (scaled) planning time; bad input gives a one-line reason."""
+
+import json
+import math
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from taljax import mppi, navigate, planners
+from taljax import terrain as T
+
+# Small MPPI problems: the behaviour under test does not need 400 x 20.
+SMALL = mppi.MPPIConfig(samples=64, horizon=10)
+FLAT = T.planar(size=(6.0, 3.0))
+FLAT_CFG = navigate.TrialConfig(time_limit_s=12.0)
+GOAL = (1.2, 0.4)
+
+
+class Scripted:
+    """A planner that plays a fixed command (optionally slowly, for realtime mode)."""
+
+    name = "scripted"
+    last_plan = None
+
+    def __init__(self, u, sleep_s: float = 0.0):
+        self.u, self.sleep_s, self.calls = np.asarray(u, float), sleep_s, 0
+
+    def reset(self, goal, seed=0):
+        pass
+
+    def act(self, obs):
+        self.calls += 1
+        if self.sleep_s:
+            time.sleep(self.sleep_s)
+        return self.u
+
+
+@pytest.mark.parametrize("name", ["ol", "rb", "bc", "wmvct", "tal", "mppi_kinematic"])
+def test_each_planner_reaches_a_goal_on_flat_ground(name):
+    p = planners.make(name, mppi_config=SMALL)
+    r = navigate.run_trial(p, FLAT, seed=0, cfg=FLAT_CFG, goal=GOAL)
+    assert r["outcome"] == "success", (name, r["outcome"], r["final_goal_distance_m"])
+    assert r["final_goal_distance_m"] <= FLAT_CFG.goal_tolerance
+    assert r["path_length_m"] >= math.hypot(GOAL[0] - (-2.0), GOAL[1]) - FLAT_CFG.goal_tolerance - 1e-6
+    assert r["roll_max"] < 0.1 and r["pitch_max"] < 0.1    # flat ground: nothing tilts the robot
+
+
+def test_outcomes_of_scripted_cases():
+    wall = T.step(0.3, x_step=0.0)
+    r = navigate.run_trial(Scripted([0.6, 0.0]), wall, seed=0, cfg=navigate.TrialConfig(time_limit_s=20), goal=(2.0, 0))
+    assert r["outcome"] == "stuck" and r["time_s"] < 12.0
+    side = T.slope(math.radians(50), axis="y", size=(6.0, 8.0))
+    r = navigate.run_trial(Scripted([0.0, 0.0]), side, seed=0, cfg=navigate.TrialConfig(time_limit_s=10), goal=(2.0, 0))
+    assert r["outcome"] == "rollover"
+    # Circles forever on flat ground: never stuck, never there: a timeout, on time.
+    r = navigate.run_trial(Scripted([0.5, 1.0]), T.planar(size=(8.0, 8.0)), seed=0,
+                           cfg=navigate.TrialConfig(time_limit_s=6), goal=(2.5, -1.0))
+    assert r["outcome"] == "timeout" and abs(r["time_s"] - 6.0) < 0.11
+
+
+def test_trials_repeat_exactly_by_seed():
+    p = planners.make("tal", mppi_config=SMALL)
+    cfg = navigate.TrialConfig(time_limit_s=3.0)
+    a = navigate.run_trial(p, T.course(3), seed=3, cfg=cfg)
+    b = navigate.run_trial(p, T.course(3), seed=3, cfg=cfg)
+    c = navigate.run_trial(p, T.course(3), seed=4, cfg=cfg)
+    assert a["path"] == b["path"] and a["outcome"] == b["outcome"]
+    assert a["path"] != c["path"]
+
+
+def test_realtime_mode_delays_commands_by_the_scaled_compute_time():
+    cfg = navigate.TrialConfig(time_limit_s=4.0, mode="realtime", compute_scale=10.0)
+    slow = Scripted([0.6, 0.0], sleep_s=0.03)           # 0.3 s of simulated compute per plan
+    r = navigate.run_trial(slow, FLAT, seed=0, cfg=cfg, goal=GOAL)
+    assert 1.0 / r["planning_hz"] == pytest.approx(0.3, rel=0.3)
+    assert slow.calls - 2 <= 4.0 / 0.3 + 1                # about one plan per 0.3 s (+ warm-up)
+    # The first command only acts after the first plan's delay: the robot has barely moved.
+    path = np.asarray(r["path"])
+    assert np.hypot(*(path[2, :2] - path[0, :2])) < 0.02
+    lock = navigate.run_trial(Scripted([0.6, 0.0]), FLAT, seed=0, cfg=navigate.TrialConfig(time_limit_s=4.0), goal=GOAL)
+    assert lock["path_length_m"] > r["path_length_m"]
+
+
+def test_bad_input():
+    with pytest.raises(navigate.NavigationError, match="outside the terrain"):
+        navigate.run_trial(Scripted([0, 0]), FLAT, 0, goal=(40.0, 0.0))
+    with pytest.raises(navigate.NavigationError, match="unknown mode"):
+        navigate.TrialConfig(mode="fast").validate()
+    with pytest.raises(ValueError, match="unknown planner"):
+        planners.make("nope")
+
+
+def test_cli(tmp_path):
+    exe = [sys.executable, "-m", "taljax", "navigate"]
+    out = tmp_path / "nav.json"
+    r = subprocess.run(exe + ["--planner", "rb", "--trials", "2", "--time-limit", "5", "--jobs", "1", "--no-progress",
+                              "--json", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert res["planner"] == "rb" and len(res["trials"]) == 2
+    assert {t["seed"] for t in res["trials"]} == {1000, 1001}
+    assert all(t["outcome"] in navigate.OUTCOMES for t in res["trials"])
+    bad = tmp_path / "bad.npz"
+    bad.write_text("not a terrain")
+    for args, msg in ((["--terrain", str(bad)], "cannot load the terrain"), (["--goal", "99", "0"], "outside the terrain")):
+        r = subprocess.run(exe + ["--planner", "rb", "--trials", "1"] + args, capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1
