@@ -148,6 +148,27 @@ def build_parser() -> argparse.ArgumentParser:
     nv.add_argument("--json", help="write the trials to this JSON file")
     nv.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    de = sub.add_parser("demo", help="one navigation episode with TAL-MPPI, live in the browser (the whole system)")
+    de.add_argument("--port", type=_jobs, default=8080, help="viewer port (default: 8080; a busy one moves on)")
+    de.add_argument("--seed", type=_seed, default=1000, help="rock layout (default: 1000)")
+    de.add_argument("--planner", default="tal", help="planner (default: tal, TAL-MPPI with the shipped checkpoint)")
+    de.add_argument("--course", choices=("tricky", "hard"), default="tricky", help="course (default: tricky)")
+    de.add_argument("--time-limit", type=_positive, default=40.0, help="seconds of driving at most (default: 40)")
+    de.add_argument("--wait-client", type=_positive, default=None,
+                    help="wait up to this many seconds for a browser before driving")
+    de.add_argument("--keep-open", action="store_true", help="keep serving the view after the episode")
+    de.add_argument("--headless", action="store_true", help="no viewer: drive and report only")
+    de.add_argument("--json", help="write the episode record to this file")
+
+    vw = sub.add_parser("view", help="serve a terrain, or replay a bag with TAL and WMVCT predictions")
+    src = vw.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bag", help="a bag to replay (needs elevation maps)")
+    src.add_argument("--terrain", help="a terrain file (.npz) to show")
+    vw.add_argument("--port", type=_jobs, default=8080, help="viewer port (default: 8080)")
+    vw.add_argument("--horizon", type=_jobs, default=40, help="replay: prediction steps (default: 40)")
+    vw.add_argument("--speed", type=_positive, default=1.0, help="replay speed (default: real time)")
+    vw.add_argument("--seconds", type=_positive, default=None, help="stop after this many seconds")
+
     mo = sub.add_parser("model", help="inspect models")
     msub = mo.add_subparsers(dest="model_command", required=True, parser_class=_Parser)
     mi = msub.add_parser("info", help="parameter counts of a TAL preset or of any checkpoint (with its data and losses)")
@@ -401,6 +422,45 @@ def _navigate(args) -> int:
     return 0
 
 
+def _demo(args) -> int:
+    from taljax import navigate, planners, viewer
+
+    if args.planner not in planners.PLANNERS or args.planner == "tal_reference":
+        return _fail(f"unknown demo planner {args.planner!r}; choose from "
+                     f"{', '.join(p for p in planners.PLANNERS if p != 'tal_reference')}")
+    try:
+        rec = viewer.run_demo(port=args.port, seed=args.seed, planner=args.planner, course=args.course,
+                              time_limit=args.time_limit, keep_open=args.keep_open, headless=args.headless,
+                              wait_client_s=args.wait_client or 0.0)
+    except navigate.NavigationError as e:
+        return _fail(str(e))
+    if args.json:
+        from taljax._fs import atomic_file
+
+        with atomic_file(args.json, "w") as f:
+            json.dump(rec, f)
+    return 0
+
+
+def _view(args) -> int:
+    from taljax import viewer
+    from taljax.bag import BagError
+    from taljax.terrain import Terrain, TerrainError
+
+    if args.terrain:
+        try:
+            ter = Terrain.load(args.terrain)
+        except (OSError, TerrainError, ValueError) as e:
+            return _fail(f"{args.terrain}: cannot load the terrain ({e})")
+        viewer.view_terrain(ter, port=args.port, seconds=args.seconds)
+        return 0
+    try:
+        viewer.replay_bag(args.bag, port=args.port, horizon=args.horizon, speed=args.speed, seconds=args.seconds)
+    except BagError as e:
+        return _fail(str(e))
+    return 0
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -416,6 +476,10 @@ def main(argv=None) -> int:
             return _train(args)
         if args.command == "navigate":
             return _navigate(args)
+        if args.command == "demo":
+            return _demo(args)
+        if args.command == "view":
+            return _view(args)
         if args.command == "dataset":
             return _dataset_build(args) if args.dataset_command == "build" else _dataset_info(args)
     except KeyboardInterrupt:

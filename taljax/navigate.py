@@ -101,8 +101,17 @@ def start_and_goal(ter: T.Terrain, goal=None) -> tuple[np.ndarray, np.ndarray]:
     return start, goal
 
 
-def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig(), goal=None) -> dict[str, Any]:
-    """Drive one trial; returns its record (outcome, time, path, attitude, planning rate)."""
+class StopTrial(Exception):
+    """Raised by a trial callback to end the trial early (outcome ``stopped``)."""
+
+
+def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig(), goal=None,
+              callback=None) -> dict[str, Any]:
+    """Drive one trial; returns its record (outcome, time, path, attitude, planning rate).
+
+    ``callback(t, pose, planner, compute_s)``, if given, runs after every plan (the view
+    hooks in here); it may raise :class:`StopTrial`.
+    """
     from taljax.planners import NavObservation
 
     cfg.validate()
@@ -168,6 +177,12 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         compute.append(dt_plan)
         if cfg.record_plans and hasattr(getattr(planner, "last_plan", None), "chosen"):
             plans.append(np.asarray(planner.last_plan.chosen)[:, :3])
+        if callback is not None:
+            try:
+                callback(sim.time - t0, p, planner, dt_plan)
+            except StopTrial:
+                clock["outcome"], clock["reason"] = "stopped", "stopped by the caller"
+                break
         if cfg.mode == "lockstep":
             sim.set_control(*u)
             advance(TICK)
@@ -212,11 +227,11 @@ def _init_worker(threads: int):
 
 def _trial_job(args):
     name, checkpoint, mppi_kw, terrain_path, seed, cfg, goal = args
-    from taljax import mppi, planners
+    from taljax import planners
 
     key = (name, checkpoint, tuple(sorted(mppi_kw.items())))
     if _WORKER.get("key") != key:
-        _WORKER["planner"] = planners.make(name, checkpoint, mppi.MPPIConfig(**mppi_kw))
+        _WORKER["planner"] = planners.make(name, checkpoint, dataclasses.replace(planners.NAV_MPPI, **mppi_kw))
         _WORKER["key"] = key
     ter = T.Terrain.load(terrain_path) if terrain_path else T.course(seed, cfg.level)
     return run_trial(_WORKER["planner"], ter, seed, cfg, goal)

@@ -234,11 +234,17 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
     return c.model, c.variables
 
 
+# MPPI for navigation: the library defaults, with throttle kept at >= 0.2 forward. The
+# data-collection driver almost never creeps at a throttle below that, and the learned
+# models extrapolate there: asked for 0.03 throttle against a rock, TAL predicted the robot
+# pivoting 0.9 rad in 2 s, where the real one does not move (found on layout 1000).
+NAV_MPPI = mppi.MPPIConfig(u_min=(0.2, -1.0))
+
+
 def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None) -> Any:
     """A planner by name; ``checkpoint`` overrides the shipped model (required for
-    ``tal_reference``, whose checkpoint is too large to ship: freshly initialised otherwise
-    only for timing, never for results)."""
-    cfg = mppi_config or mppi.MPPIConfig()
+    ``tal_reference``: its checkpoint is too large to ship)."""
+    cfg = mppi_config or NAV_MPPI
     if name == "ol":
         return OpenLoop()
     if name == "rb":

@@ -1,0 +1,95 @@
+"""What the browser view costs: one TAL-MPPI episode (the demo's) headless, with the
+viewer serving nobody, and with a headless Chromium connected.
+
+Reports the planner's median compute time per plan (planning Hz), the view's update rate
+(plans drawn per second of wall time) and its drawing time per tick.
+
+    python benchmarks/view_overhead.py [--seed 1000] [--repeats 2] [--json FILE]
+
+Needs Chromium for the connected case (Debian package ``chromium``); without it that
+row is skipped and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+
+
+def episode(seed: int, mode: str) -> dict:
+    from taljax import viewer
+
+    v = None
+    browser = None
+    if mode != "headless":
+        from _browser import free_port
+
+        v = viewer.Viewer(port=free_port(), quiet=True)
+        if mode == "client":
+            from _browser import CHROMIUM, Browser
+
+            if CHROMIUM is None:
+                v.close()
+                return {"mode": mode, "skipped": "no chromium"}
+            browser = Browser(v.url)
+            v.wait_for_client(30.0)
+            time.sleep(2.0)
+    t0 = time.perf_counter()
+    rec = viewer.run_demo(seed=seed, headless=v is None, viewer=v, out=lambda *_: None)
+    wall = time.perf_counter() - t0
+    if browser is not None:
+        browser.close()
+    if v is not None:
+        v.close()
+    return {"mode": mode, "planning_hz": rec["planning_hz"], "compute_ms_median": rec["compute_ms_median"],
+            "plans": rec["plans"], "wall_s": wall, "view_updates_per_s": rec["plans"] / wall if v else None,
+            "view_ms_median": rec.get("view_ms_median"), "outcome": rec["outcome"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "view_overhead.json"))
+    args = ap.parse_args(argv)
+    episode(args.seed, "headless")  # compile once outside the measurement
+    rows = []
+    for _ in range(args.repeats):
+        for mode in ("headless", "server", "client"):
+            rows.append(episode(args.seed, mode))
+    by = {}
+    for r in rows:
+        if "skipped" not in r:
+            by.setdefault(r["mode"], []).append(r)
+    print(f"{'mode':<10}{'plan ms':>9}{'plan Hz':>9}{'view upd/s':>12}{'view ms':>9}")
+    summary = {}
+    for mode, rs in by.items():
+        ms = statistics.median(r["compute_ms_median"] for r in rs)
+        ups = [r["view_updates_per_s"] for r in rs if r["view_updates_per_s"]]
+        vms = [r["view_ms_median"] for r in rs if r["view_ms_median"] is not None]
+        summary[mode] = {"compute_ms_median": ms, "planning_hz": 1e3 / ms,
+                         "view_updates_per_s": statistics.median(ups) if ups else None,
+                         "view_ms_median": statistics.median(vms) if vms else None}
+        s = summary[mode]
+        print(f"{mode:<10}{ms:>9.2f}{1e3 / ms:>9.1f}{(s['view_updates_per_s'] or 0):>12.1f}"
+              f"{(s['view_ms_median'] or 0):>9.2f}")
+    if "client" in summary:
+        slow = summary["client"]["compute_ms_median"] / summary["headless"]["compute_ms_median"] - 1
+        summary["planning_slowdown_with_client"] = slow
+        print(f"planning slowed by {slow * 100:+.1f}% with a connected client")
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+    with open(args.json, "w") as f:
+        json.dump({"command": "python benchmarks/view_overhead.py " + " ".join(argv or sys.argv[1:]),
+                   "summary": summary, "rows": rows}, f, indent=1)
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,206 @@
+"""Closed-loop navigation: the paper's Table 1 in simulation, a harder set, and the
+planning-frequency-versus-fidelity sweep in realtime mode.
+
+    python experiments/navigation.py [--trials 10] [--seed 1000] [--reference runs/kd_ref]
+        [--out experiments/results]
+
+1. Table 1 (lockstep): every planner on the same ``--trials`` unseen "tricky corner"
+   layouts (:func:`taljax.terrain.course`, seeds ``seed ..``): successes, time mean +- std
+   over successes, mean and max |roll| and |pitch|, planning Hz.
+2. The harder set (more and taller rocks): the same, for the main planners.
+3. Realtime sweep: TAL fast, TAL reference (with ``--reference``) and WMVCT with the
+   measured planning time multiplied by each ``--scales`` value (a slower onboard
+   computer); the simulation does not wait.
+
+Writes ``navigation.json``, ``navigation.md`` and PNG plots (trajectories over the first
+layout of each set, success against compute scale) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+TABLE1 = ("ol", "rb", "bc", "wmvct", "tal", "mppi_wmvct", "mppi_explicit", "mppi_kinematic")
+HARD = ("ol", "rb", "bc", "wmvct", "tal", "mppi_kinematic")
+SWEEP = ("tal", "tal_reference", "wmvct")
+DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results")
+COLORS = {"ol": "0.5", "rb": "tab:orange", "bc": "tab:olive", "wmvct": "tab:red", "tal": "tab:blue",
+          "tal_reference": "tab:purple", "mppi_wmvct": "tab:pink", "mppi_explicit": "tab:green",
+          "mppi_kinematic": "tab:brown"}
+
+
+def _row(name, r):
+    ts = f"{r['time_s_mean']:.2f} ± {r['time_s_std']:.2f}" if r["time_s_mean"] is not None else "–"
+    return (f"| {name} | {r['successes']}/{r['n_trials']} | {ts} | {np.degrees(r['roll_mean']):.1f}° / "
+            f"{np.degrees(r['roll_max']):.0f}° | {np.degrees(r['pitch_mean']):.1f}° / {np.degrees(r['pitch_max']):.0f}° | "
+            f"{r['outcomes']['rollover']} / {r['outcomes']['stuck']} / {r['outcomes']['timeout']} | "
+            f"{r['planning_hz_median']:.1f} |")
+
+
+HEADER = ["| planner | success | time (s) | mean / max roll | mean / max pitch | rollover / stuck / timeout | "
+          "planning Hz |", "|---|---|---|---|---|---|---|"]
+
+
+def markdown(res: dict) -> str:
+    lines = ["# Navigation", "", f"Made by `{res['command']}` ({res['machine']}).", "",
+             "Success: within 0.3 m of the goal in 60 s, no rollover (|roll| or |pitch| > 75° for 0.5 s), "
+             "never stuck (< 5 cm progress in 5 s). Time over successes; roll and pitch over every trial "
+             "(mean of the per-trial mean |angle|, max over trials). Planning Hz: median of the planner's "
+             "compute rate (lockstep) or of the realtime rate after the compute scale.", "",
+             f"## Table 1: {res['trials']} unseen tricky-corner layouts (lockstep)", "", *HEADER]
+    lines += [_row(n, r) for n, r in res["table1"].items()]
+    lines += ["", f"## Harder set: {res['trials']} layouts, more and taller rocks (lockstep)", "", *HEADER]
+    lines += [_row(n, r) for n, r in res["hard"].items()]
+    if res.get("realtime"):
+        lines += ["", f"## Realtime: compute time x scale ({res['sweep_trials']} tricky layouts each)", "",
+                  "| planner | scale | success | time (s) | planning Hz | compute ms (median) |", "|---|---|---|---|---|---|"]
+        for n, by in res["realtime"].items():
+            for sc, r in by.items():
+                ts = f"{r['time_s_mean']:.2f} ± {r['time_s_std']:.2f}" if r["time_s_mean"] is not None else "–"
+                ms = np.median([t["compute_ms_median"] for t in r["trials"]])
+                lines.append(f"| {n} | {sc} | {r['successes']}/{r['n_trials']} | {ts} | {r['planning_hz_median']:.2f} | "
+                             f"{ms:.1f} |")
+    lines += ["", f"Wall time: {res['wall_s'] / 60:.1f} min.", ""]
+    return "\n".join(lines)
+
+
+def plot_paths(results: dict, level: str, seed: int, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from taljax import terrain as T
+
+    ter = T.course(seed, level)
+    x0, x1, y0, y1 = ter.extent
+    fig, ax = plt.subplots(figsize=(12, 4.2))
+    im = ax.imshow(ter.heights.T, origin="lower", extent=[x0, x1, y0, y1], cmap="terrain", vmin=-0.05, vmax=0.5)
+    marks = {"success": "o", "rollover": "x", "stuck": "s", "timeout": "^"}
+    for name, r in results.items():
+        t = r["trials"][0]
+        p = np.asarray(t["path"])
+        ax.plot(p[:, 0], p[:, 1], color=COLORS.get(name, "k"), lw=1.6, label=f"{name}: {t['outcome']}")
+        ax.plot(p[-1, 0], p[-1, 1], marks[t["outcome"]], color=COLORS.get(name, "k"), ms=7)
+    s, g = results[next(iter(results))]["trials"][0]["start"], results[next(iter(results))]["trials"][0]["goal"]
+    ax.plot(s[0], s[1], "k>", ms=9)
+    ax.plot(g[0], g[1], "k*", ms=14)
+    ax.set_xlim(s[0] - 0.3, g[0] + 0.3)
+    ax.set_ylim(-1.2, 1.2)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{level} course, layout {seed}: paths (marker: where each trial ended)")
+    ax.legend(fontsize=7, loc="upper left", ncol=3)
+    fig.colorbar(im, ax=ax, label="height (m)", shrink=0.8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_sweep(sweep: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for name, by in sweep.items():
+        sc = [float(k) for k in by]
+        axes[0].plot(sc, [r["successes"] / r["n_trials"] for r in by.values()], "o-", color=COLORS.get(name, "k"),
+                     label=name)
+        axes[1].plot(sc, [r["planning_hz_median"] for r in by.values()], "o-", color=COLORS.get(name, "k"), label=name)
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_xlabel("compute scale (x measured planning time)")
+    axes[0].set_ylabel("success rate")
+    axes[1].set_ylabel("planning Hz")
+    axes[1].set_yscale("log")
+    axes[0].legend()
+    fig.suptitle("Realtime mode: the simulation does not wait for the planner")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _strip(r: dict) -> dict:
+    """Summaries without the per-trial paths (they go into the plots, not the JSON)."""
+    return {**r, "trials": [{k: v for k, v in t.items() if k != "path"} for t in r["trials"]]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--reference", help="TAL reference checkpoint for the realtime sweep (not shipped)")
+    ap.add_argument("--scales", default="1,3,10", help="realtime compute scales (comma-separated)")
+    ap.add_argument("--sweep-trials", type=int, default=5)
+    ap.add_argument("--planners", help="comma-separated subset for Table 1 and the harder set")
+    ap.add_argument("--no-sweep", action="store_true")
+    ap.add_argument("--jobs", type=int, default=None)
+    ap.add_argument("--out", default=DEFAULT_OUT)
+    args = ap.parse_args(argv)
+    from taljax import checkpoint as ckpt
+    from taljax import navigate as N
+
+    if args.trials < 1 or args.sweep_trials < 1:
+        print("navigation: error: --trials and --sweep-trials must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        scales = [float(s) for s in args.scales.split(",")]
+    except ValueError:
+        print(f"navigation: error: bad --scales {args.scales!r}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    chosen = args.planners.split(",") if args.planners else None
+    res = {"command": "python experiments/navigation.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+           "machine": f"{os.cpu_count()} CPU cores", "trials": args.trials, "seed": args.seed,
+           "sweep_trials": args.sweep_trials, "table1": {}, "hard": {}, "realtime": {}}
+    full: dict = {"table1": {}, "hard": {}}
+    try:
+        for key, level, names in (("table1", "tricky", TABLE1), ("hard", "hard", HARD)):
+            for name in names:
+                if chosen and name not in chosen:
+                    continue
+                r = N.run_trials(name, args.trials, args.seed, N.TrialConfig(level=level), jobs=args.jobs)
+                full[key][name] = r
+                res[key][name] = _strip(r)
+                print(_row(name, r), flush=True)
+        if not args.no_sweep:
+            for name in SWEEP:
+                if name == "tal_reference" and not args.reference:
+                    continue
+                res["realtime"][name] = {}
+                for sc in scales:
+                    r = N.run_trials(name, args.sweep_trials, args.seed, N.TrialConfig(mode="realtime", compute_scale=sc),
+                                     checkpoint=args.reference if name == "tal_reference" else None, jobs=args.jobs)
+                    res["realtime"][name][f"{sc:g}"] = _strip(r)
+                    print(f"realtime {name} x{sc:g}: {r['successes']}/{r['n_trials']}, {r['planning_hz_median']:.2f} Hz",
+                          flush=True)
+    except (N.NavigationError, ckpt.CheckpointError) as e:
+        print(f"navigation: error: {e}", file=sys.stderr)
+        return 2
+    res["wall_s"] = time.perf_counter() - t0
+    os.makedirs(args.out, exist_ok=True)
+    if full["table1"]:
+        plot_paths(full["table1"], "tricky", args.seed, os.path.join(args.out, "navigation_tricky.png"))
+    if full["hard"]:
+        plot_paths(full["hard"], "hard", args.seed, os.path.join(args.out, "navigation_hard.png"))
+    if res["realtime"]:
+        plot_sweep(res["realtime"], os.path.join(args.out, "navigation_realtime.png"))
+    from taljax._fs import atomic_file
+
+    with atomic_file(os.path.join(args.out, "navigation.json"), "w") as f:
+        json.dump(res, f, indent=1)
+    with atomic_file(os.path.join(args.out, "navigation.md"), "w") as f:
+        f.write(markdown(res))
+    print(markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

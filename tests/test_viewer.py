@@ -1,0 +1,118 @@
+"""The browser view: mesh geometry, a busy port, bad input, and an end-to-end check in a
+real headless Chromium during a short TAL-MPPI episode (screenshots in test-artifacts/)."""
+
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from taljax import terrain as T
+from taljax import viewer
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _browser import CHROMIUM, Browser, free_port  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+ARTIFACTS = ROOT / "test-artifacts"
+# CI installs Chromium and sets this: there the browser test must run, never skip.
+REQUIRE_BROWSER = os.environ.get("TALJAX_REQUIRE_BROWSER") == "1"
+
+
+def test_terrain_mesh_geometry():
+    ter = T.Terrain(np.array([[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]], np.float32), 0.5, (1.0, -1.0))
+    v, f, fh = viewer.terrain_mesh(ter)
+    assert v.shape == (6, 3) and f.shape == (4, 3)
+    assert np.allclose(v[:, 0], [1.0, 1.0, 1.5, 1.5, 2.0, 2.0]) and np.allclose(v[:, 1], [-1, -0.5] * 3)
+    assert np.allclose(v[:, 2], ter.heights.ravel())
+    # Every face is a right triangle of half a cell: area 0.125 m^2 in the x-y plane.
+    p = v[f][:, :, :2]
+    d1, d2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    area = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+    assert np.allclose(area, 0.125)
+    c = viewer.height_colors(np.array([-1.0, 0.0, 1.0, 9.0]), 0.0, 1.0)
+    assert c.dtype == np.uint8 and (c[0] == c[1]).all() and (c[2] == c[3]).all() and (c[2] == 245).all()
+
+
+def test_busy_port_moves_to_the_next(capsys):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        busy = s.getsockname()[1]
+        v = viewer.Viewer(port=busy, controls=False)
+        try:
+            assert v.port != busy
+            assert f"port {busy} is busy, using {v.port}" in capsys.readouterr().out
+        finally:
+            v.close()
+
+
+def test_view_bad_input(tmp_path):
+    exe = [sys.executable, "-m", "taljax", "view"]
+    bad = tmp_path / "t.npz"
+    bad.write_text("nope")
+    r = subprocess.run(exe + ["--terrain", str(bad)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "cannot load the terrain" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    from taljax.bag import BagWriter
+
+    path = tmp_path / "nomaps.mcap"
+    with BagWriter(str(path)) as w:
+        w.event(0.0, {"event": "start"})
+    r = subprocess.run(exe + ["--bag", str(path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def _pixels(path):
+    import cv2
+
+    return cv2.imread(str(path))[:, :, ::-1].astype(int)   # RGB
+
+
+@pytest.mark.skipif(CHROMIUM is None and not REQUIRE_BROWSER, reason="no Chromium on this machine")
+def test_browser_sees_terrain_and_rollouts_during_an_episode():
+    assert CHROMIUM is not None, "CI must install chromium (TALJAX_REQUIRE_BROWSER=1)"
+    ARTIFACTS.mkdir(exist_ok=True)
+    v = viewer.Viewer(port=free_port(), quiet=True)
+    v.look(position=(-1.9, -1.0, 2.0), look_at=(-1.8, 0.1, 0.0))   # above the start, rocks ahead
+    browser = Browser(v.url)
+    try:
+        assert v.wait_for_client(30.0), "the page never connected"
+        time.sleep(3.0)                                   # first frame of the empty scene
+        browser.screenshot(ARTIFACTS / "viewer_empty.png")
+        log = []
+        th = threading.Thread(target=viewer.run_demo, kwargs=dict(viewer=v, seed=1000, time_limit=8.0,
+                                                                    out=log.append), daemon=True)
+        th.start()
+        t_end = time.time() + 120
+        while v.updates < 15 and th.is_alive() and time.time() < t_end:
+            time.sleep(0.01)
+        v.gui["pause"].value = True                       # the GUI's pause holds the episode
+        n_paused = v.updates
+        time.sleep(2.0)                                   # let the browser draw what it got
+        browser.screenshot(ARTIFACTS / "viewer_demo.png")
+        v.gui["show_rollouts"].value = False              # the GUI hides the rollouts...
+        v._toggle_rollouts()                              # (server-side value changes do not fire on_update)
+        time.sleep(1.5)
+        browser.screenshot(ARTIFACTS / "viewer_no_rollouts.png")
+        assert v.updates <= n_paused + 1                  # paused: at most the tick in flight
+        v.gui["show_rollouts"].value = True
+        v.gui["pause"].value = False
+        th.join(120)
+        assert not th.is_alive()
+    finally:
+        browser.close()
+        v.close()
+    empty, scene = _pixels(ARTIFACTS / "viewer_empty.png"), _pixels(ARTIFACTS / "viewer_demo.png")
+    hidden = _pixels(ARTIFACTS / "viewer_no_rollouts.png")
+    changed = np.mean(np.any(np.abs(scene - empty) > 30, axis=-1))
+    assert changed > 0.2, f"only {changed:.1%} of the pixels changed: no terrain drawn"
+    # Pixels that only the rollouts and the chosen plan explain (the frame is paused).
+    rollout_px = int(np.sum(np.any(np.abs(scene - hidden) > 30, axis=-1)))
+    assert rollout_px > 300, f"rollouts cover only {rollout_px} pixels"
+    assert v.clients_seen >= 1
+    assert any("success" in line or "after" in line for line in log), log
