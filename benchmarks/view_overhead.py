@@ -7,7 +7,9 @@ Reports the planner's median compute time per plan (planning Hz), the view's upd
     python benchmarks/view_overhead.py [--seed 1000] [--repeats 2] [--json FILE]
 
 Needs Chromium for the connected case (Debian package ``chromium``); without it that
-row is skipped and says so.
+row is skipped and says so. The browser renders WebGL in software on the CPU and shares
+the cores with the planner (default); ``--pin`` puts this process on core 0 and the
+browser on the others.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+BROWSER_CPUS = None
 
 
 def episode(seed: int, mode: str) -> dict:
@@ -37,7 +40,7 @@ def episode(seed: int, mode: str) -> dict:
             if CHROMIUM is None:
                 v.close()
                 return {"mode": mode, "skipped": "no chromium"}
-            browser = Browser(v.url)
+            browser = Browser(v.url, cpus=BROWSER_CPUS)
             v.wait_for_client(30.0)
             time.sleep(2.0)
     t0 = time.perf_counter()
@@ -48,7 +51,8 @@ def episode(seed: int, mode: str) -> dict:
     if v is not None:
         v.close()
     return {"mode": mode, "planning_hz": rec["planning_hz"], "compute_ms_median": rec["compute_ms_median"],
-            "plans": rec["plans"], "wall_s": wall, "view_updates_per_s": rec["plans"] / wall if v else None,
+            "plans": rec["plans"], "wall_s": wall,
+            "view_updates_per_s": rec.get("view_updates", 0) / wall if v else None,
             "view_ms_median": rec.get("view_ms_median"), "outcome": rec["outcome"]}
 
 
@@ -57,7 +61,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "view_overhead.json"))
+    ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=False)
     args = ap.parse_args(argv)
+    global BROWSER_CPUS
+    if args.pin:
+        n = os.cpu_count() or 1
+        os.sched_setaffinity(0, {0})       # before JAX starts its thread pool
+        BROWSER_CPUS = f"1-{n - 1}" if n > 2 else "1"
     episode(args.seed, "headless")  # compile once outside the measurement
     rows = []
     for _ in range(args.repeats):
@@ -86,7 +96,7 @@ def main(argv=None) -> int:
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, "w") as f:
         json.dump({"command": "python benchmarks/view_overhead.py " + " ".join(argv or sys.argv[1:]),
-                   "summary": summary, "rows": rows}, f, indent=1)
+                   "pinned": bool(args.pin), "summary": summary, "rows": rows}, f, indent=1)
     print(f"wrote {args.json}")
     return 0
 

@@ -454,6 +454,8 @@ def _view(args) -> int:
             return _fail(f"{args.terrain}: cannot load the terrain ({e})")
         viewer.view_terrain(ter, port=args.port, seconds=args.seconds)
         return 0
+    if not os.path.isfile(args.bag):
+        return _fail(f"{args.bag}: no such bag")
     try:
         viewer.replay_bag(args.bag, port=args.port, horizon=args.horizon, speed=args.speed, seconds=args.seconds)
     except BagError as e:

@@ -124,7 +124,7 @@ class Viewer:
         self.gui["noise_throttle"] = g.add_slider("Noise: throttle", 0.0, 1.0, 0.05, 0.2)
         self.gui["noise_steering"] = g.add_slider("Noise: steering", 0.0, 1.0, 0.05, 0.5)
         self.gui["show_rollouts"] = g.add_checkbox("Show rollouts", True)
-        self.gui["best_n"] = g.add_slider("Rollouts shown (best N)", 10, 2000, 10, 400)
+        self.gui["best_n"] = g.add_slider("Rollouts shown (best N)", 10, 2000, 10, 100)
         self._step_requested = threading.Event()
         self._restart_requested = threading.Event()
         self.gui["step"].on_click(lambda _: self._step_requested.set())
@@ -289,13 +289,16 @@ class Viewer:
 
 def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: str = "tricky",
              time_limit: float = 40.0, keep_open: bool = False, headless: bool = False,
-             wait_client_s: float = 0.0, out=print, viewer: Viewer | None = None) -> dict[str, Any]:
+             wait_client_s: float = 0.0, out=print, viewer: Viewer | None = None,
+             view_hz: float = 20.0) -> dict[str, Any]:
     """One navigation episode with the view live: course ``seed``, ``planner`` (default
     TAL-MPPI with the shipped fast checkpoint). Prints the address, planning frequency
     and outcome; returns the trial record (plus ``view_hz`` and ``clients_seen``).
 
     With a viewer, its GUI can pause, step, change planner / MPPI settings and start a
     new layout (the episode restarts); ``keep_open`` keeps serving after the episode.
+    The scene is redrawn at most ``view_hz`` times per second of wall time: lockstep
+    planning runs faster than anyone watches, and every redraw costs the planner time.
     """
     import dataclasses
 
@@ -324,6 +327,7 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
         ter = T.course(settings["seed"], course)
         start, goal = navigate.start_and_goal(ter)
         view_times: list[float] = []
+        last_draw = [-1.0]
         if viewer is not None:
             viewer.show_terrain(ter)
             viewer.show_goal(goal, float(ter.height_at(goal[0], goal[1])))
@@ -333,9 +337,11 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
             if viewer is None:
                 return
             c0 = time.perf_counter()
-            viewer.show_vehicle(pose)
-            viewer.show_plan(p)
-            view_times.append(time.perf_counter() - c0)
+            if c0 - last_draw[0] >= 1.0 / view_hz or viewer.gui.get("pause") is not None and viewer.gui["pause"].value:
+                viewer.show_vehicle(pose)
+                viewer.show_plan(p)
+                last_draw[0] = c0
+                view_times.append(time.perf_counter() - c0)
             viewer.wait_if_paused()
             if viewer.restart_requested():
                 raise navigate.StopTrial
@@ -343,6 +349,7 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
         rec = navigate.run_trial(pl, ter, settings["seed"], navigate.TrialConfig(time_limit_s=time_limit, level=course),
                                  callback=tick)
         rec["view_ms_median"] = float(np.median(view_times) * 1e3) if view_times else None
+        rec["view_updates"] = len(view_times)
         if rec["outcome"] == "stopped" and viewer is not None:
             settings = viewer.settings()
             out(f"demo: restarting on layout {settings['seed']} with {settings['planner']}")

@@ -22,13 +22,14 @@ def free_port() -> int:
 
 
 class Browser:
-    def __init__(self, url: str, size=(1280, 800), timeout: float = 30.0):
+    def __init__(self, url: str, size=(1280, 800), timeout: float = 30.0, cpus: str | None = None):
         from websockets.sync.client import connect
 
         self.port = free_port()
         self.profile = tempfile.mkdtemp(prefix="taljax-chromium-")
+        pin = ["taskset", "-c", cpus] if cpus and shutil.which("taskset") else []
         self.proc = subprocess.Popen(
-            [CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+            pin + [CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
              "--enable-unsafe-swiftshader", "--disable-dev-shm-usage", "--no-first-run",
              "--disable-background-networking", "--disable-extensions", f"--user-data-dir={self.profile}",
              f"--window-size={size[0]},{size[1]}", f"--remote-debugging-port={self.port}", url],

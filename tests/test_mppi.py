@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from taljax import checkpoint as ckpt
-from taljax import models, mppi
+from taljax import mppi
 
 H = 8
 DT = 0.1
@@ -163,14 +163,11 @@ def test_the_plan_is_one_xla_program():
     assert "callback" not in text                              # no host round trips
 
 
-@pytest.mark.parametrize("name", ["kinematic", "wmvct", "explicit"])
+# TAL and the kinematic model plan in the navigation tests (tests/test_navigate.py).
+@pytest.mark.parametrize("name", ["wmvct", "explicit"])
 def test_every_model_plugs_in(name):
-    if name == "kinematic":
-        model = models.kinematic()
-        v = model.init()
-    else:
-        c = ckpt.load(ckpt.default_path(name))
-        model, v = c.model, c.variables
+    c = ckpt.load(ckpt.default_path(name))
+    model, v = c.model, c.variables
     obs = mppi.observation(np.zeros((64, 64)), [0, 0], [0, 0, 0.06, 0, 0, 0], [1.0, 0.0])
     state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
     for _ in range(3):
