@@ -119,17 +119,17 @@ def load(path: str | os.PathLike, preset: str | None = None, model: str | None =
     got_flat = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(got)}
     if exp_flat.keys() != got_flat.keys():
         missing = sorted(set(exp_flat) - set(got_flat))[:3]
-        raise CheckpointError(f"{path}: variables do not match the {_what(config)} (missing {missing})")
+        raise CheckpointError(f"{path}: variables do not match {_what(config)} (missing {missing})")
     bad = [k for k in exp_flat if tuple(exp_flat[k]) != tuple(got_flat[k])]
     if bad:
         raise CheckpointError(f"{path}: variable {bad[0]} has shape {got_flat[bad[0]]}, "
-                              f"the {_what(config)} needs {exp_flat[bad[0]]}")
+                              f"{_what(config)} needs {exp_flat[bad[0]]}")
     variables = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), got)
     return Checkpoint(config, variables, json.loads(blob["meta"]), blob.get("train_state"))
 
 
 def _what(config) -> str:
-    return f"preset {config.preset!r}" if isinstance(config, tal.TALConfig) else models.from_config(config).name + " model"
+    return f"preset {config.preset!r}" if isinstance(config, tal.TALConfig) else f"the {models.from_config(config).name} model"
 
 
 def export(src: str | os.PathLike, dst: str | os.PathLike) -> Checkpoint:

@@ -218,13 +218,22 @@ def test_baseline_training_rejects_an_unknown_kind(small_data, tmp_path):
         train.train_baseline("nope", str(small_data / "data"), str(tmp_path / "x"))
 
 
+def _accuracy_main():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("prediction_accuracy", ROOT / "experiments" / "prediction_accuracy.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
 def test_accuracy_experiment_end_to_end(baselines, small_data, tmp_path):
+    # In this process: the models' jitted steps are already compiled by the fixtures.
     out = tmp_path / "acc"
-    r = subprocess.run([sys.executable, str(ROOT / "experiments" / "prediction_accuracy.py"),
-                        "--data", str(small_data / "data"), "--wmvct", baselines["wmvct"]["checkpoint"],
-                        "--explicit", baselines["explicit"]["checkpoint"], "--horizon", "20", "--stride", "10",
-                        "--out", str(out), "--no-progress"], capture_output=True, text=True, timeout=400)
-    assert r.returncode == 0, r.stderr[-2000:]
+    rc = _accuracy_main()(["--data", str(small_data / "data"), "--wmvct", baselines["wmvct"]["checkpoint"],
+                           "--explicit", baselines["explicit"]["checkpoint"], "--horizon", "20", "--stride", "10",
+                           "--out", str(out), "--no-progress"])
+    assert rc == 0
     res = json.loads((out / "accuracy.json").read_text())
     assert set(res["models"]) == {"cv", "kinematic", "wmvct", "explicit", "tal_fast"}
     for m in res["models"].values():

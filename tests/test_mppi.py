@@ -196,13 +196,15 @@ print(len(jax.devices()), *np.asarray(info.sequence).ravel().tolist())
 
 
 def test_two_devices_give_the_same_plan():
-    out = []
-    for n in (1, 2):
+    out, procs = [], []
+    for n in (1, 2):  # both at once: independent processes
         env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}", "JAX_PLATFORMS": "cpu"}
-        r = subprocess.run([sys.executable, "-c", _DEVICE_SCRIPT, os.path.dirname(__file__)], env=env,
-                           capture_output=True, text=True, timeout=300)
-        assert r.returncode == 0, r.stderr[-2000:]
-        vals = r.stdout.split()
+        procs.append((n, subprocess.Popen([sys.executable, "-c", _DEVICE_SCRIPT, os.path.dirname(__file__)], env=env,
+                                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+    for n, p in procs:
+        stdout, stderr = p.communicate(timeout=300)
+        assert p.returncode == 0, stderr[-2000:]
+        vals = stdout.split()
         assert int(vals[0]) == n
         out.append(np.array(vals[1:], float))
     assert np.abs(out[0] - out[1]).max() < DEVICE_TOL

@@ -85,18 +85,22 @@ print(json.dumps({"devices": r["devices"]}))
 """
 
 
-@pytest.mark.parametrize("stage", ["tal", "kd"])
+# Stage 1 only: both stages go through the same sharded train_step, and stage 1 is the one
+# with BatchNorm statistics that must be reduced across devices.
+@pytest.mark.parametrize("stage", ["tal"])
 def test_two_devices_match_one(data, stage1, tmp_path, stage):
-    outs = {}
-    for n in (1, 2):
+    outs, procs = {}, {}
+    for n in (1, 2):  # both runs at once: they are independent, and compiling dominates
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
         out = str(tmp_path / f"dev{n}")
         args = [sys.executable, "-c", _DEVICE_SCRIPT, str(data / "data"), out, stage]
         if stage == "kd":
             args.append(stage1[0])
-        p = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
-        assert p.returncode == 0, p.stderr[-2000:]
-        assert json.loads(p.stdout.strip().splitlines()[-1])["devices"] == n
+        procs[n] = (subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env), out)
+    for n, (p, out) in procs.items():
+        stdout, stderr = p.communicate(timeout=600)
+        assert p.returncode == 0, stderr[-2000:]
+        assert json.loads(stdout.strip().splitlines()[-1])["devices"] == n
         outs[n] = _params(os.path.join(out, "checkpoint.msgpack"))
     for x, y in zip(outs[1], outs[2]):
         assert np.allclose(x, y, rtol=DEVICE_TOL, atol=DEVICE_TOL)

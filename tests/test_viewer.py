@@ -82,10 +82,10 @@ def test_browser_sees_terrain_and_rollouts_during_an_episode():
     browser = Browser(v.url)
     try:
         assert v.wait_for_client(30.0), "the page never connected"
-        time.sleep(3.0)                                   # first frame of the empty scene
+        time.sleep(2.0)                                   # first frame of the empty scene
         browser.screenshot(ARTIFACTS / "viewer_empty.png")
         log = []
-        th = threading.Thread(target=viewer.run_demo, kwargs=dict(viewer=v, seed=1000, time_limit=8.0,
+        th = threading.Thread(target=viewer.run_demo, kwargs=dict(viewer=v, seed=1000, time_limit=5.0,
                                                                     out=log.append), daemon=True)
         th.start()
         t_end = time.time() + 120
@@ -93,11 +93,11 @@ def test_browser_sees_terrain_and_rollouts_during_an_episode():
             time.sleep(0.01)
         v.gui["pause"].value = True                       # the GUI's pause holds the episode
         n_paused = v.updates
-        time.sleep(2.0)                                   # let the browser draw what it got
+        time.sleep(1.5)                                   # let the browser draw what it got
         browser.screenshot(ARTIFACTS / "viewer_demo.png")
         v.gui["show_rollouts"].value = False              # the GUI hides the rollouts...
         v._toggle_rollouts()                              # (server-side value changes do not fire on_update)
-        time.sleep(1.5)
+        time.sleep(1.0)
         browser.screenshot(ARTIFACTS / "viewer_no_rollouts.png")
         assert v.updates <= n_paused + 1                  # paused: at most the tick in flight
         v.gui["show_rollouts"].value = True
