@@ -2,8 +2,18 @@
 
 from __future__ import annotations
 
+import json
 import os
 import threading
+
+
+def write_json(path: str, obj) -> None:
+    """Write a benchmark's results (making the folder), and say where."""
+    from taljax._fs import atomic_file
+
+    with atomic_file(path, "w") as f:
+        json.dump(obj, f, indent=1)
+    print(f"wrote {path}")
 
 
 def tree_rss_bytes(root: int) -> int:

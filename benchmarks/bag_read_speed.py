@@ -11,7 +11,6 @@ The mcap_ros2 path decodes every message into Python objects and then converts m
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -19,6 +18,9 @@ import tempfile
 import time
 
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _util import write_json  # noqa: E402
 
 
 def _mcap_ros2_read(path):
@@ -73,10 +75,7 @@ def main(argv=None) -> int:
               "median_s": {k: round(v, 4) for k, v in rows.items()},
               "speedup_vs_mcap_ros2": round(base / rows["taljax.bag.read_bag"], 2),
               "realtime_factor_taljax": round(info["duration_s"] / rows["taljax.bag.read_bag"], 1)}
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"wrote {args.out}")
+    write_json(args.out, result)
     return 0
 
 

@@ -11,7 +11,6 @@ Writes benchmarks/results/dataset_build_speed.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -19,7 +18,7 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _util import PeakMemory  # noqa: E402
+from _util import PeakMemory, write_json  # noqa: E402
 
 from taljax import dataset, record  # noqa: E402
 
@@ -52,10 +51,7 @@ def main(argv=None) -> int:
     print(f"\n{'bags':>5}{'bags MiB':>10}{'wall s':>9}{'peak MiB':>10}{'data set MiB':>14}{'train':>8}{'test':>7}")
     print(f"{n_bags:>5}{bag_mib:>10.1f}{wall:>9.1f}{result['peak_rss_mib']:>10.0f}{ds_mib:>14.1f}"
           f"{sp['train']['transitions']:>8}{sp['test']['transitions']:>7}")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"wrote {args.out}")
+    write_json(args.out, result)
     shutil.rmtree(work, ignore_errors=True)
     return 0
 

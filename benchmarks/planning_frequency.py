@@ -24,7 +24,6 @@ Prints a table; writes one JSON row per measurement
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -36,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _util import PeakMemory  # noqa: E402
+from _util import PeakMemory, write_json  # noqa: E402
 
 from taljax import checkpoint as ckpt  # noqa: E402
 from taljax import models, mppi  # noqa: E402
@@ -174,10 +173,7 @@ def main(argv=None) -> int:
                        "jax": jax.__version__},
            "command": "python benchmarks/planning_frequency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "summary": summary, "rows": rows}
-    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-    with open(args.json, "w") as f:
-        json.dump(out, f, indent=1)
-    print(f"wrote {args.json}")
+    write_json(args.json, out)
     return 0
 
 

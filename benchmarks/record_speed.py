@@ -11,7 +11,6 @@ Peak memory is the largest sum of resident memory over the whole process tree
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -19,7 +18,7 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _util import PeakMemory  # noqa: E402
+from _util import PeakMemory, write_json  # noqa: E402
 
 from taljax import record  # noqa: E402
 
@@ -70,10 +69,7 @@ def main(argv=None):
     for k, r in rows.items():
         print(f"  {k:<8} RTF per process {r['rtf_per_process']:>6.1f}  rollovers {r['rollovers']:>4}  stuck {r['stuck']:>4}"
               f"  max tyre penetration {r['max_penetration_m'] * 1e3:.1f} mm")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"wrote {args.out}")
+    write_json(args.out, result)
     if not args.keep:
         shutil.rmtree(bag_dir, ignore_errors=True)
 

@@ -12,7 +12,6 @@ Writes benchmarks/results/train_speed.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -24,6 +23,9 @@ import numpy as np
 
 from taljax import optim, train
 from taljax.models import tal
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _util import write_json  # noqa: E402
 
 
 def _batch(stage, cfg, rng, n_maps=512):
@@ -79,11 +81,8 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r['preset']:<10}{r['stage']:<6}{r['batch']:>7}{r['compile_s']:>11.2f}{r['step_ms']:>10.1f}"
               f"{r['items_per_s']:>11.0f}  {r['unit']}")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump({"benchmark": "train_speed", "device": str(jax.devices()[0]), "cpus": os.cpu_count(),
-                   "repeats": args.repeats, "rows": rows}, f, indent=1)
-    print(f"wrote {args.out}")
+    write_json(args.out, {"benchmark": "train_speed", "device": str(jax.devices()[0]), "cpus": os.cpu_count(),
+                   "repeats": args.repeats, "rows": rows})
     return 0
 
 

@@ -15,17 +15,17 @@ browser on the others.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-BROWSER_CPUS = None
+sys.path.insert(0, os.path.dirname(__file__))
+from _util import write_json  # noqa: E402
 
 
-def episode(seed: int, mode: str) -> dict:
+def episode(seed: int, mode: str, browser_cpus: str | None = None) -> dict:
     from taljax import viewer
 
     v = None
@@ -40,7 +40,7 @@ def episode(seed: int, mode: str) -> dict:
             if CHROMIUM is None:
                 v.close()
                 return {"mode": mode, "skipped": "no chromium"}
-            browser = Browser(v.url, cpus=BROWSER_CPUS)
+            browser = Browser(v.url, cpus=browser_cpus)
             v.wait_for_client(30.0)
             time.sleep(2.0)
     t0 = time.perf_counter()
@@ -63,16 +63,16 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "view_overhead.json"))
     ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=False)
     args = ap.parse_args(argv)
-    global BROWSER_CPUS
+    browser_cpus = None
     if args.pin:
         n = os.cpu_count() or 1
         os.sched_setaffinity(0, {0})       # before JAX starts its thread pool
-        BROWSER_CPUS = f"1-{n - 1}" if n > 2 else "1"
+        browser_cpus = f"1-{n - 1}" if n > 2 else "1"
     episode(args.seed, "headless")  # compile once outside the measurement
     rows = []
     for _ in range(args.repeats):
         for mode in ("headless", "server", "client"):
-            rows.append(episode(args.seed, mode))
+            rows.append(episode(args.seed, mode, browser_cpus))
     by = {}
     for r in rows:
         if "skipped" not in r:
@@ -93,11 +93,8 @@ def main(argv=None) -> int:
         slow = summary["client"]["compute_ms_median"] / summary["headless"]["compute_ms_median"] - 1
         summary["planning_slowdown_with_client"] = slow
         print(f"planning slowed by {slow * 100:+.1f}% with a connected client")
-    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-    with open(args.json, "w") as f:
-        json.dump({"command": "python benchmarks/view_overhead.py " + " ".join(argv or sys.argv[1:]),
-                   "pinned": bool(args.pin), "summary": summary, "rows": rows}, f, indent=1)
-    print(f"wrote {args.json}")
+    write_json(args.json, {"command": "python benchmarks/view_overhead.py " + " ".join(argv or sys.argv[1:]),
+                   "pinned": bool(args.pin), "summary": summary, "rows": rows})
     return 0
 
 

@@ -651,6 +651,29 @@ class Dataset:
         kinds = np.array([s["kind"] for s in self.manifest["sources"]])
         return kinds[np.asarray(self.arrays["tick_bag"])]
 
+    def maps_at(self, idx) -> np.ndarray:
+        """Heights ``[len(idx), n, n]`` (float32, metres) of maps ``idx``, in that order
+        (read from the memory map in sorted order, which is much faster)."""
+        idx = np.asarray(idx)
+        h = np.asarray(self.arrays["map_heights"][np.sort(idx)], np.float32)
+        return h[np.argsort(np.argsort(idx))]
+
+    def previous_pose(self, ticks) -> np.ndarray:
+        """Poses ``[len(ticks), 6]`` one tick before each of ``ticks``; a tick that starts a
+        segment (no transition into it) is its own previous pose."""
+        a = self.arrays
+        if not hasattr(self, "_has_prev"):
+            self._has_prev = np.zeros(len(a["tick_pose"]), bool)
+            self._has_prev[np.asarray(a["trans_tick"])] = np.asarray(a["trans_has_prev"])
+        ticks = np.asarray(ticks)
+        pose = np.asarray(a["tick_pose"][ticks])
+        return np.where(self._has_prev[ticks][:, None], np.asarray(a["tick_pose"][np.maximum(ticks - 1, 0)]), pose)
+
+
+def pad_rows(x: np.ndarray, n: int) -> np.ndarray:
+    """``x`` with its last row repeated up to ``n`` rows (fixed batch shapes for ``jit``)."""
+    return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)]) if len(x) < n else x
+
 
 class DatasetView:
     """One split (``train``, ``test`` or ``all``), optionally one terrain kind."""

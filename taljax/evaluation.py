@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from taljax import geometry
-from taljax.dataset import DatasetView
+from taljax.dataset import DatasetView, pad_rows
 from taljax.models import base
 
 DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -45,10 +45,6 @@ def rollout_batch(model, variables, heights, centers, x0, controls):
     return jax.vmap(base.rollout, in_axes=(None, None, 0, 0, 0))(model, variables, ctx, x0, controls)
 
 
-def _pad(a: np.ndarray, n: int) -> np.ndarray:
-    return np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)]) if len(a) < n else a
-
-
 def _start_state(pose_prev: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """Model states ``[B, 12]``: pose and the increment that led to it."""
     return np.concatenate([pose, geometry.heading_delta(pose_prev, pose)], axis=-1).astype(np.float32)
@@ -63,11 +59,11 @@ def one_step(model, variables, view: DatasetView, batch: int = 512) -> tuple[np.
         t = view.transition_arrays(idx)
         n = len(idx)
         mi = t["map_index"]
-        heights = np.asarray(a["map_heights"][np.sort(mi)])[np.argsort(np.argsort(mi))]
+        heights = view.ds.maps_at(mi)
         x = _start_state(t["pose_prev"], t["pose"])
-        out = step_batch(model, variables, jnp.asarray(_pad(heights, batch)),
-                         jnp.asarray(_pad(np.asarray(a["map_center"][mi], np.float32), batch)),
-                         jnp.asarray(_pad(x, batch)), jnp.asarray(_pad(t["control"].astype(np.float32), batch)))
+        out = step_batch(model, variables, jnp.asarray(pad_rows(heights, batch)),
+                         jnp.asarray(pad_rows(np.asarray(a["map_center"][mi], np.float32), batch)),
+                         jnp.asarray(pad_rows(x, batch)), jnp.asarray(pad_rows(t["control"].astype(np.float32), batch)))
         preds.append(np.asarray(out)[:n, :6])
         trues.append(t["pose_next"])
     return np.concatenate(preds).astype(np.float64), np.concatenate(trues).astype(np.float64)
@@ -79,22 +75,20 @@ def open_loop(model, variables, view: DatasetView, starts: np.ndarray, horizon: 
     :meth:`taljax.dataset.DatasetView.sequence_starts`), the map fixed at the start."""
     a = view.ds.arrays
     pose_all = a["tick_pose"]
-    has_prev = np.zeros(len(pose_all), bool)
-    has_prev[np.asarray(a["trans_tick"])] = np.asarray(a["trans_has_prev"])
     preds, trues = [], []
     for k in range(0, len(starts), batch):
         s = np.asarray(starts[k:k + batch])
         n = len(s)
         steps = s[:, None] + np.arange(horizon + 1)[None, :]
         poses = np.asarray(pose_all[steps.reshape(-1)]).reshape(n, horizon + 1, 6)
-        prev = np.where(has_prev[s][:, None], np.asarray(pose_all[np.maximum(s - 1, 0)]), poses[:, 0])
+        prev = view.ds.previous_pose(s)
         controls = np.asarray(a["tick_control"][steps[:, :-1].reshape(-1)]).reshape(n, horizon, 2)
         mi = np.asarray(a["tick_map"][s])
-        heights = np.asarray(a["map_heights"][np.sort(mi)])[np.argsort(np.argsort(mi))]
-        out = rollout_batch(model, variables, jnp.asarray(_pad(heights, batch)),
-                            jnp.asarray(_pad(np.asarray(a["map_center"][mi], np.float32), batch)),
-                            jnp.asarray(_pad(_start_state(prev, poses[:, 0]), batch)),
-                            jnp.asarray(_pad(controls.astype(np.float32), batch)))
+        heights = view.ds.maps_at(mi)
+        out = rollout_batch(model, variables, jnp.asarray(pad_rows(heights, batch)),
+                            jnp.asarray(pad_rows(np.asarray(a["map_center"][mi], np.float32), batch)),
+                            jnp.asarray(pad_rows(_start_state(prev, poses[:, 0]), batch)),
+                            jnp.asarray(pad_rows(controls.astype(np.float32), batch)))
         preds.append(np.asarray(out)[:n, :, :6])
         trues.append(poses[:, 1:])
     return np.concatenate(preds).astype(np.float64), np.concatenate(trues).astype(np.float64)

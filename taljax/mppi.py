@@ -51,6 +51,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from taljax.models.base import initial_state
+from taljax.patches import map_height
+
 
 @dataclasses.dataclass(frozen=True)
 class MPPIConfig:
@@ -134,8 +137,6 @@ def init_state(config: MPPIConfig, key: jax.Array) -> MPPIState:
 
 def observation(heights, center, pose, goal, prev_delta=None) -> Observation:
     """An :class:`Observation` from a pose ``[6]`` (and the last increment, default standing)."""
-    from taljax.models.base import initial_state
-
     return Observation(jnp.asarray(heights, jnp.float32), jnp.asarray(center, jnp.float32),
                        initial_state(pose, prev_delta), jnp.asarray(goal, jnp.float32))
 
@@ -143,8 +144,6 @@ def observation(heights, center, pose, goal, prev_delta=None) -> Observation:
 def obstacle_rise(config: MPPIConfig, x, obs: Observation):
     """Map rise (m) from under the pose ``x`` to ``obstacle_ahead`` in front of it (the
     highest of three points across the bumper): a wall the wheels cannot climb."""
-    from taljax.patches import map_height
-
     res = config.map_length / obs.heights.shape[0]
     c, s = jnp.cos(x[5]), jnp.sin(x[5])
     lat = jnp.array([-0.1, 0.0, 0.1])

@@ -259,7 +259,8 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
         start_and_goal(ter, goal)
     else:
         start_and_goal(T.course(seed, cfg.level), goal)
-    planners.make(planner, checkpoint) if planner == "tal_reference" else None  # fails early without one
+    if planner == "tal_reference":
+        planners.make(planner, checkpoint)  # fails here, not in a worker, without a checkpoint
     jobs = max(1, min(jobs or os.cpu_count() or 1, trials))
     # Realtime trials measure compute time: give each its own core.
     args = [(planner, checkpoint, mppi_kw or {}, terrain_path, seed + i, cfg, goal) for i in range(trials)]

@@ -36,6 +36,11 @@ class PatchGeometry:
     length: float = FOOTPRINT[0]
     width: float = FOOTPRINT[1]
 
+    @classmethod
+    def of_shape(cls, resolution: float, shape) -> "PatchGeometry":
+        """The geometry whose :attr:`shape` is ``shape`` at ``resolution`` (models store the shape)."""
+        return cls(resolution, shape[0] * resolution, shape[1] * resolution)
+
     @property
     def shape(self) -> tuple[int, int]:
         """``(n_l, n_w)``: cells along the heading and to the left."""

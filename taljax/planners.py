@@ -34,6 +34,7 @@ import numpy as np
 from taljax import checkpoint as ckpt
 from taljax import geometry, models, mppi, patches
 from taljax.dataset import fill_nearest
+from taljax.models import wmvct
 from taljax.terrain import ElevationMap
 
 PLANNERS = ("ol", "rb", "bc", "wmvct", "tal", "tal_reference", "mppi_wmvct", "mppi_explicit", "mppi_kinematic")
@@ -150,10 +151,12 @@ class ArcConfig:
 def score_arcs(model, variables, heights, center, pose, goal, cfg: ArcConfig):
     """Poses ``[A, S, 6]`` along the arcs and their costs ``[A]`` (the WMVCT planner's core)."""
     g = variables["gains"]
-    steer = jnp.linspace(-1.0, 1.0, cfg.n_arcs)
-    kappa = jnp.where(steer >= 0, g["k_left"], g["k_right"]) * steer                  # [A] 1/m
+    kappa = wmvct.curvature(g, jnp.linspace(-1.0, 1.0, cfg.n_arcs))                   # [A] 1/m
     s = cfg.step_length * jnp.arange(1, cfg.steps + 1)                                # [S] arc length
     dyaw = kappa[:, None] * s[None, :]
+    # The chord as sin/kappa, not wmvct.chord's sinc form: equal to rounding, but the
+    # committed navigation results were driven with this form, and closed loops amplify
+    # rounding into different paths.
     safe = jnp.where(jnp.abs(kappa) < 1e-6, 1e-6, kappa)[:, None]
     fwd = jnp.where(jnp.abs(kappa[:, None]) < 1e-6, s[None, :], jnp.sin(dyaw) / safe)
     left = jnp.where(jnp.abs(kappa[:, None]) < 1e-6, 0.0, (1 - jnp.cos(dyaw)) / safe)

@@ -33,7 +33,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from taljax import checkpoint as ckpt
 from taljax import geometry, optim
-from taljax.dataset import Dataset, DatasetView
+from taljax.dataset import Dataset, DatasetView, pad_rows
 from taljax.models import tal
 
 STAGES = ("tal", "kd")
@@ -138,11 +138,17 @@ def train_step(state: TrainState, frozen, batch, z_all, model: tal.TAL, cfg: Tra
         loss, grads = jax.value_and_grad(lambda p: stage2_loss(model, frozen, p, z_all, batch, cfg.kd_loss))(
             state.params)
         batch_stats = state.batch_stats
-    grads, gnorm = optim.clip_by_global_norm(grads, cfg.clip_norm)
-    lr = optim.warmup_cosine(state.opt.count, cfg.lr, cfg.warmup_steps, total_steps, cfg.final_lr_fraction)
-    params, opt = optim.adam_update(grads, state.opt, state.params, lr,
-                                    optim.AdamConfig(weight_decay=cfg.weight_decay))
+    params, opt, gnorm, lr = _descend(grads, state.opt, state.params, cfg, total_steps)
     return TrainState(params, opt, batch_stats), {"loss": loss, "grad_norm": gnorm, "lr": lr}
+
+
+def _descend(grads, opt: optim.AdamState, params, cfg, total_steps: int):
+    """Clip, schedule, Adam: the update every training step shares. Returns
+    ``(params, opt, grad_norm, lr)``."""
+    grads, gnorm = optim.clip_by_global_norm(grads, cfg.clip_norm)
+    lr = optim.warmup_cosine(opt.count, cfg.lr, cfg.warmup_steps, total_steps, cfg.final_lr_fraction)
+    params, opt = optim.adam_update(grads, opt, params, lr, optim.AdamConfig(weight_decay=cfg.weight_decay))
+    return params, opt, gnorm, lr
 
 
 @functools.partial(jax.jit, static_argnames=("model",))
@@ -192,8 +198,7 @@ def patch_groups(view: DatasetView) -> np.ndarray:
 
 def stage1_batch(ds: Dataset, groups: np.ndarray) -> dict[str, np.ndarray]:
     a = ds.arrays
-    maps = np.asarray(a["patch_map"])[groups[:, 0]]
-    heights = np.asarray(a["map_heights"][np.sort(maps)])[np.argsort(np.argsort(maps))]
+    heights = ds.maps_at(np.asarray(a["patch_map"])[groups[:, 0]])
     flat = groups.reshape(-1)
     patch = np.asarray(a["patch_patch"][flat]).reshape(groups.shape + a["patch_patch"].shape[1:])
     return {"heights": heights.astype(np.float32),
@@ -251,11 +256,6 @@ def mean_train_patch(ds: Dataset) -> np.ndarray:
     return total / tr.size
 
 
-def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
-    """``x`` with its last row repeated up to ``n`` rows."""
-    return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)]) if len(x) < n else x
-
-
 def evaluate_stage1(model, variables, ds: Dataset, mean_patch: np.ndarray, split: str = "test",
                     batch_maps: int = 32) -> dict[str, float]:
     """Patch RMSE (m) on a split, and that of predicting the train split's mean patch."""
@@ -266,8 +266,8 @@ def evaluate_stage1(model, variables, ds: Dataset, mean_patch: np.ndarray, split
         b = stage1_batch(ds, groups[k:k + batch_maps])
         n = len(b["heights"])
         # Fixed shapes (the last batch padded): one compilation for the whole evaluation.
-        pred = np.asarray(reconstruct_eval(model, variables, jnp.asarray(_pad_rows(b["heights"], batch_maps)),
-                                           jnp.asarray(_pad_rows(b["poses"], batch_maps))))[:n]
+        pred = np.asarray(reconstruct_eval(model, variables, jnp.asarray(pad_rows(b["heights"], batch_maps)),
+                                           jnp.asarray(pad_rows(b["poses"], batch_maps))))[:n]
         se += float(np.sum(np.square(pred - b["target"])))
         se_mean += float(np.sum(np.square(mean_patch - b["target"])))
         count += b["target"].size
@@ -475,6 +475,7 @@ class BaselineConfig:
     warmup_steps: int = 100
     final_lr_fraction: float = 0.05
     clip_norm: float = 1.0
+    weight_decay: float = 0.0
     seed: int = 0
 
     def validate(self) -> None:
@@ -491,8 +492,7 @@ def transition_inputs(view: DatasetView, resolution: float, patch_shape, chunk: 
     """
     from taljax import patches
 
-    n_l, n_w = patch_shape
-    geom = patches.PatchGeometry(resolution, n_l * resolution, n_w * resolution)
+    geom = patches.PatchGeometry.of_shape(resolution, patch_shape)
     cut = jax.jit(jax.vmap(lambda h, p: patches.extract_patch(h, geom, p)))
     ground = jax.jit(jax.vmap(lambda h, xy: patches.map_height(h, resolution, xy)))
     a = view.ds.arrays
@@ -503,14 +503,14 @@ def transition_inputs(view: DatasetView, resolution: float, patch_shape, chunk: 
         t = view.transition_arrays(idx)
         n = len(idx)
         mi = t["map_index"]
-        h = np.asarray(a["map_heights"][np.sort(mi)])[np.argsort(np.argsort(mi))].astype(np.float32)
+        h = view.ds.maps_at(mi)
         c = np.asarray(a["map_center"][mi], np.float32)
         now = np.stack([t["pose"][:, 0] - c[:, 0], t["pose"][:, 1] - c[:, 1], t["pose"][:, 5]], -1)
         nxt = np.stack([t["pose_next"][:, 0] - c[:, 0], t["pose_next"][:, 1] - c[:, 1], t["pose_next"][:, 5]], -1)
-        hp = jnp.asarray(_pad_rows(h, chunk))
-        out["patch_now"].append(np.asarray(cut(hp, jnp.asarray(_pad_rows(now.astype(np.float32), chunk))))[:n])
-        out["patch_next"].append(np.asarray(cut(hp, jnp.asarray(_pad_rows(nxt.astype(np.float32), chunk))))[:n])
-        out["ground_next"].append(np.asarray(ground(hp, jnp.asarray(_pad_rows(nxt[:, :2].astype(np.float32),
+        hp = jnp.asarray(pad_rows(h, chunk))
+        out["patch_now"].append(np.asarray(cut(hp, jnp.asarray(pad_rows(now.astype(np.float32), chunk))))[:n])
+        out["patch_next"].append(np.asarray(cut(hp, jnp.asarray(pad_rows(nxt.astype(np.float32), chunk))))[:n])
+        out["ground_next"].append(np.asarray(ground(hp, jnp.asarray(pad_rows(nxt[:, :2].astype(np.float32),
                                                                                chunk))))[:n])
         m = h.shape[-1] // 2
         out["ref"].append(h[:, m, m])
@@ -527,19 +527,16 @@ def bc_examples(model, view: DatasetView, chunk: int = 2048) -> dict[str, np.nda
     k = model.config.goal_ticks
     starts = view.sequence_starts(k)
     pose_all = np.asarray(a["tick_pose"])
-    has_prev = np.zeros(len(pose_all), bool)
-    has_prev[np.asarray(a["trans_tick"])] = np.asarray(a["trans_has_prev"])
     feat = jax.jit(jax.vmap(model.features))
     out = []
     for c in range(0, len(starts), chunk):
         s = starts[c:c + chunk]
         n = len(s)
         mi = np.asarray(a["tick_map"][s])
-        h = np.asarray(a["map_heights"][np.sort(mi)])[np.argsort(np.argsort(mi))].astype(np.float32)
         pose = pose_all[s]
-        prev = geometry.heading_delta(np.where(has_prev[s][:, None], pose_all[np.maximum(s - 1, 0)], pose), pose)
-        args = [h, np.asarray(a["map_center"][mi]), pose, prev, pose_all[s + k, :2]]
-        args = [jnp.asarray(_pad_rows(np.asarray(x, np.float32), chunk)) for x in args]
+        prev = geometry.heading_delta(view.ds.previous_pose(s), pose)
+        args = [view.ds.maps_at(mi), np.asarray(a["map_center"][mi]), pose, prev, pose_all[s + k, :2]]
+        args = [jnp.asarray(pad_rows(np.asarray(x, np.float32), chunk)) for x in args]
         out.append(np.asarray(feat(*args))[:n])
     if not out:
         raise TrainError(f"no {k}-tick sequences in the {view.split} split for behaviour cloning")
@@ -561,9 +558,7 @@ def _baseline_loss(model, params, variables, batch):
 def baseline_step(params, opt: optim.AdamState, variables, batch, model, cfg: BaselineConfig, total_steps: int):
     """One optimisation step of a baseline's learned part (the jit boundary)."""
     loss, grads = jax.value_and_grad(lambda p: _baseline_loss(model, p, variables, batch))(params)
-    grads, gnorm = optim.clip_by_global_norm(grads, cfg.clip_norm)
-    lr = optim.warmup_cosine(opt.count, cfg.lr, cfg.warmup_steps, total_steps, cfg.final_lr_fraction)
-    params, opt = optim.adam_update(grads, opt, params, lr, optim.AdamConfig())
+    params, opt, gnorm, _ = _descend(grads, opt, params, cfg, total_steps)
     return params, opt, {"loss": loss, "grad_norm": gnorm}
 
 

@@ -310,13 +310,14 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
         viewer = Viewer(port=port, quiet=False)
     if viewer is not None and wait_client_s > 0:
         viewer.wait_for_client(wait_client_s)
-    settings = viewer.settings() if viewer is not None else {"planner": planner, "preset": "fast", "samples": 400,
-                                                            "temperature": 0.1, "noise_sigma": (0.2, 0.5),
-                                                            "seed": seed}
     if viewer is not None:
         viewer.gui["planner"].value = planner
         viewer.gui["seed"].value = seed
         settings = viewer.settings()
+    else:
+        settings = {"planner": planner, "preset": "fast", "samples": planners.NAV_MPPI.samples,
+                    "temperature": planners.NAV_MPPI.temperature, "noise_sigma": planners.NAV_MPPI.noise_sigma,
+                    "seed": seed}
     while True:
         name = settings["planner"]
         if name == "tal" and settings["preset"] == "reference":

@@ -247,6 +247,12 @@ def test_accuracy_experiment_end_to_end(baselines, small_data, tmp_path):
         assert img is not None and img.std() > 20, png
 
 
+def test_accuracy_experiment_rejects_a_horizon_longer_than_any_sequence(small_data, tmp_path):
+    out = tmp_path / "o"
+    assert _accuracy_main()(["--data", str(small_data / "data"), "--horizon", "100000", "--out", str(out)]) == 2
+    assert not out.exists()
+
+
 def test_accuracy_experiment_bad_input(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "experiments" / "prediction_accuracy.py"),
                         "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o")],

@@ -95,6 +95,18 @@ def test_bad_input():
         planners.make("nope")
 
 
+def test_navigation_experiment_rejects_bad_scales(tmp_path, capsys):
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "navigation.py"
+    spec = importlib.util.spec_from_file_location("navigation_experiment", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--scales", "1,fast", "--out", str(tmp_path / "o")]) == 2
+    assert "bad --scales" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
 def test_cli(tmp_path):
     exe = [sys.executable, "-m", "taljax", "navigate"]
     out = tmp_path / "nav.json"

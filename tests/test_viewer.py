@@ -65,6 +65,11 @@ def test_view_bad_input(tmp_path):
         w.event(0.0, {"event": "start"})
     r = subprocess.run(exe + ["--bag", str(path)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = subprocess.run(exe + ["--bag", str(tmp_path / "missing.mcap")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no such bag" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = subprocess.run([sys.executable, "-m", "taljax", "demo", "--planner", "nope"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "unknown demo planner" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def _pixels(path):

@@ -47,8 +47,7 @@ class ExplicitConfig:
 
     @property
     def patch_geometry(self) -> patches.PatchGeometry:
-        n_l, n_w = self.patch_shape
-        return patches.PatchGeometry(self.resolution, n_l * self.resolution, n_w * self.resolution)
+        return patches.PatchGeometry.of_shape(self.resolution, self.patch_shape)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -58,12 +58,7 @@ class WMVCTConfig:
 
     @property
     def patch_geometry(self) -> patches.PatchGeometry:
-        g = patches.PatchGeometry(self.resolution)
-        if g.shape != tuple(self.patch_shape):
-            # Keep the configured patch size: the footprint at this map's resolution.
-            n_l, n_w = self.patch_shape
-            g = patches.PatchGeometry(self.resolution, n_l * self.resolution, n_w * self.resolution)
-        return g
+        return patches.PatchGeometry.of_shape(self.resolution, self.patch_shape)
 
 
 def nominal_gains(params=None) -> dict[str, jnp.ndarray]:
@@ -81,12 +76,21 @@ def arc_increment(gains, u, dt: float = DT, xp=jnp):
     """Planar increment ``(dx, dy, dyaw)`` (heading frame, metres, radians) for controls ``u [..., 2]``."""
     th, st = u[..., 0], u[..., 1]
     ds = xp.where(th >= 0, gains["v_fwd"], gains["v_rev"]) * th * dt
-    dyaw = xp.where(st >= 0, gains["k_left"], gains["k_right"]) * st * ds
+    dyaw = curvature(gains, st, xp) * ds
+    dx, dy = chord(ds, dyaw, xp)
+    return dx, dy, dyaw
+
+
+def curvature(gains, steering, xp=jnp):
+    """Path curvature (1/m, positive left) for steering commands in [-1, 1]."""
+    return xp.where(steering >= 0, gains["k_left"], gains["k_right"]) * steering
+
+
+def chord(ds, dyaw, xp=jnp):
+    """Heading-frame end point ``(dx, dy)`` of an arc of length ``ds`` turning ``dyaw``."""
     # sin(a)/a and (1 - cos a)/a = sin(a/2) * sin(a/2)/(a/2), both smooth through 0.
     half = dyaw / 2
-    sinc_full = xp.sinc(dyaw / math.pi)
-    sinc_half = xp.sinc(half / math.pi)
-    return ds * sinc_full, ds * xp.sin(half) * sinc_half, dyaw
+    return ds * xp.sinc(dyaw / math.pi), ds * xp.sin(half) * xp.sinc(half / math.pi)
 
 
 def fit_ackermann(pose, pose_next, control, dt: float = DT, min_step: float = 0.005) -> dict[str, float]:
