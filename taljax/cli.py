@@ -124,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="batch: maps per batch (tal, default 16) or transitions (kd, default 256)")
         t.add_argument("--seed", type=_seed, default=0, help="initialisation and batch order seed")
         t.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
+        t.add_argument("--devices", type=_jobs, default=None,
+                       help="train on the first N visible devices, batch split over them (default: all)")
         t.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     nv = sub.add_parser("navigate", help="closed-loop navigation trials across rock courses")
@@ -380,7 +382,7 @@ def _train(args) -> int:
     try:
         r = train.train(args.data, args.out, stage=args.train_command, preset=getattr(args, "preset", "fast"),
                         tal_run=getattr(args, "tal", None), cfg=cfg, resume=args.resume,
-                        show_progress=not args.no_progress)
+                        show_progress=not args.no_progress, devices=args.devices)
     except (train.TrainError, ValueError) as e:
         return _fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
     print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps on {r['devices']} device(s))")

@@ -304,21 +304,27 @@ def evaluate_stage2(model, variables, z_all, ds: Dataset, split: str = "test", b
 # ---------------------------------------------------------------------------------------
 # The training loop
 
-def _mesh():
-    return Mesh(np.array(jax.devices()), ("data",))
+def _mesh(devices: int | None = None):
+    avail = jax.devices()
+    n = len(avail) if devices is None else devices
+    if not 1 <= n <= len(avail):
+        raise TrainError(f"cannot train on {n} device(s): {len(avail)} visible")
+    return Mesh(np.array(avail[:n]), ("data",))
 
 
 def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run: str | None = None,
-          cfg: TrainConfig | None = None, resume: bool = False, show_progress: bool = True) -> dict:
+          cfg: TrainConfig | None = None, resume: bool = False, show_progress: bool = True,
+          devices: int | None = None) -> dict:
     """Train one stage; writes ``out/checkpoint.msgpack`` and ``out/metrics.json``; returns the metrics.
 
-    Stage ``kd`` starts from the stage-1 checkpoint in ``tal_run``.
+    Stage ``kd`` starts from the stage-1 checkpoint in ``tal_run``. ``devices``: train on
+    the first N of ``jax.devices()`` (default: all of them).
     """
     from tqdm import tqdm
 
     cfg = cfg or TrainConfig(stage=stage)
     cfg = dataclasses.replace(cfg, stage=stage)
-    mesh = _mesh()
+    mesh = _mesh(devices)
     n_dev = mesh.devices.size
     cfg.validate(n_dev)
     ds = Dataset.load(data)

@@ -76,34 +76,34 @@ def test_resume_continues_exactly(data, tmp_path):
 
 _DEVICE_SCRIPT = """
 import json, sys
-import jax, numpy as np
-from taljax import train, checkpoint
-cfg = train.TrainConfig(stage=sys.argv[3], epochs=1, max_steps=4, maps_per_batch=4, batch_size=32, warmup_steps=2)
-r = train.train(sys.argv[1], sys.argv[2], sys.argv[3], tal_run=sys.argv[4] if len(sys.argv) > 4 else None,
-                cfg=cfg, show_progress=False)
-print(json.dumps({"devices": r["devices"]}))
+from taljax import train
+cfg = train.TrainConfig(stage="tal", epochs=1, max_steps=4, maps_per_batch=4, warmup_steps=2)
+runs = [train.train(sys.argv[1], f"{sys.argv[2]}/dev{n}", "tal", cfg=cfg, show_progress=False, devices=n)
+        for n in (1, 2)]
+print(json.dumps({"devices": [r["devices"] for r in runs]}))
 """
 
 
-# Stage 1 only: both stages go through the same sharded train_step, and stage 1 is the one
-# with BatchNorm statistics that must be reduced across devices.
-@pytest.mark.parametrize("stage", ["tal"])
-def test_two_devices_match_one(data, stage1, tmp_path, stage):
-    outs, procs = {}, {}
-    for n in (1, 2):  # both runs at once: they are independent, and compiling dominates
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
-        out = str(tmp_path / f"dev{n}")
-        args = [sys.executable, "-c", _DEVICE_SCRIPT, str(data / "data"), out, stage]
-        if stage == "kd":
-            args.append(stage1[0])
-        procs[n] = (subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env), out)
-    for n, (p, out) in procs.items():
-        stdout, stderr = p.communicate(timeout=600)
-        assert p.returncode == 0, stderr[-2000:]
-        assert json.loads(stdout.strip().splitlines()[-1])["devices"] == n
-        outs[n] = _params(os.path.join(out, "checkpoint.msgpack"))
-    for x, y in zip(outs[1], outs[2]):
+# Stage 1: both stages go through the same sharded train_step, and stage 1 is the one with
+# BatchNorm statistics that must be reduced across devices. One process with two simulated
+# devices trains on one and then on both, so the model is initialised (slow, op by op) in
+# one process only.
+def test_two_devices_match_one(data, tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", _DEVICE_SCRIPT, str(data / "data"), str(tmp_path)],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout.strip().splitlines()[-1])["devices"] == [1, 2]
+    one, two = (_params(str(tmp_path / f"dev{n}" / "checkpoint.msgpack")) for n in (1, 2))
+    for x, y in zip(one, two):
         assert np.allclose(x, y, rtol=DEVICE_TOL, atol=DEVICE_TOL)
+
+
+def test_device_count_is_checked(data, tmp_path):
+    n = len(jax.devices()) + 2
+    with pytest.raises(train.TrainError, match=f"cannot train on {n} device"):
+        train.train(str(data / "data"), str(tmp_path / "x"), "tal", cfg=SMALL1, show_progress=False, devices=n)
+    assert not (tmp_path / "x").exists()                        # nothing written
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(data, stage1, tmp_path):
@@ -157,25 +157,27 @@ def test_dataset_geometry_must_match_the_model(data, stage1, tmp_path):
                     show_progress=False)
 
 
-def test_cli_train_both_stages_and_model_info(data, tmp_path):
-    exe = [sys.executable, "-m", "taljax"]
-    r = subprocess.run(exe + ["train", "tal", "--data", str(data / "data"), "--out", str(tmp_path / "a"),
-                              "--max-steps", "2", "--batch", "4", "--no-progress"], capture_output=True, text=True,
-                       timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "checkpoint:" in r.stdout and "test patch RMSE" in r.stdout
-    r = subprocess.run(exe + ["train", "kd", "--tal", str(tmp_path / "a"), "--data", str(data / "data"),
-                              "--out", str(tmp_path / "b"), "--max-steps", "2", "--batch", "32", "--no-progress"],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "constant velocity" in r.stdout
-    r = subprocess.run(exe + ["model", "info", str(tmp_path / "b"), "--json"], capture_output=True, text=True,
-                       timeout=120)
-    info = json.loads(r.stdout)
+# In-process: the stage-1 model's op-by-op initialisation is then already compiled.
+def test_cli_train_both_stages_and_model_info(data, stage1, tmp_path, capsys):
+    from taljax import cli
+
+    assert cli.main(["train", "tal", "--data", str(data / "data"), "--out", str(tmp_path / "a"),
+                     "--max-steps", "2", "--batch", "4", "--no-progress", "--devices", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "checkpoint:" in out and "on 1 device(s)" in out and "test patch RMSE" in out
+    assert cli.main(["train", "kd", "--tal", str(tmp_path / "a"), "--data", str(data / "data"),
+                     "--out", str(tmp_path / "b"), "--max-steps", "2", "--batch", "32", "--no-progress"]) == 0
+    assert "constant velocity" in capsys.readouterr().out
+    assert cli.main(["model", "info", str(tmp_path / "b"), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
     assert info["stage"] == "kd" and info["params"]["total"] == 987_945 and "mae" in info["stage2"]
-    r = subprocess.run(exe + ["train", "kd", "--data", str(data / "data"), "--out", str(tmp_path / "c"),
-                              "--tal", str(tmp_path / "missing")], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "no such checkpoint" in r.stderr
+    assert cli.main(["train", "kd", "--data", str(data / "data"), "--out", str(tmp_path / "c"),
+                     "--tal", str(tmp_path / "missing")]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    assert cli.main(["train", "tal", "--data", str(data / "data"), "--out", str(tmp_path / "d"),
+                     "--devices", "99"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot train on 99 device(s)" in err and "\n" not in err
 
 
 def test_huber_matches_its_definition():
