@@ -1,5 +1,11 @@
 """What the browser view costs: one TAL-MPPI episode (the demo's) headless, with the
-viewer serving nobody, and with a headless Chromium connected.
+viewer serving nobody, with a wire client connected, and with a headless Chromium connected.
+
+The wire client is a separate process that opens the viewer's websocket as the browser
+does (same subprotocol) and receives every message, but renders nothing: the planner then
+pays exactly what serving a remote browser costs it (serialising, compressing, sending),
+without a WebGL renderer competing for this machine's CPU. Chromium renders in software
+here; on a robot the browser runs on another computer with a GPU.
 
 Reports the planner's median compute time per plan (planning Hz), the view's update rate
 (plans drawn per second of wall time) and its drawing time per tick.
@@ -15,6 +21,7 @@ browser on the others.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -25,11 +32,31 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _util import write_json  # noqa: E402
 
 
+# Receives until the server closes, then prints what it got.
+_WIRE = """
+import json, sys, time
+import viser
+from websockets.sync.client import connect
+n = size = 0
+with connect(sys.argv[1], subprotocols=["viser-v" + viser.__version__], max_size=None) as ws:
+    print("connected", flush=True)
+    try:
+        while True:
+            m = ws.recv()
+            n, size = n + 1, size + len(m)
+    except Exception:
+        pass
+print(json.dumps({"messages": n, "bytes": size}), flush=True)
+"""
+
+
 def episode(seed: int, mode: str, browser_cpus: str | None = None) -> dict:
+    import subprocess
+
     from taljax import viewer
 
     v = None
-    browser = None
+    browser = wire = None
     if mode != "headless":
         from _browser import free_port
 
@@ -43,6 +70,13 @@ def episode(seed: int, mode: str, browser_cpus: str | None = None) -> dict:
             browser = Browser(v.url, cpus=browser_cpus)
             v.wait_for_client(30.0)
             time.sleep(2.0)
+        elif mode == "wire":
+            pin = ["taskset", "-c", browser_cpus] if browser_cpus else []
+            wire = subprocess.Popen(pin + [sys.executable, "-c", _WIRE, v.url.replace("http://", "ws://")],
+                                    stdout=subprocess.PIPE, text=True)
+            assert wire.stdout.readline().strip() == "connected"
+            v.wait_for_client(30.0)
+            time.sleep(1.0)
     t0 = time.perf_counter()
     rec = viewer.run_demo(seed=seed, headless=v is None, viewer=v, out=lambda *_: None)
     wall = time.perf_counter() - t0
@@ -50,7 +84,11 @@ def episode(seed: int, mode: str, browser_cpus: str | None = None) -> dict:
         browser.close()
     if v is not None:
         v.close()
-    return {"mode": mode, "planning_hz": rec["planning_hz"], "compute_ms_median": rec["compute_ms_median"],
+    received = None
+    if wire is not None:
+        out, _ = wire.communicate(timeout=30)
+        received = json.loads(out.strip().splitlines()[-1])
+    return {"mode": mode, "received": received, "planning_hz": rec["planning_hz"], "compute_ms_median": rec["compute_ms_median"],
             "plans": rec["plans"], "wall_s": wall,
             "view_updates_per_s": rec.get("view_updates", 0) / wall if v else None,
             "view_ms_median": rec.get("view_ms_median"), "outcome": rec["outcome"]}
@@ -60,9 +98,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "view_overhead.json"))
+    ap.add_argument("--json", help="output (default: results/view_overhead.json, or view_overhead_pinned.json "
+                    "with --pin)")
     ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=False)
     args = ap.parse_args(argv)
+    if args.json is None:
+        name = "view_overhead_pinned.json" if args.pin else "view_overhead.json"
+        args.json = os.path.join(os.path.dirname(__file__), "results", name)
     browser_cpus = None
     if args.pin:
         n = os.cpu_count() or 1
@@ -71,7 +113,7 @@ def main(argv=None) -> int:
     episode(args.seed, "headless")  # compile once outside the measurement
     rows = []
     for _ in range(args.repeats):
-        for mode in ("headless", "server", "client"):
+        for mode in ("headless", "server", "wire", "client"):
             rows.append(episode(args.seed, mode, browser_cpus))
     by = {}
     for r in rows:
@@ -89,10 +131,16 @@ def main(argv=None) -> int:
         s = summary[mode]
         print(f"{mode:<10}{ms:>9.2f}{1e3 / ms:>9.1f}{(s['view_updates_per_s'] or 0):>12.1f}"
               f"{(s['view_ms_median'] or 0):>9.2f}")
-    if "client" in summary:
-        slow = summary["client"]["compute_ms_median"] / summary["headless"]["compute_ms_median"] - 1
-        summary["planning_slowdown_with_client"] = slow
-        print(f"planning slowed by {slow * 100:+.1f}% with a connected client")
+    for mode, what in (("server", "the view serving nobody"), ("wire", "a connected wire client"),
+                       ("client", "a connected Chromium")):
+        if mode in summary:
+            slow = summary[mode]["compute_ms_median"] / summary["headless"]["compute_ms_median"] - 1
+            summary[f"planning_slowdown_{mode}"] = slow
+            print(f"planning slowed by {slow * 100:+.1f}% with {what}")
+    got = [r["received"] for r in rows if r.get("received")]
+    if got:
+        summary["wire_bytes_per_episode"] = statistics.median(g["bytes"] for g in got)
+        print(f"the wire client received {summary['wire_bytes_per_episode'] / 2**20:.2f} MiB per episode")
     write_json(args.json, {"command": "python benchmarks/view_overhead.py " + " ".join(argv or sys.argv[1:]),
                    "pinned": bool(args.pin), "summary": summary, "rows": rows})
     return 0

@@ -8,7 +8,10 @@ planning-frequency-versus-fidelity sweep in realtime mode.
    layouts (:func:`taljax.terrain.course`, seeds ``seed ..``): successes, time mean +- std
    over successes, mean and max |roll| and |pitch|, planning Hz.
 2. The harder set (more and taller rocks): the same, for the main planners.
-3. Realtime sweep: TAL fast, TAL reference (with ``--reference``) and WMVCT with the
+3. Optionally (``--floors``), how the MPPI planners' throttle floor was chosen: TAL-MPPI
+   on ``--val-trials`` validation layouts of both kinds (seeds ``--val-seed ..``, disjoint
+   from the test seeds) for each floor.
+4. Realtime sweep: TAL fast, TAL reference (with ``--reference``) and WMVCT with the
    measured planning time multiplied by each ``--scales`` value (a slower onboard
    computer); the simulation does not wait.
 
@@ -27,7 +30,7 @@ import time
 import numpy as np
 
 TABLE1 = ("ol", "rb", "bc", "wmvct", "tal", "mppi_wmvct", "mppi_explicit", "mppi_kinematic")
-HARD = ("ol", "rb", "bc", "wmvct", "tal", "mppi_kinematic")
+HARD = ("ol", "rb", "bc", "wmvct", "tal", "mppi_wmvct", "mppi_explicit", "mppi_kinematic")
 SWEEP = ("tal", "tal_reference", "wmvct")
 DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "results")
 COLORS = {"ol": "0.5", "rb": "tab:orange", "bc": "tab:olive", "wmvct": "tab:red", "tal": "tab:blue",
@@ -57,6 +60,17 @@ def markdown(res: dict) -> str:
     lines += [_row(n, r) for n, r in res["table1"].items()]
     lines += ["", f"## Harder set: {res['trials']} layouts, more and taller rocks (lockstep)", "", *HEADER]
     lines += [_row(n, r) for n, r in res["hard"].items()]
+    if res.get("floors"):
+        lines += ["", f"## Choosing the throttle floor: TAL-MPPI on {res['val_trials']} validation layouts "
+                  f"(seeds {res['val_seed']}..{res['val_seed'] + res['val_trials'] - 1})", "",
+                  "| throttle floor | tricky success | hard success | tricky mean roll / pitch | hard mean roll / pitch |",
+                  "|---|---|---|---|---|"]
+        for f, by in res["floors"].items():
+            t, h = by["tricky"], by["hard"]
+            lines.append(f"| {f} | {t['successes']}/{t['n_trials']} | {h['successes']}/{h['n_trials']} | "
+                         f"{np.degrees(t['roll_mean']):.1f}° / {np.degrees(t['pitch_mean']):.1f}° | "
+                         f"{np.degrees(h['roll_mean']):.1f}° / {np.degrees(h['pitch_mean']):.1f}° |")
+        lines += ["", f"The planners use the floor in `taljax.planners.NAV_MPPI` ({res['nav_floor']:g})."]
     if res.get("realtime"):
         lines += ["", f"## Realtime: compute time x scale ({res['sweep_trials']} tricky layouts each)", "",
                   "| planner | scale | success | time (s) | planning Hz | compute ms (median) |", "|---|---|---|---|---|---|"]
@@ -141,11 +155,16 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep-trials", type=int, default=5)
     ap.add_argument("--planners", help="comma-separated subset for Table 1 and the harder set")
     ap.add_argument("--no-sweep", action="store_true")
+    ap.add_argument("--floors", default="", help="MPPI throttle floors to compare on validation layouts, "
+                    "e.g. 0.2,0.35,0.4 (default: none)")
+    ap.add_argument("--val-seed", type=int, default=1)
+    ap.add_argument("--val-trials", type=int, default=20)
     ap.add_argument("--jobs", type=int, default=None)
     ap.add_argument("--out", default=DEFAULT_OUT)
     args = ap.parse_args(argv)
     from taljax import checkpoint as ckpt
     from taljax import navigate as N
+    from taljax import planners
 
     if args.trials < 1 or args.sweep_trials < 1:
         print("navigation: error: --trials and --sweep-trials must be >= 1", file=sys.stderr)
@@ -155,11 +174,20 @@ def main(argv=None) -> int:
     except ValueError:
         print(f"navigation: error: bad --scales {args.scales!r}", file=sys.stderr)
         return 2
+    try:
+        floors = [float(s) for s in args.floors.split(",") if s.strip()]
+    except ValueError:
+        print(f"navigation: error: bad --floors {args.floors!r}", file=sys.stderr)
+        return 2
+    if args.floors and (args.val_seed + args.val_trials > args.seed and args.val_seed < args.seed + args.trials):
+        print("navigation: error: validation seeds overlap the test seeds", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     chosen = args.planners.split(",") if args.planners else None
     res = {"command": "python experiments/navigation.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "machine": f"{os.cpu_count()} CPU cores", "trials": args.trials, "seed": args.seed,
-           "sweep_trials": args.sweep_trials, "table1": {}, "hard": {}, "realtime": {}}
+           "sweep_trials": args.sweep_trials, "table1": {}, "hard": {}, "realtime": {}, "floors": {},
+           "val_seed": args.val_seed, "val_trials": args.val_trials, "nav_floor": planners.NAV_MPPI.u_min[0]}
     full: dict = {"table1": {}, "hard": {}}
     try:
         for key, level, names in (("table1", "tricky", TABLE1), ("hard", "hard", HARD)):
@@ -170,6 +198,13 @@ def main(argv=None) -> int:
                 full[key][name] = r
                 res[key][name] = _strip(r)
                 print(_row(name, r), flush=True)
+        for f in floors:
+            res["floors"][f"{f:g}"] = {}
+            for level in ("tricky", "hard"):
+                r = N.run_trials("tal", args.val_trials, args.val_seed, N.TrialConfig(level=level),
+                                 mppi_kw={"u_min": (f, planners.NAV_MPPI.u_min[1])}, jobs=args.jobs)
+                res["floors"][f"{f:g}"][level] = _strip(r)
+                print(f"floor {f:g} {level}: {r['successes']}/{r['n_trials']}", flush=True)
         if not args.no_sweep:
             for name in SWEEP:
                 if name == "tal_reference" and not args.reference:

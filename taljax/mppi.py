@@ -87,7 +87,17 @@ class MPPIConfig:
     terminal_cost: Callable | None = None
     unroll: int | bool = 1                            # lax.scan unroll of the horizon loop
 
+    def __post_init__(self):
+        # Sequences given as lists (from JSON, a CLI) would make the config unhashable, and
+        # so unusable as a static jit argument: store them as tuples of floats.
+        for f in ("noise_sigma", "u_min", "u_max"):
+            v = getattr(self, f)
+            if not isinstance(v, tuple) or not all(isinstance(x, float) for x in v):
+                object.__setattr__(self, f, tuple(float(x) for x in v))
+
     def validate(self) -> None:
+        if len(self.noise_sigma) != 2 or len(self.u_min) != 2 or len(self.u_max) != 2:
+            raise ValueError("noise_sigma, u_min and u_max need 2 values each (throttle, steering)")
         if self.samples < 2 or self.horizon < 1 or self.iterations < 1:
             raise ValueError("MPPI needs samples >= 2, horizon >= 1, iterations >= 1")
         if self.temperature <= 0 or min(self.noise_sigma) < 0:

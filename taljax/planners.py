@@ -237,11 +237,14 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
     return c.model, c.variables
 
 
-# MPPI for navigation: the library defaults, with throttle kept at >= 0.2 forward. The
-# data-collection driver almost never creeps at a throttle below that, and the learned
-# models extrapolate there: asked for 0.03 throttle against a rock, TAL predicted the robot
-# pivoting 0.9 rad in 2 s, where the real one does not move (found on layout 1000).
-NAV_MPPI = mppi.MPPIConfig(u_min=(0.2, -1.0))
+# MPPI for navigation: the library defaults, with throttle kept at >= 0.35 forward. Below
+# that the robot stalls against rocks that the learned models predict it will creep over
+# (asked for 0.03 throttle against a rock, TAL predicted a 0.9 rad pivot in 2 s where the
+# robot does not move). The floor was chosen on validation layouts 1-20 of both course
+# kinds, disjoint from the test layouts (``experiments/navigation.py --floors``): TAL-MPPI
+# reached the goal on 16 + 8 of 20 + 20 (tricky + hard) at 0.2, 18 + 14 at 0.35, 17 + 15 at
+# 0.4; 0.35 is the lower of the two best.
+NAV_MPPI = mppi.MPPIConfig(u_min=(0.35, -1.0))
 
 
 def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None) -> Any:

@@ -75,6 +75,7 @@ class Viewer:
         self.clients_seen = 0
         self.updates = 0
         self._plan_handles: dict[str, Any] = {}
+        self._lines: dict[str, Any] = {}
         self.server.on_client_connect(self._on_connect)
         self.look(position=(-1.2, -4.2, 3.6), look_at=(0.0, 0.0, 0.0))
         self.params = VehicleParams()
@@ -181,6 +182,26 @@ class Viewer:
         self._trail = []
         return True
 
+    def _segments(self, name: str, points, colors, thickness: float, units: str = "world"):
+        """Line segments ``points [N, 2, 3]`` (metres, world), ``colors [N, 2, 3]`` uint8 or
+        one RGB. Redraws update the existing scene node's arrays in one atomic message
+        group instead of creating a node: several times cheaper for the planner's thread
+        (no per-node setup) and for the browser (no new object)."""
+        pts = np.ascontiguousarray(points, np.float32)
+        col = np.asarray(colors, np.uint8)
+        if col.ndim == 1:
+            col = np.broadcast_to(col, pts.shape)
+        col = np.ascontiguousarray(col)
+        h = self._lines.get(name)
+        if h is None or h.thickness != thickness:
+            h = self.server.scene.add_line_segments(name, pts, col, thickness=thickness, thickness_units=units)
+            self._lines[name] = h
+        else:
+            with self.server.atomic():
+                h.points = pts
+                h.colors = col
+        return h
+
     def show_goal(self, goal_xy, z: float = 0.0, radius: float = 0.3) -> None:
         self.server.scene.add_icosphere("/goal", radius=0.06, color=(250, 220, 0), position=(goal_xy[0], goal_xy[1], z + 0.1))
         ring = np.linspace(0, 2 * np.pi, 33)
@@ -199,8 +220,7 @@ class Viewer:
             self._trail = self._trail[-self.trail_len:]
             if len(self._trail) >= 2:
                 p = np.asarray(self._trail, np.float32)
-                self.server.scene.add_line_segments("/trail", np.stack([p[:-1], p[1:]], 1), (230, 120, 30),
-                                                    thickness=0.012)
+                self._segments("/trail", np.stack([p[:-1], p[1:]], 1), (230, 120, 30), thickness=0.012)
         self.updates += 1
 
     def _toggle_rollouts(self) -> None:
@@ -228,12 +248,11 @@ class Viewer:
         col = np.stack([255 * f, 200 * (1 - f) + 40, 60 * np.ones_like(f)], -1).astype(np.uint8)
         seg = np.stack([ro[:, :-1], ro[:, 1:]], 2).reshape(-1, 2, 3)
         cols = np.repeat(col[:, None, None, :], ro.shape[1] - 1, 1).repeat(2, 2).reshape(-1, 2, 3)
-        self._plan_handles["rollouts"] = self.server.scene.add_line_segments("/rollouts", seg, cols, thickness=1.5,
-                                                                             thickness_units="screen")
+        self._plan_handles["rollouts"] = self._segments("/rollouts", seg, cols, 1.5, "screen")
         ch = np.asarray(info.chosen, np.float32)[:, :3]
         if np.all(np.isfinite(ch)) and len(ch) >= 2:
-            self._plan_handles["plan"] = self.server.scene.add_line_segments(
-                "/plan", np.stack([ch[:-1], ch[1:]], 1), (30, 90, 255), thickness=4.0, thickness_units="screen")
+            self._plan_handles["plan"] = self._segments("/plan", np.stack([ch[:-1], ch[1:]], 1), (30, 90, 255), 4.0,
+                                                        "screen")
 
     def show_arcs(self, plan: dict) -> None:
         """The WMVCT planner's scored arcs (best one blue)."""
@@ -245,11 +264,9 @@ class Viewer:
         cols = np.repeat(col[:, None, None, :], arcs.shape[1] - 1, 1).repeat(2, 2).reshape(-1, 2, 3)
         if "show_rollouts" in self.gui and not self.gui["show_rollouts"].value:
             return
-        self._plan_handles["rollouts"] = self.server.scene.add_line_segments("/rollouts", seg, cols, thickness=2.0,
-                                                                             thickness_units="screen")
+        self._plan_handles["rollouts"] = self._segments("/rollouts", seg, cols, 2.0, "screen")
         b = arcs[plan["best"]]
-        self._plan_handles["plan"] = self.server.scene.add_line_segments(
-            "/plan", np.stack([b[:-1], b[1:]], 1), (30, 90, 255), thickness=4.0, thickness_units="screen")
+        self._plan_handles["plan"] = self._segments("/plan", np.stack([b[:-1], b[1:]], 1), (30, 90, 255), 4.0, "screen")
 
     def show_plan(self, planner) -> None:
         """Whatever the planner's ``last_plan`` holds (MPPI info or WMVCT arcs)."""

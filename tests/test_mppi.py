@@ -181,6 +181,11 @@ def test_bad_config():
         mppi.MPPIConfig(u_min=(1.0, -1.0)).validate()
     with pytest.raises(ValueError, match="odd width"):
         mppi.MPPIConfig(smoothing=2).validate()
+    with pytest.raises(ValueError, match="2 values each"):
+        mppi.MPPIConfig(u_min=(0.0, 0.0, 0.0)).validate()
+    # Lists (from JSON or a command line) become tuples: the config stays a valid static argument.
+    c = mppi.MPPIConfig(u_min=[0.2, -1], noise_sigma=[0.1, 0.3])
+    assert c == mppi.MPPIConfig(u_min=(0.2, -1.0), noise_sigma=(0.1, 0.3)) and hash(c) is not None
 
 
 _DEVICE_SCRIPT = """

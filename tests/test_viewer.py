@@ -52,6 +52,36 @@ def test_busy_port_moves_to_the_next(capsys):
             v.close()
 
 
+def test_rollouts_redraw_in_place_best_first():
+    from taljax import mppi
+
+    K, H = 50, 8
+    rng = np.random.default_rng(0)
+
+    def info(shift):
+        ro = rng.normal(size=(K, H, 6)).astype(np.float32) + shift
+        costs = rng.permutation(K).astype(np.float32)
+        costs[3] = np.nan                                   # a diverged sample is never drawn
+        return mppi.PlanInfo(ro, np.zeros((K, H, 2)), costs, np.zeros(K), ro[0], ro[1], np.zeros((H, 2))), ro, costs
+
+    v = viewer.Viewer(port=free_port(), quiet=True, controls=False)
+    try:
+        i1, _, _ = info(0.0)
+        v.show_rollouts(i1, best_n=10)
+        h = v._lines["/rollouts"]
+        i2, ro, costs = info(5.0)
+        v.show_rollouts(i2, best_n=10)
+        assert v._lines["/rollouts"] is h                    # the same scene node, new arrays
+        best = np.argsort(np.where(np.isfinite(costs), costs, np.inf))[:10]
+        expect = np.stack([ro[best, :-1, :3], ro[best, 1:, :3]], 2).reshape(-1, 2, 3)
+        assert np.array_equal(np.asarray(h.points), expect)
+        assert np.asarray(h.colors).shape == expect.shape
+        v.show_rollouts(i2, best_n=K)                        # more segments: still one node
+        assert v._lines["/rollouts"] is h and len(h.points) == (K - 1) * (H - 1)
+    finally:
+        v.close()
+
+
 def test_view_bad_input(tmp_path):
     exe = [sys.executable, "-m", "taljax", "view"]
     bad = tmp_path / "t.npz"
