@@ -108,6 +108,29 @@ def _pixels(path):
     return cv2.imread(str(path))[:, :, ::-1].astype(int)   # RGB
 
 
+PIXEL_DIFF = 30         # of 255 per channel: well above JPEG-free PNG noise, below any drawn object
+SETTLE_S = 30.0         # the longest a frame may take to settle before the test gives up
+
+
+def _changed_px(a, b) -> int:
+    return int(np.sum(np.any(np.abs(a - b) > PIXEL_DIFF, axis=-1)))
+
+
+def _changed(a, b) -> float:
+    return _changed_px(a, b) / (a.shape[0] * a.shape[1])
+
+
+def _settle(browser, path, done) -> None:
+    """Screenshot to ``path`` until ``done(pixels)`` or ``SETTLE_S``; the last one stays."""
+    t_end = time.time() + SETTLE_S
+    time.sleep(1.0)
+    while True:
+        browser.screenshot(path)
+        if done(_pixels(path)) or time.time() > t_end:
+            return
+        time.sleep(1.0)
+
+
 @pytest.mark.skipif(CHROMIUM is None and not REQUIRE_BROWSER, reason="no Chromium on this machine")
 def test_browser_sees_terrain_and_rollouts_during_an_episode():
     assert CHROMIUM is not None, "CI must install chromium (TALJAX_REQUIRE_BROWSER=1)"
@@ -128,12 +151,14 @@ def test_browser_sees_terrain_and_rollouts_during_an_episode():
             time.sleep(0.01)
         v.gui["pause"].value = True                       # the GUI's pause holds the episode
         n_paused = v.updates
-        time.sleep(1.5)                                   # let the browser draw what it got
-        browser.screenshot(ARTIFACTS / "viewer_demo.png")
+        # A software renderer on a loaded machine can take seconds over a new mesh (shader
+        # compiles in SwiftShader): screenshot until the frame settles, with a deadline.
+        empty = _pixels(ARTIFACTS / "viewer_empty.png")
+        _settle(browser, ARTIFACTS / "viewer_demo.png", lambda px: _changed(px, empty) > 0.2)
+        scene = _pixels(ARTIFACTS / "viewer_demo.png")
         v.gui["show_rollouts"].value = False              # the GUI hides the rollouts...
         v._toggle_rollouts()                              # (server-side value changes do not fire on_update)
-        time.sleep(1.0)
-        browser.screenshot(ARTIFACTS / "viewer_no_rollouts.png")
+        _settle(browser, ARTIFACTS / "viewer_no_rollouts.png", lambda px: _changed_px(px, scene) > 300)
         assert v.updates <= n_paused + 1                  # paused: at most the tick in flight
         v.gui["show_rollouts"].value = True
         v.gui["pause"].value = False
@@ -142,12 +167,11 @@ def test_browser_sees_terrain_and_rollouts_during_an_episode():
     finally:
         browser.close()
         v.close()
-    empty, scene = _pixels(ARTIFACTS / "viewer_empty.png"), _pixels(ARTIFACTS / "viewer_demo.png")
     hidden = _pixels(ARTIFACTS / "viewer_no_rollouts.png")
-    changed = np.mean(np.any(np.abs(scene - empty) > 30, axis=-1))
+    changed = _changed(scene, empty)
     assert changed > 0.2, f"only {changed:.1%} of the pixels changed: no terrain drawn"
     # Pixels that only the rollouts and the chosen plan explain (the frame is paused).
-    rollout_px = int(np.sum(np.any(np.abs(scene - hidden) > 30, axis=-1)))
+    rollout_px = _changed_px(scene, hidden)
     assert rollout_px > 300, f"rollouts cover only {rollout_px} pixels"
     assert v.clients_seen >= 1
     assert any("success" in line or "after" in line for line in log), log
