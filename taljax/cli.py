@@ -293,7 +293,8 @@ def _model_info(args) -> int:
             cfg = tal.preset(args.preset, map_cells=args.map_cells)
         except ValueError as e:
             return _fail(str(e))
-        variables = tal.TAL(cfg).init(jax.random.PRNGKey(0))
+        # Shapes are all a count needs: trace the initialiser, never run it (seconds, not 30).
+        variables = jax.eval_shape(tal.TAL(cfg).init, jax.random.PRNGKey(0))
     else:
         path = os.path.join(args.preset, "checkpoint.msgpack") if os.path.isdir(args.preset) else args.preset
         if not os.path.exists(path):

@@ -40,10 +40,34 @@ def _expected_counts(preset, ta_hidden=64):
             "total": e_m + e_ta + fusion + d_tp + heads}
 
 
+# Counts and shapes need no numbers: abstract variables (jax.eval_shape traces, never
+# compiles) spare the op-by-op initialisation, about 20 s for the reference preset here.
 @pytest.fixture(scope="module", params=T.PRESETS)
 def model(request):
     m = T.TAL(T.preset(request.param))
-    return m, m.init(jax.random.PRNGKey(0))
+    return m, jax.eval_shape(m.init, jax.random.PRNGKey(0))
+
+
+def _drawn(m, seed: int = 0):
+    """Concrete variables of the model's shapes, drawn with NumPy (fan-in scaled weights,
+    unit BatchNorm statistics, the default normalisation): generic values for tests of
+    how the model wires and folds its inputs, without the slow initialisers."""
+    abstract = jax.eval_shape(m.init, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(seed)
+
+    def draw(s):
+        fan_in = int(np.prod(s.shape[:-1])) if len(s.shape) > 1 else 100
+        return jnp.asarray(rng.normal(0.0, 1.0 / np.sqrt(fan_in), s.shape), s.dtype)
+
+    stats = jax.tree_util.tree_map_with_path(
+        lambda path, s: jnp.ones(s.shape, s.dtype) if "var" in jax.tree_util.keystr(path) else jnp.zeros(s.shape, s.dtype),
+        abstract["batch_stats"])
+    return {"params": jax.tree_util.tree_map(draw, abstract["params"]), "batch_stats": stats, "norm": T.default_norm()}
+
+
+@pytest.fixture(scope="module")
+def initialised(model):
+    return model[0], _drawn(model[0])
 
 
 def test_exact_parameter_counts(model):
@@ -60,29 +84,31 @@ def test_exact_parameter_counts(model):
 
 def test_shapes_of_every_intermediate(model):
     m, v = model
-    rng = np.random.default_rng(0)
-    h = jnp.asarray(0.2 * rng.standard_normal((3, 64, 64)), jnp.float32)
-    pm = jnp.asarray(rng.uniform(-1, 1, (3, 3)), jnp.float32)
-    z_m, _ = m.map_embedding(v, h)
-    assert z_m.shape == (3, 6, 6, 160)
-    hid = m._apply(v, "e_ta_hidden", m.query(pm))
-    assert hid.shape == (3, 64)
-    a = m._apply(v, "e_ta_out", hid)
-    assert a.shape == (3, 6, 6, 160)
-    assert m.terrain(v, z_m, pm).shape == (3, 6, 6, 64)
-    patch, _ = m.reconstruct(v, h, pm)
-    assert patch.shape == (3, 13, 9)
-    assert m.predict_normalised(v, z_m, pm, jnp.zeros((3, 6)), jnp.zeros((3, 2))).shape == (3, 6)
-    ctx = m.embed_map(v, h[0], jnp.zeros(2))
-    assert m.step(v, ctx, T.initial_state(jnp.zeros(6)), jnp.zeros(2)).shape == (12,)
+    h = jax.ShapeDtypeStruct((3, 64, 64), jnp.float32)
+    pm = jax.ShapeDtypeStruct((3, 3), jnp.float32)
+    six, two = jax.ShapeDtypeStruct((3, 6), jnp.float32), jax.ShapeDtypeStruct((3, 2), jnp.float32)
+
+    def shape(f, *args):
+        return jax.eval_shape(f, v, *args).shape
+
+    assert shape(lambda v, h: m.map_embedding(v, h)[0], h) == (3, 6, 6, 160)
+    assert shape(lambda v, pm: m._apply(v, "e_ta_hidden", m.query(pm)), pm) == (3, 64)
+    assert shape(lambda v, pm: m._apply(v, "e_ta_out", m._apply(v, "e_ta_hidden", m.query(pm))), pm) == (3, 6, 6, 160)
+    assert shape(lambda v, h, pm: m.terrain(v, m.map_embedding(v, h)[0], pm), h, pm) == (3, 6, 6, 64)
+    assert shape(lambda v, h, pm: m.reconstruct(v, h, pm)[0], h, pm) == (3, 13, 9)
+    assert shape(lambda v, h, pm, d, u: m.predict_normalised(v, m.map_embedding(v, h)[0], pm, d, u),
+                 h, pm, six, two) == (3, 6)
+    step = jax.eval_shape(lambda v, h: m.step(v, m.embed_map(v, h[0], jnp.zeros(2)),
+                                              T.initial_state(jnp.zeros(6)), jnp.zeros(2)), v, h)
+    assert step.shape == (12,)
 
 
 def test_encoder_plan_reaches_6x6_for_the_real_robot_map():
     plan = T.encoder_plan(T.preset("reference", map_cells=360))
     assert [p[2] for p in plan] == [1, 2, 2, 2, 2, 2]               # 360 -> 180 -> 90 -> 45 -> 23 -> 12 -> 6
     m = T.TAL(T.preset("reference", map_cells=360))
-    v = m.init(jax.random.PRNGKey(1))
-    z, _ = m.map_embedding(v, jnp.zeros((1, 360, 360)))
+    v = jax.eval_shape(m.init, jax.random.PRNGKey(1))
+    z = jax.eval_shape(lambda v, h: m.map_embedding(v, h)[0], v, jax.ShapeDtypeStruct((1, 360, 360), jnp.float32))
     assert z.shape == (1, 6, 6, 160)
     assert T.param_counts(v)["total"] == 14_267_113                  # counts do not depend on map size
     with pytest.raises(ValueError, match="too small"):
@@ -91,7 +117,7 @@ def test_encoder_plan_reaches_6x6_for_the_real_robot_map():
 
 def test_fast_fold_is_exact():
     m = T.TAL(T.preset("fast"))
-    v = m.init(jax.random.PRNGKey(3))
+    v = _drawn(m, seed=3)
     # Non-trivial normalisation so the fold is checked with it in place.
     v["norm"] = {**v["norm"], "state_mean": jnp.full(6, 0.01), "state_std": jnp.full(6, 0.3),
                  "control_mean": jnp.array([0.2, 0.0]), "control_std": jnp.array([0.4, 0.6])}
@@ -113,8 +139,8 @@ def test_fast_fold_is_exact():
     assert np.abs(np.asarray(folded[:, 6:]) - np.asarray(unfolded)).max() < FOLD_TOL
 
 
-def test_step_integrates_the_increment_in_the_heading_frame(model):
-    m, v = model
+def test_step_integrates_the_increment_in_the_heading_frame(initialised):
+    m, v = initialised
     # Zero output spread: the network's output is exactly the normalisation mean, a
     # residual on the last increment (dx, dy, dz, dyaw) and on the attitude (roll, pitch).
     resid = jnp.array([0.05, 0.01, 0.002, 0.1, -0.2, 0.03])
@@ -130,8 +156,8 @@ def test_step_integrates_the_increment_in_the_heading_frame(model):
     assert float(x1[3]) == pytest.approx(0.25, abs=F32_TOL)
 
 
-def test_terrain_enters_relative_to_the_map_centre(model):
-    m, v = model
+def test_terrain_enters_relative_to_the_map_centre(initialised):
+    m, v = initialised
     rng = np.random.default_rng(4)
     h = jnp.asarray(0.2 * rng.standard_normal((64, 64)), jnp.float32)
     x = T.initial_state(jnp.array([0.1, 0.1, 0.0, 0.0, 0.0, 0.5]))
