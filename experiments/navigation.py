@@ -166,8 +166,8 @@ def main(argv=None) -> int:
     from taljax import navigate as N
     from taljax import planners
 
-    if args.trials < 1 or args.sweep_trials < 1:
-        print("navigation: error: --trials and --sweep-trials must be >= 1", file=sys.stderr)
+    if args.trials < 1 or args.sweep_trials < 1 or args.val_trials < 1:
+        print("navigation: error: --trials, --sweep-trials and --val-trials must be >= 1", file=sys.stderr)
         return 2
     try:
         scales = [float(s) for s in args.scales.split(",")]
@@ -179,7 +179,10 @@ def main(argv=None) -> int:
     except ValueError:
         print(f"navigation: error: bad --floors {args.floors!r}", file=sys.stderr)
         return 2
-    if args.floors and (args.val_seed + args.val_trials > args.seed and args.val_seed < args.seed + args.trials):
+    if not all(-1.0 <= f < 1.0 for f in floors):    # below the throttle's upper bound, 1
+        print(f"navigation: error: --floors must lie in [-1, 1), got {args.floors!r}", file=sys.stderr)
+        return 2
+    if floors and (args.val_seed + args.val_trials > args.seed and args.val_seed < args.seed + args.trials):
         print("navigation: error: validation seeds overlap the test seeds", file=sys.stderr)
         return 2
     t0 = time.perf_counter()

@@ -91,9 +91,7 @@ class MPPIConfig:
         # Sequences given as lists (from JSON, a CLI) would make the config unhashable, and
         # so unusable as a static jit argument: store them as tuples of floats.
         for f in ("noise_sigma", "u_min", "u_max"):
-            v = getattr(self, f)
-            if not isinstance(v, tuple) or not all(isinstance(x, float) for x in v):
-                object.__setattr__(self, f, tuple(float(x) for x in v))
+            object.__setattr__(self, f, tuple(float(x) for x in getattr(self, f)))
 
     def validate(self) -> None:
         if len(self.noise_sigma) != 2 or len(self.u_min) != 2 or len(self.u_max) != 2:

@@ -30,6 +30,16 @@ _RAMP = np.array([[0.0, 50, 110, 190], [0.15, 40, 170, 120], [0.35, 200, 200, 12
                   [1.0, 245, 245, 245]])
 
 
+def _by_cost(paths: np.ndarray, costs) -> tuple[np.ndarray, np.ndarray]:
+    """Paths ``[N, S, 3]`` -> their segments ``[N * (S - 1), 2, 3]`` and colours (uint8),
+    each path from green (its set's cheapest) to red (the costliest)."""
+    c = np.asarray(costs, np.float64)
+    f = (c - c.min()) / max(c.max() - c.min(), 1e-9)
+    col = np.stack([255 * f, 200 * (1 - f) + 40, 60 * np.ones_like(f)], -1).astype(np.uint8)
+    seg = np.stack([paths[:, :-1], paths[:, 1:]], 2).reshape(-1, 2, 3)
+    return seg, np.repeat(col[:, None, None, :], paths.shape[1] - 1, 1).repeat(2, 2).reshape(-1, 2, 3)
+
+
 def height_colors(h: np.ndarray, lo: float, hi: float) -> np.ndarray:
     """RGB ``[..., 3]`` uint8 for heights ``h`` on the terrain ramp between ``lo`` and ``hi``."""
     f = np.clip((np.asarray(h, float) - lo) / max(hi - lo, 1e-6), 0, 1)
@@ -243,12 +253,7 @@ class Viewer:
         order = order[finite[order]]
         if len(order) == 0:
             return
-        ro, c = ro[order], cost[order]
-        f = (c - c.min()) / max(c.max() - c.min(), 1e-9)
-        col = np.stack([255 * f, 200 * (1 - f) + 40, 60 * np.ones_like(f)], -1).astype(np.uint8)
-        seg = np.stack([ro[:, :-1], ro[:, 1:]], 2).reshape(-1, 2, 3)
-        cols = np.repeat(col[:, None, None, :], ro.shape[1] - 1, 1).repeat(2, 2).reshape(-1, 2, 3)
-        self._plan_handles["rollouts"] = self._segments("/rollouts", seg, cols, 1.5, "screen")
+        self._plan_handles["rollouts"] = self._segments("/rollouts", *_by_cost(ro[order], cost[order]), 1.5, "screen")
         ch = np.asarray(info.chosen, np.float32)[:, :3]
         if np.all(np.isfinite(ch)) and len(ch) >= 2:
             self._plan_handles["plan"] = self._segments("/plan", np.stack([ch[:-1], ch[1:]], 1), (30, 90, 255), 4.0,
@@ -256,15 +261,10 @@ class Viewer:
 
     def show_arcs(self, plan: dict) -> None:
         """The WMVCT planner's scored arcs (best one blue)."""
-        arcs = np.asarray(plan["arcs"], np.float32)[:, :, :3]
-        cost = np.asarray(plan["costs"], float)
-        f = (cost - cost.min()) / max(cost.max() - cost.min(), 1e-9)
-        seg = np.stack([arcs[:, :-1], arcs[:, 1:]], 2).reshape(-1, 2, 3)
-        col = np.stack([255 * f, 200 * (1 - f) + 40, 60 * np.ones_like(f)], -1).astype(np.uint8)
-        cols = np.repeat(col[:, None, None, :], arcs.shape[1] - 1, 1).repeat(2, 2).reshape(-1, 2, 3)
         if "show_rollouts" in self.gui and not self.gui["show_rollouts"].value:
             return
-        self._plan_handles["rollouts"] = self._segments("/rollouts", seg, cols, 2.0, "screen")
+        arcs = np.asarray(plan["arcs"], np.float32)[:, :, :3]
+        self._plan_handles["rollouts"] = self._segments("/rollouts", *_by_cost(arcs, plan["costs"]), 2.0, "screen")
         b = arcs[plan["best"]]
         self._plan_handles["plan"] = self._segments("/plan", np.stack([b[:-1], b[1:]], 1), (30, 90, 255), 4.0, "screen")
 
@@ -282,12 +282,10 @@ class Viewer:
         """True trajectory ``[H, 3]`` (black) and each model's prediction ``[H, 3]``."""
         colors = {"tal": (30, 90, 255), "wmvct": (220, 40, 40)}
         t = np.asarray(true_xyz, np.float32)
-        self.server.scene.add_line_segments("/predictions/true", np.stack([t[:-1], t[1:]], 1), (10, 10, 10),
-                                            thickness=0.015)
-        for k, (name, p) in enumerate(predictions.items()):
+        self._segments("/predictions/true", np.stack([t[:-1], t[1:]], 1), (10, 10, 10), 0.015)
+        for name, p in predictions.items():
             p = np.asarray(p, np.float32)
-            self.server.scene.add_line_segments(f"/predictions/{name}", np.stack([p[:-1], p[1:]], 1),
-                                                colors.get(name, (0, 160, 0)), thickness=0.012)
+            self._segments(f"/predictions/{name}", np.stack([p[:-1], p[1:]], 1), colors.get(name, (0, 160, 0)), 0.012)
 
     def wait_for_client(self, timeout: float) -> bool:
         t_end = time.time() + timeout

@@ -95,7 +95,7 @@ def test_bad_input():
         planners.make("nope")
 
 
-def test_navigation_experiment_rejects_bad_scales(tmp_path, capsys):
+def test_navigation_experiment_rejects_bad_input(tmp_path, capsys):
     import importlib.util
     import pathlib
 
@@ -103,8 +103,14 @@ def test_navigation_experiment_rejects_bad_scales(tmp_path, capsys):
     spec = importlib.util.spec_from_file_location("navigation_experiment", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    assert mod.main(["--scales", "1,fast", "--out", str(tmp_path / "o")]) == 2
-    assert "bad --scales" in capsys.readouterr().err and not (tmp_path / "o").exists()
+    out = str(tmp_path / "o")
+    for argv, reason in ((["--scales", "1,fast"], "bad --scales"), (["--floors", "0.2,low"], "bad --floors"),
+                         (["--floors", "1.5"], "must lie in [-1, 1)"), (["--val-trials", "0"], "must be >= 1"),
+                         (["--floors", "0.3", "--val-seed", "995"], "validation seeds overlap the test seeds")):
+        assert mod.main(argv + ["--out", out]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert reason in err and "\n" not in err, (argv, err)
+    assert not (tmp_path / "o").exists()                     # nothing written
 
 
 def test_cli(tmp_path):
