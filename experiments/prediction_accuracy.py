@@ -6,7 +6,9 @@ prediction step (open loop), and trajectory pictures, for every model.
 
 Models: constant velocity (``cv``), the kinematic Ackermann model (``kinematic``), the
 WMVCT model (``wmvct``), the explicit-patch model (``explicit``) and TAL (``tal_fast``,
-and ``tal_reference`` when its checkpoint is given; it is larger than the package may ship).
+``tal_reference`` when its checkpoint is given (it is larger than the package may ship), and
+``tal_fast_rollout`` when ``--rollout`` names a fast model whose stage 2 was trained on
+multi-step rollouts, ``taljax train kd --rollout-steps K``).
 Shipped checkpoints are used unless ``--fast``, ``--wmvct``, ``--explicit`` name others.
 
 * One step: every transition of the split from its true state, with the map in force.
@@ -50,14 +52,16 @@ def load_models(args):
     for name, path, kind in (("wmvct", args.wmvct or ckpt.default_path("wmvct"), "wmvct"),
                              ("explicit", args.explicit or ckpt.default_path("explicit"), "explicit"),
                              ("tal_fast", args.fast or ckpt.default_path("tal_fast"), "tal"),
-                             ("tal_reference", args.reference, "tal")):
+                             ("tal_reference", args.reference, "tal"),
+                             ("tal_fast_rollout", args.rollout, "tal")):
         if path is None:
             continue
         if os.path.isdir(path):
             path = os.path.join(path, "checkpoint.msgpack")
         c = ckpt.load(path, model=kind)
-        if name.startswith("tal_") and c.config.preset != name[4:]:
-            raise ckpt.CheckpointError(f"{path}: preset {c.config.preset!r} given as --{name[4:]}")
+        preset = name.split("_")[1] if name.startswith("tal_") else None
+        if preset is not None and c.config.preset != preset:
+            raise ckpt.CheckpointError(f"{path}: preset {c.config.preset!r} given as a {preset} model")
         out[name] = (c.model, c.variables, os.path.relpath(path))
     return out
 
@@ -189,7 +193,7 @@ def markdown(res: dict, command: str) -> str:
 
 
 COLORS = {"cv": "0.6", "kinematic": "tab:brown", "wmvct": "tab:red", "explicit": "tab:green",
-          "tal_fast": "tab:blue", "tal_reference": "tab:purple"}
+          "tal_fast": "tab:blue", "tal_reference": "tab:purple", "tal_fast_rollout": "tab:cyan"}
 
 
 def plots(res: dict, raw: dict, starts: np.ndarray, ds, out: str, seed: int) -> list[str]:
@@ -281,6 +285,7 @@ def main(argv=None) -> int:
                     help="`all` for a data set never used in training")
     ap.add_argument("--fast", help="TAL fast checkpoint (default: the shipped one)")
     ap.add_argument("--reference", help="TAL reference checkpoint or run directory (not shipped: 57 MB)")
+    ap.add_argument("--rollout", help="a TAL fast checkpoint or run with a rollout-trained stage 2 (extra row)")
     ap.add_argument("--wmvct", help="WMVCT checkpoint (default: the shipped one)")
     ap.add_argument("--explicit", help="explicit-patch checkpoint (default: the shipped one)")
     ap.add_argument("--horizon", type=int, default=64)

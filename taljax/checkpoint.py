@@ -81,8 +81,13 @@ def _config_from(cls, d: dict):
 
 
 def load(path: str | os.PathLike, preset: str | None = None, model: str | None = None) -> Checkpoint:
-    """Read and validate a checkpoint; ``model`` (kind) and ``preset`` (TAL), if given, must match."""
+    """Read and validate a checkpoint; ``model`` (kind) and ``preset`` (TAL), if given, must match.
+
+    ``path`` is a checkpoint file or a training run's directory (its ``checkpoint.msgpack``).
+    """
     path = os.fspath(path)
+    if os.path.isdir(path):
+        path = os.path.join(path, "checkpoint.msgpack")
     try:
         with open(path, "rb") as f:
             blob = serialization.msgpack_restore(f.read())

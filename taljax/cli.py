@@ -114,8 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
         t.add_argument("--out", required=True, help="run directory (checkpoint.msgpack, metrics.json)")
         if name == "tal":
             t.add_argument("--preset", choices=("fast", "reference"), default="fast", help="model preset")
+            t.add_argument("--init", default=None,
+                           help="start from this TAL run or checkpoint (its preset; fresh optimiser and schedule)")
         else:
-            t.add_argument("--tal", required=True, help="stage-1 run directory or checkpoint")
+            t.add_argument("--tal", required=True,
+                           help="stage-1 run directory or checkpoint (a stage-2 one: fine-tune its heads)")
+            t.add_argument("--rollout-steps", type=_jobs, default=1,
+                           help="loss on K-step open-loop rollouts (default 1: the paper's one-step loss)")
         t.add_argument("--epochs", type=_jobs, default=4 if name == "tal" else 60,
                        help="epochs (default: 4 for tal, 60 for kd)")
         t.add_argument("--max-steps", type=_jobs, default=None, help="stop after this many steps")
@@ -376,14 +381,15 @@ def _train(args) -> int:
             print(f"test one-step MAE {d:<6} {v:.5f}")
         return 0
 
-    kw = {"epochs": args.epochs, "max_steps": args.max_steps, "lr": args.lr, "seed": args.seed}
+    kw = {"epochs": args.epochs, "max_steps": args.max_steps, "lr": args.lr, "seed": args.seed,
+          "rollout_steps": getattr(args, "rollout_steps", 1)}
     if args.batch is not None:
         kw["maps_per_batch" if args.train_command == "tal" else "batch_size"] = args.batch
     cfg = train.TrainConfig(stage=args.train_command, **kw)
     try:
         r = train.train(args.data, args.out, stage=args.train_command, preset=getattr(args, "preset", "fast"),
                         tal_run=getattr(args, "tal", None), cfg=cfg, resume=args.resume,
-                        show_progress=not args.no_progress, devices=args.devices)
+                        show_progress=not args.no_progress, devices=args.devices, init=getattr(args, "init", None))
     except (train.TrainError, ValueError) as e:
         return _fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
     print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps on {r['devices']} device(s))")
@@ -394,6 +400,10 @@ def _train(args) -> int:
     if "stage2" in t:
         for d, v in t["stage2"]["mae"].items():
             print(f"test one-step MAE {d:<6} {v:.5f}   constant velocity {t['stage2']['mae_constant_velocity'][d]:.5f}")
+        r_ev = t["stage2"].get("rollout")
+        if r_ev and r_ev["rollouts"]:
+            print(f"test {r_ev['steps']}-step open-loop MAE after the last step: "
+                  + ", ".join(f"{d} {v:.4f}" for d, v in r_ev["mae_last"].items()))
     return 0
 
 

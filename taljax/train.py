@@ -5,9 +5,13 @@
   in units of ``norm["map_scale"]``). Batches are grouped by map: ``maps_per_batch`` maps
   with all their patches, so the map encoder runs once per map in the batch.
 * Stage 2 (``kd``): ``e_m``, ``e_ta`` and fusion frozen; the map branch, ``e_sa`` and
-  ``p_kd`` trained on transitions, MSE of the normalised increment
+  ``p_kd`` trained on transitions, Huber (or MSE) of the normalised increment
   (:func:`taljax.geometry.heading_delta`). ``e_m`` is frozen, so its embeddings are
-  computed once per map before training and gathered by index.
+  computed once per map before training and gathered by index. With ``rollout_steps``
+  K > 1 the loss is instead on K-step open-loop rollouts (the model fed its own
+  predictions, the map fixed at the start, as in a planner's rollout): Huber of the pose
+  errors after every step, scaled by :data:`ROLLOUT_SCALE`. A one-step loss never sees the
+  errors a rollout compounds; this is the loss the planner's 20-step rollouts need.
 
 The jit boundary is :func:`train_step` (and the evaluation functions); batches are
 fixed-shape numpy arrays made on the host. Data parallel: a 1-D mesh over all visible
@@ -34,10 +38,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from taljax import checkpoint as ckpt
 from taljax import geometry, optim
 from taljax.dataset import Dataset, DatasetView, pad_rows
-from taljax.models import tal
+from taljax.models import base, tal
 
 STAGES = ("tal", "kd")
 DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
+# Multi-step stage 2: pose errors (metres for x, y, z; radians for roll, pitch, yaw) are
+# divided by these before the Huber loss. One unit is about one map cell (4.5 cm) or 3
+# degrees: within it the loss is quadratic, beyond it linear, so a rollover's error of a
+# metre or a radian does not outweigh the many ordinary rollouts.
+ROLLOUT_SCALE = (0.05, 0.05, 0.05, 0.05, 0.05, 0.05)
 
 
 class TrainError(RuntimeError):
@@ -67,10 +76,16 @@ class TrainConfig:
     # tails of rock driving (drops, rollovers) and tracks the mean absolute error the
     # experiments report; "mse" is the plain alternative. Stage 1 is always MSE (the paper).
     kd_loss: str = "huber"
+    # Stage 2 only: 1 = the paper's one-step loss; K > 1 = K-step open-loop rollouts.
+    rollout_steps: int = 1
 
     def validate(self, n_devices: int) -> None:
         if self.stage not in STAGES:
             raise TrainError(f"unknown stage {self.stage!r}; choose from {', '.join(STAGES)}")
+        if self.rollout_steps < 1:
+            raise TrainError(f"rollout steps must be >= 1, got {self.rollout_steps}")
+        if self.stage == "tal" and self.rollout_steps != 1:
+            raise TrainError("rollout steps are a stage-2 (kd) setting; stage 1 reconstructs patches")
         if self.kd_loss not in ("huber", "mse"):
             raise TrainError(f"unknown stage-2 loss {self.kd_loss!r}; choose huber or mse")
         if self.epochs < 1 or (self.max_steps is not None and self.max_steps < 1):
@@ -118,6 +133,36 @@ def stage2_loss(model: tal.TAL, frozen, train_params, z_all, batch, kind: str = 
     return jnp.mean(jnp.square(e)) if kind == "mse" else jnp.mean(huber(e))
 
 
+def rollout_states(model: tal.TAL, variables, z_m, center, x0, controls):
+    """Open-loop states ``[B, K, 12]`` from ``x0 [B, 12]`` under ``controls [B, K, 2]``, each
+    sample on its own map (embedding ``z_m [B, 6, 6, 160]``, world centre ``center [B, 2]``),
+    fixed for the whole rollout. The same arithmetic as :meth:`TAL.step` (unfolded, so it
+    can be differentiated with respect to the map branch that the fold absorbs)."""
+    def f(x, u):
+        pose, prev = x[:, :6], x[:, 6:]
+        pm = jnp.stack([pose[:, 0] - center[:, 0], pose[:, 1] - center[:, 1], pose[:, 5]], axis=-1)
+        d_n = model.predict_normalised(variables, z_m, pm, prev, u)
+        xn = jax.vmap(base.advance)(pose, tal.to_increment(variables, d_n, pose, prev))
+        return xn, xn
+
+    return jnp.swapaxes(jax.lax.scan(f, x0, jnp.swapaxes(controls, 0, 1))[1], 0, 1)
+
+
+def rollout_errors(states, poses):
+    """Pose errors ``[B, K, 6]`` of rollout states ``[B, K, 12]`` against true poses
+    ``[B, K, 6]``; angles wrapped smoothly (``atan2``), so the loss has gradients everywhere."""
+    e = states[..., :6] - poses
+    return jnp.concatenate([e[..., :3], jnp.arctan2(jnp.sin(e[..., 3:]), jnp.cos(e[..., 3:]))], axis=-1)
+
+
+def rollout_loss(model: tal.TAL, frozen, train_params, z_all, batch):
+    """Huber of scaled pose errors over K-step rollouts. batch: map_index [B], center [B, 2],
+    x0 [B, 12], controls [B, K, 2], poses [B, K, 6] (the true poses after each step)."""
+    v = _variables(frozen, train_params, frozen["batch_stats"])
+    xs = rollout_states(model, v, z_all[batch["map_index"]], batch["center"], batch["x0"], batch["controls"])
+    return jnp.mean(huber(rollout_errors(xs, batch["poses"]) / jnp.asarray(ROLLOUT_SCALE)))
+
+
 def huber(e, delta: float = 1.0):
     """Elementwise Huber loss: ``e^2 / 2`` within ``delta``, linear beyond (continuous slope)."""
     a = jnp.abs(e)
@@ -134,6 +179,9 @@ def train_step(state: TrainState, frozen, batch, z_all, model: tal.TAL, cfg: Tra
         (loss, new_stats), grads = jax.value_and_grad(
             lambda p: stage1_loss(model, frozen, p, state.batch_stats, batch), has_aux=True)(state.params)
         batch_stats = {"e_m": new_stats}
+    elif cfg.rollout_steps > 1:
+        loss, grads = jax.value_and_grad(lambda p: rollout_loss(model, frozen, p, z_all, batch))(state.params)
+        batch_stats = state.batch_stats
     else:
         loss, grads = jax.value_and_grad(lambda p: stage2_loss(model, frozen, p, z_all, batch, cfg.kd_loss))(
             state.params)
@@ -239,6 +287,22 @@ def stage2_batch(view: DatasetView, idx: np.ndarray, norm) -> dict[str, np.ndarr
             "target": target.astype(np.float32)}
 
 
+def rollout_batch(ds: Dataset, starts: np.ndarray, k: int) -> dict[str, np.ndarray]:
+    """K-step rollout examples from tick indices ``starts`` (:meth:`DatasetView.sequence_starts`),
+    the map of the start tick fixed (see :func:`rollout_loss` for the fields)."""
+    a = ds.arrays
+    starts = np.asarray(starts)
+    steps = starts[:, None] + np.arange(k + 1)[None, :]
+    poses = np.asarray(a["tick_pose"][steps.reshape(-1)]).reshape(len(starts), k + 1, 6)
+    x0 = np.concatenate([poses[:, 0], geometry.heading_delta(ds.previous_pose(starts), poses[:, 0])], axis=-1)
+    mi = np.asarray(a["tick_map"][starts])
+    return {"map_index": mi.astype(np.int32), "center": np.asarray(a["map_center"][mi], np.float32),
+            "x0": x0.astype(np.float32),
+            "controls": np.asarray(a["tick_control"][steps[:, :-1].reshape(-1)]).reshape(len(starts), k, 2).astype(
+                np.float32),
+            "poses": poses[:, 1:].astype(np.float32)}
+
+
 def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
     """The permutation of epoch ``epoch``: a pure function of (seed, epoch), so resumes are exact."""
     return np.random.default_rng([seed, epoch]).permutation(n)
@@ -301,6 +365,30 @@ def evaluate_stage2(model, variables, z_all, ds: Dataset, split: str = "test", b
             "mae_constant_velocity": {d: float(ec[:, i].mean()) for i, d in enumerate(DOFS)}}
 
 
+@functools.partial(jax.jit, static_argnames=("model",))
+def _rollout_eval(model: tal.TAL, variables, z_all, batch):
+    xs = rollout_states(model, variables, z_all[batch["map_index"]], batch["center"], batch["x0"], batch["controls"])
+    return jnp.abs(rollout_errors(xs, batch["poses"]))
+
+
+def evaluate_rollout(model, variables, z_all, ds: Dataset, k: int, split: str = "test",
+                     batch: int = 512) -> dict[str, Any]:
+    """Open-loop K-step mean absolute error per DoF (m, rad) on a split: after the last step
+    and averaged over the K steps."""
+    starts = ds.view(split).sequence_starts(k)
+    if len(starts) == 0:
+        return {"rollouts": 0, "steps": k}
+    errs = []
+    for i in range(0, len(starts), batch):
+        s = starts[i:i + batch]
+        b = rollout_batch(ds, pad_rows(s, batch), k)
+        errs.append(np.asarray(_rollout_eval(model, variables, z_all, b))[:len(s)])
+    e = np.concatenate(errs)
+    return {"rollouts": int(len(e)), "steps": k,
+            "mae_last": {d: float(e[:, -1, i].mean()) for i, d in enumerate(DOFS)},
+            "mae_mean": {d: float(e[:, :, i].mean()) for i, d in enumerate(DOFS)}}
+
+
 # ---------------------------------------------------------------------------------------
 # The training loop
 
@@ -314,10 +402,13 @@ def _mesh(devices: int | None = None):
 
 def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run: str | None = None,
           cfg: TrainConfig | None = None, resume: bool = False, show_progress: bool = True,
-          devices: int | None = None) -> dict:
+          devices: int | None = None, init: str | None = None) -> dict:
     """Train one stage; writes ``out/checkpoint.msgpack`` and ``out/metrics.json``; returns the metrics.
 
-    Stage ``kd`` starts from the stage-1 checkpoint in ``tal_run``. ``devices``: train on
+    Stage ``kd`` starts from the stage-1 checkpoint in ``tal_run`` (from a stage-2 one, its
+    heads too: fine-tuning). Stage ``tal`` starts from fresh weights, or with ``init`` (a
+    TAL run or checkpoint) from that model's weights, preset and normalisation, with a
+    fresh optimiser and schedule: more training of a finished run. ``devices``: train on
     the first N of ``jax.devices()`` (default: all of them).
     """
     from tqdm import tqdm
@@ -327,6 +418,8 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
     mesh = _mesh(devices)
     n_dev = mesh.devices.size
     cfg.validate(n_dev)
+    if init is not None and (stage != "tal" or resume):
+        raise TrainError("init starts a new stage-1 run; stage kd starts from --tal, and --resume from --out")
     ds = Dataset.load(data)
     os.makedirs(out, exist_ok=True)
     ck_path = os.path.join(out, "checkpoint.msgpack")
@@ -355,6 +448,11 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
         # stays the one the frozen encoder was trained with.
         variables = {**variables, "norm": {**tal.norm_from_stats(ds.stats), **residual_stats(ds.train),
                                            "map_scale": jnp.asarray(variables["norm"]["map_scale"])}}
+    elif init is not None:
+        start = ckpt.load(init, model="tal")
+        config, variables = start.config, start.variables
+        meta = {"init": {"checkpoint": os.path.abspath(init), "stage1": start.meta.get("stage1"),
+                         "steps": start.meta.get("steps")}}
     else:
         n = ds.config.map_cells
         config = tal.preset(preset, map_cells=n, map_length=ds.config.map_length,
@@ -380,8 +478,9 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
         z_all = jnp.zeros((1,))
         mean_patch = mean_train_patch(ds)
     else:
-        per_epoch = len(ds.train) // cfg.batch_size
-        n_items = len(ds.train)
+        starts = ds.train.sequence_starts(cfg.rollout_steps) if cfg.rollout_steps > 1 else None
+        n_items = len(ds.train) if starts is None else len(starts)
+        per_epoch = n_items // cfg.batch_size
         heights = ds.arrays["map_heights"]
         z_all = jnp.concatenate([embed_maps(model, variables, jnp.asarray(np.asarray(heights[k:k + 256])))
                                  for k in range(0, len(heights), 256)])
@@ -430,8 +529,12 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
                 if step >= total:
                     break
                 sel = np.sort(order[b * per_item:(b + 1) * per_item])
-                host = (stage1_batch(ds, groups[sel]) if stage == "tal"
-                        else stage2_batch(ds.train, ds.train.transitions[sel], frozen["norm"]))
+                if stage == "tal":
+                    host = stage1_batch(ds, groups[sel])
+                elif starts is not None:
+                    host = rollout_batch(ds, starts[sel], cfg.rollout_steps)
+                else:
+                    host = stage2_batch(ds.train, ds.train.transitions[sel], frozen["norm"])
                 batch = jax.device_put(host, shard)
                 state, m = train_step(state, frozen, batch, z_all, model, cfg, schedule_len)
                 loss = float(m["loss"])
@@ -453,6 +556,8 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
                 ev = evaluate_stage1(model, v, ds, mean_patch)
             else:
                 ev = evaluate_stage2(model, v, z_all, ds)
+                if cfg.rollout_steps > 1:
+                    ev["rollout"] = evaluate_rollout(model, v, z_all, ds, cfg.rollout_steps)
             history.append({"step": step, "epoch": step / per_epoch, "train_loss": loss, "test": ev})
             metrics_now = {("stage1" if stage == "tal" else "stage2"): ev}
             save(step, metrics_now)

@@ -18,6 +18,16 @@ from taljax.models import tal
 
 # Cross-device reductions sum in another order: float32 round-off only.
 DEVICE_TOL = 1e-5
+# The batched unfolded rollout (training) and the folded per-sample step (planning) compute
+# one function in two orders of float32 arithmetic, compounded over a few steps.
+ROLLOUT_TOL = 1e-4
+# Data set poses are float64, rollout batches float32.
+F32_TOL = 1e-5
+# Adam's epsilon and float32 round-off let a first step exceed the learning rate by a hair.
+ADAM_STEP_SLACK = 1e-3
+# Shift of the weights a stage-1 run is initialised from: 20 of its first steps (so a run
+# that ignored them would be caught), small enough to keep the loss finite.
+INIT_SHIFT = 0.02
 SMALL1 = train.TrainConfig(stage="tal", epochs=1, max_steps=6, maps_per_batch=4, warmup_steps=2, lr=2e-3)
 SMALL2 = train.TrainConfig(stage="kd", epochs=1, max_steps=6, batch_size=32, warmup_steps=2, lr=2e-3)
 
@@ -119,6 +129,9 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(data, stage1, tmp_pat
 def test_checkpoint_validation(stage1, tmp_path):
     path = stage1[1]["checkpoint"]
     c = ckpt.load(path)
+    run_dir = ckpt.load(os.path.dirname(path))                   # a run directory reads its checkpoint
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(c.variables),
+                                                     jax.tree_util.tree_leaves(run_dir.variables)))
     with pytest.raises(ckpt.CheckpointError, match="preset 'fast', expected 'reference'"):
         ckpt.load(path, preset="reference")
     # Another format version.
@@ -168,6 +181,9 @@ def test_cli_train_both_stages_and_model_info(data, stage1, tmp_path, capsys):
     assert cli.main(["train", "kd", "--tal", str(tmp_path / "a"), "--data", str(data / "data"),
                      "--out", str(tmp_path / "b"), "--max-steps", "2", "--batch", "32", "--no-progress"]) == 0
     assert "constant velocity" in capsys.readouterr().out
+    assert cli.main(["train", "kd", "--tal", str(tmp_path / "b"), "--data", str(data / "data"), "--rollout-steps", "2",
+                     "--out", str(tmp_path / "r"), "--max-steps", "2", "--batch", "32", "--no-progress"]) == 0
+    assert "test 2-step open-loop MAE after the last step: x " in capsys.readouterr().out
     assert cli.main(["model", "info", str(tmp_path / "b"), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["stage"] == "kd" and info["params"]["total"] == 987_945 and "mae" in info["stage2"]
@@ -178,6 +194,108 @@ def test_cli_train_both_stages_and_model_info(data, stage1, tmp_path, capsys):
                      "--devices", "99"]) == 2
     err = capsys.readouterr().err.strip()
     assert "cannot train on 99 device(s)" in err and "\n" not in err
+
+
+def _split_variables(variables):
+    v = jax.tree_util.tree_map(jax.numpy.asarray, variables)
+    frozen = {"params": {k: x for k, x in v["params"].items() if k not in tal.STAGE2},
+              "batch_stats": v["batch_stats"], "norm": v["norm"]}
+    return v, frozen, {k: v["params"][k] for k in tal.STAGE2}
+
+
+def test_rollout_batches_follow_the_data_and_the_planners_step(data, stage1):
+    from taljax import evaluation
+    from taljax.models import base
+
+    ds = D.Dataset.load(str(data / "data"))
+    k = 4
+    starts = ds.train.sequence_starts(k)[::7][:16]
+    b = train.rollout_batch(ds, starts, k)
+    a = ds.arrays
+    for j in range(k):                                       # read independently from the arrays
+        assert np.allclose(b["poses"][:, j], a["tick_pose"][starts + j + 1], atol=F32_TOL)
+        assert np.array_equal(b["controls"][:, j], a["tick_control"][starts + j])
+    assert np.allclose(b["x0"], evaluation._start_state(ds.previous_pose(starts), a["tick_pose"][starts]),
+                       atol=F32_TOL)
+    assert np.array_equal(b["map_index"], a["tick_map"][starts])
+    # The training rollout is the planner's: model.step over embed_map's folded context.
+    c = ckpt.load(stage1[1]["checkpoint"])
+    model = tal.TAL(c.config)
+    v, _, _ = _split_variables(c.variables)
+    heights = jax.numpy.asarray(ds.maps_at(b["map_index"]))
+    z = train.embed_maps(model, v, heights)
+    xs = train.rollout_states(model, v, z, b["center"], b["x0"], b["controls"])
+    ctx = jax.vmap(model.embed_map, in_axes=(None, 0, 0))(v, heights, b["center"])
+    ref = jax.vmap(base.rollout, in_axes=(None, None, 0, 0, 0))(model, v, ctx, b["x0"], b["controls"])
+    assert xs.shape == (len(starts), k, 12)
+    assert np.allclose(xs, ref, atol=ROLLOUT_TOL)
+
+
+def test_rollout_loss_scales_and_wraps(data, stage1):
+    ds = D.Dataset.load(str(data / "data"))
+    k = 3
+    b = train.rollout_batch(ds, ds.train.sequence_starts(k)[:8], k)
+    c = ckpt.load(stage1[1]["checkpoint"])
+    model = tal.TAL(c.config)
+    v, frozen, params = _split_variables(c.variables)
+    z_all = train.embed_maps(model, v, jax.numpy.asarray(ds.maps_at(b["map_index"])))
+    b = {**b, "map_index": np.arange(len(b["map_index"]), dtype=np.int32)}
+    own = np.asarray(train.rollout_states(model, v, z_all, b["center"], b["x0"], b["controls"]))[..., :6]
+    # Targets one scale unit off in x and a full turn off in yaw: the yaw error wraps to 0,
+    # x contributes huber(1) = 1/2 in one of six DoFs.
+    off = own + np.array([train.ROLLOUT_SCALE[0], 0, 0, 0, 0, 2 * np.pi], np.float32)
+    assert float(train.rollout_loss(model, frozen, params, z_all, {**b, "poses": own})) < F32_TOL
+    assert abs(float(train.rollout_loss(model, frozen, params, z_all, {**b, "poses": off})) - 0.5 / 6) < F32_TOL
+
+
+def test_rollout_training_trains_only_the_heads_and_reports_k_step_errors(data, stage1, tmp_path):
+    cfg = dataclasses.replace(SMALL2, rollout_steps=3)
+    r = train.train(str(data / "data"), str(tmp_path / "roll"), "kd", tal_run=stage1[0], cfg=cfg, show_progress=False)
+    a, b = ckpt.load(stage1[1]["checkpoint"]), ckpt.load(r["checkpoint"])
+    for name in a.variables["params"]:
+        same = all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a.variables["params"][name]),
+                                                         jax.tree_util.tree_leaves(b.variables["params"][name])))
+        assert same == (name not in tal.STAGE2), name
+    ev = r["test"]["stage2"]["rollout"]
+    assert ev["steps"] == 3 and ev["rollouts"] > 0 and set(ev["mae_last"]) == set(train.DOFS)
+    assert b.meta["train_config"]["rollout_steps"] == 3
+    # Bad settings: a clear error, nothing written.
+    for bad, msg in ((dataclasses.replace(SMALL2, rollout_steps=0), "rollout steps must be >= 1"),
+                     (dataclasses.replace(SMALL1, rollout_steps=2), "rollout steps are a stage-2")):
+        with pytest.raises(train.TrainError, match=msg):
+            train.train(str(data / "data"), str(tmp_path / "bad"), bad.stage, tal_run=stage1[0], cfg=bad,
+                        show_progress=False)
+        assert not (tmp_path / "bad").exists()
+
+
+def test_stage1_init_continues_from_a_checkpoint(data, stage1, tmp_path):
+    # Start from the stage-1 checkpoint with every stage-1 weight shifted by INIT_SHIFT (20
+    # first steps away from where it was). Adam's first update moves each weight by at most the step's
+    # learning rate (|m / sqrt(v)| = 1 after bias correction), so one step later each weight
+    # is within that of the shifted one; everything else stays exactly as it was.
+    c = ckpt.load(stage1[1]["checkpoint"])
+    shifted = {**c.variables, "params": {k: jax.tree_util.tree_map(lambda x: np.asarray(x) + INIT_SHIFT, v)
+                                         if k in tal.STAGE1 else v for k, v in c.variables["params"].items()}}
+    ckpt.save(tmp_path / "shifted.msgpack", c.config, shifted, c.meta)
+    cfg = dataclasses.replace(SMALL1, max_steps=1)
+    r = train.train(str(data / "data"), str(tmp_path / "more"), "tal", cfg=cfg, show_progress=False,
+                    init=str(tmp_path / "shifted.msgpack"))
+    b = ckpt.load(r["checkpoint"])
+    lr0 = cfg.lr / cfg.warmup_steps                              # optim.warmup_cosine at step 0
+    for name in shifted["params"]:
+        for x, y in zip(jax.tree_util.tree_leaves(shifted["params"][name]),
+                        jax.tree_util.tree_leaves(b.variables["params"][name])):
+            if name in tal.STAGE1:
+                assert np.max(np.abs(np.asarray(y) - np.asarray(x))) <= lr0 * (1 + ADAM_STEP_SLACK), name
+            else:
+                assert np.array_equal(x, y), name
+    assert b.meta["init"]["checkpoint"] == str(tmp_path / "shifted.msgpack")
+    for kw, msg in (({"stage": "kd", "tal_run": stage1[0]}, "init starts a new stage-1 run"),
+                    ({"stage": "tal", "resume": True}, "init starts a new stage-1 run")):
+        with pytest.raises(train.TrainError, match=msg):
+            train.train(str(data / "data"), str(tmp_path / "bad"), cfg=cfg if kw["stage"] == "tal" else SMALL2,
+                        show_progress=False, init=stage1[1]["checkpoint"], **kw)
+        assert not (tmp_path / "bad").exists()
 
 
 def test_huber_matches_its_definition():
