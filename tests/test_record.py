@@ -214,7 +214,9 @@ def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
     import signal
     import time
 
-    proc = subprocess.Popen([sys.executable, "-m", "taljax", "simulate", "--terrain", "rocks", "--minutes", "3",
+    # 300 short bags: the first is done in about a second, and the whole recording would
+    # take minutes, so the interrupt always lands mid-run (30 bags once finished before it).
+    proc = subprocess.Popen([sys.executable, "-m", "taljax", "simulate", "--terrain", "rocks", "--minutes", "30",
                              "--bag-minutes", "0.1", "--jobs", "2", "--out", str(tmp_path), "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
@@ -227,7 +229,7 @@ def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
     assert "interrupted" in err
     names = os.listdir(tmp_path)
     bags = sorted(f for f in names if f.endswith(".mcap"))
-    assert bags and len(bags) < 30                      # some finished, not all
+    assert bags and len(bags) < 300                     # some finished, not all
     assert not [f for f in names if f.startswith(".")]  # no partial or temp file
     for f in bags:
         bag.bag_info(tmp_path / f)                       # each one a complete MCAP
