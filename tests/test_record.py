@@ -209,6 +209,14 @@ def test_cli_end_to_end(tmp_path):
     assert info["duration_s"] > 12.0
 
 
+def _default_sigint():
+    # A test run started in the background of a non-interactive shell (`cmd &`, nohup)
+    # inherits SIGINT ignored, and so would the CLI: give it the default, as a terminal does.
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
     """SIGINT to a running `taljax simulate`: exit 130, every kept bag valid, no partial files."""
     import signal
@@ -218,7 +226,7 @@ def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
     # take minutes, so the interrupt always lands mid-run (30 bags once finished before it).
     proc = subprocess.Popen([sys.executable, "-m", "taljax", "simulate", "--terrain", "rocks", "--minutes", "30",
                              "--bag-minutes", "0.1", "--jobs", "2", "--out", str(tmp_path), "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not [f for f in os.listdir(tmp_path) if f.endswith(".mcap")
                                                 and not f.startswith(".")]:
