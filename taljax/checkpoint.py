@@ -139,9 +139,6 @@ def _what(config) -> str:
 
 def export(src: str | os.PathLike, dst: str | os.PathLike) -> Checkpoint:
     """Copy a run's checkpoint without its resume state (optimiser moments): the file to ship."""
-    src = os.fspath(src)
-    if os.path.isdir(src):
-        src = os.path.join(src, "checkpoint.msgpack")
     c = load(src)
     save(dst, c.config, c.variables, c.meta)
     return load(dst)

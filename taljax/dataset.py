@@ -669,6 +669,19 @@ class Dataset:
         pose = np.asarray(a["tick_pose"][ticks])
         return np.where(self._has_prev[ticks][:, None], np.asarray(a["tick_pose"][np.maximum(ticks - 1, 0)]), pose)
 
+    def sequence_arrays(self, starts, horizon: int) -> dict[str, np.ndarray]:
+        """``horizon`` steps from each tick of ``starts`` (:meth:`DatasetView.sequence_starts`):
+        ``poses [S, horizon + 1, 6]`` (the start and after each step), ``pose_prev [S, 6]``
+        (:meth:`previous_pose`), ``controls [S, horizon, 2]``, ``map_index [S]`` (the start's map)."""
+        a = self.arrays
+        starts = np.asarray(starts)
+        n = len(starts)
+        steps = starts[:, None] + np.arange(horizon + 1)[None, :]
+        return {"poses": np.asarray(a["tick_pose"][steps.reshape(-1)]).reshape(n, horizon + 1, 6),
+                "pose_prev": self.previous_pose(starts),
+                "controls": np.asarray(a["tick_control"][steps[:, :-1].reshape(-1)]).reshape(n, horizon, 2),
+                "map_index": np.asarray(a["tick_map"][starts])}
+
 
 def pad_rows(x: np.ndarray, n: int) -> np.ndarray:
     """``x`` with its last row repeated up to ``n`` rows (fixed batch shapes for ``jit``)."""

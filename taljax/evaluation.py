@@ -74,21 +74,14 @@ def open_loop(model, variables, view: DatasetView, starts: np.ndarray, horizon: 
     """Predicted and true poses ``[S, H, 6]`` from tick indices ``starts`` (see
     :meth:`taljax.dataset.DatasetView.sequence_starts`), the map fixed at the start."""
     a = view.ds.arrays
-    pose_all = a["tick_pose"]
     preds, trues = [], []
     for k in range(0, len(starts), batch):
-        s = np.asarray(starts[k:k + batch])
-        n = len(s)
-        steps = s[:, None] + np.arange(horizon + 1)[None, :]
-        poses = np.asarray(pose_all[steps.reshape(-1)]).reshape(n, horizon + 1, 6)
-        prev = view.ds.previous_pose(s)
-        controls = np.asarray(a["tick_control"][steps[:, :-1].reshape(-1)]).reshape(n, horizon, 2)
-        mi = np.asarray(a["tick_map"][s])
-        heights = view.ds.maps_at(mi)
-        out = rollout_batch(model, variables, jnp.asarray(pad_rows(heights, batch)),
+        q = view.ds.sequence_arrays(starts[k:k + batch], horizon)
+        n, mi, poses = len(q["map_index"]), q["map_index"], q["poses"]
+        out = rollout_batch(model, variables, jnp.asarray(pad_rows(view.ds.maps_at(mi), batch)),
                             jnp.asarray(pad_rows(np.asarray(a["map_center"][mi], np.float32), batch)),
-                            jnp.asarray(pad_rows(_start_state(prev, poses[:, 0]), batch)),
-                            jnp.asarray(pad_rows(controls.astype(np.float32), batch)))
+                            jnp.asarray(pad_rows(_start_state(q["pose_prev"], poses[:, 0]), batch)),
+                            jnp.asarray(pad_rows(q["controls"].astype(np.float32), batch)))
         preds.append(np.asarray(out)[:n, :, :6])
         trues.append(poses[:, 1:])
     return np.concatenate(preds).astype(np.float64), np.concatenate(trues).astype(np.float64)

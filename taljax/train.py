@@ -290,16 +290,12 @@ def stage2_batch(view: DatasetView, idx: np.ndarray, norm) -> dict[str, np.ndarr
 def rollout_batch(ds: Dataset, starts: np.ndarray, k: int) -> dict[str, np.ndarray]:
     """K-step rollout examples from tick indices ``starts`` (:meth:`DatasetView.sequence_starts`),
     the map of the start tick fixed (see :func:`rollout_loss` for the fields)."""
-    a = ds.arrays
-    starts = np.asarray(starts)
-    steps = starts[:, None] + np.arange(k + 1)[None, :]
-    poses = np.asarray(a["tick_pose"][steps.reshape(-1)]).reshape(len(starts), k + 1, 6)
-    x0 = np.concatenate([poses[:, 0], geometry.heading_delta(ds.previous_pose(starts), poses[:, 0])], axis=-1)
-    mi = np.asarray(a["tick_map"][starts])
-    return {"map_index": mi.astype(np.int32), "center": np.asarray(a["map_center"][mi], np.float32),
-            "x0": x0.astype(np.float32),
-            "controls": np.asarray(a["tick_control"][steps[:, :-1].reshape(-1)]).reshape(len(starts), k, 2).astype(
-                np.float32),
+    q = ds.sequence_arrays(starts, k)
+    poses = q["poses"]
+    x0 = np.concatenate([poses[:, 0], geometry.heading_delta(q["pose_prev"], poses[:, 0])], axis=-1)
+    return {"map_index": q["map_index"].astype(np.int32),
+            "center": np.asarray(ds.arrays["map_center"][q["map_index"]], np.float32),
+            "x0": x0.astype(np.float32), "controls": q["controls"].astype(np.float32),
             "poses": poses[:, 1:].astype(np.float32)}
 
 
@@ -439,8 +435,7 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
     elif stage == "kd":
         if tal_run is None:
             raise TrainError("stage kd needs the stage-1 run (--tal RUN)")
-        start = ckpt.load(os.path.join(tal_run, "checkpoint.msgpack") if os.path.isdir(tal_run) else tal_run,
-                          model="tal")
+        start = ckpt.load(tal_run, model="tal")
         if start.meta.get("stage") not in ("tal", "kd"):
             raise TrainError(f"{tal_run}: not a trained TAL checkpoint")
         config, variables, meta = start.config, start.variables, {"stage1": start.meta.get("stage1")}
