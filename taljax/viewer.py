@@ -84,6 +84,7 @@ class Viewer:
         self._lock = threading.Lock()
         self.clients_seen = 0
         self.updates = 0
+        self.held = 0           # ticks that have waited at Pause (each one drawn first)
         self._plan_handles: dict[str, Any] = {}
         self._lines: dict[str, Any] = {}
         self.server.on_client_connect(self._on_connect)
@@ -138,7 +139,7 @@ class Viewer:
         self.gui["best_n"] = g.add_slider("Rollouts shown (best N)", 10, 2000, 10, 100)
         self._step_requested = threading.Event()
         self._restart_requested = threading.Event()
-        self.gui["step"].on_click(lambda _: self._step_requested.set())
+        self.gui["step"].on_click(lambda _: self.request_step())
         self.gui["new_layout"].on_click(lambda _: self._restart_requested.set())
         self.gui["show_rollouts"].on_update(lambda _: self._toggle_rollouts())
 
@@ -153,12 +154,19 @@ class Viewer:
 
     def wait_if_paused(self, poll: float = 0.05) -> None:
         """Block while "Pause" is ticked, letting one tick through per "Step" press."""
-        if "pause" not in self.gui:
+        if "pause" not in self.gui or not self.gui["pause"].value:
             return
+        self.held += 1
         while self.gui["pause"].value and not self._restart_requested.is_set():
             if self._step_requested.wait(poll):
                 self._step_requested.clear()
                 return
+
+    def request_step(self) -> None:
+        """What "Step" does: let one paused tick through (nothing when not paused, so a
+        press while driving is not held over to the next pause)."""
+        if self.gui.get("pause") is not None and self.gui["pause"].value:
+            self._step_requested.set()
 
     def restart_requested(self) -> bool:
         if "new_layout" not in self.gui or not self._restart_requested.is_set():

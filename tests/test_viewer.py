@@ -109,7 +109,10 @@ def _pixels(path):
 
 
 PIXEL_DIFF = 30         # of 255 per channel: well above JPEG-free PNG noise, below any drawn object
+STILL_PX = 20           # pixels two screenshots of a paused, fully drawn frame may differ by (cursor, AA)
 SETTLE_S = 30.0         # the longest a frame may take to settle before the test gives up
+WAIT_S = 120.0          # the longest the episode may take to reach a paused tick (first compile included)
+STEPS = 10              # ticks stepped through before the screenshots: 1 s driven, still in view
 
 
 def _changed_px(a, b) -> int:
@@ -121,14 +124,25 @@ def _changed(a, b) -> float:
 
 
 def _settle(browser, path, done) -> None:
-    """Screenshot to ``path`` until ``done(pixels)`` or ``SETTLE_S``; the last one stays."""
+    """Screenshot to ``path`` until ``done(pixels)`` holds for two screenshots in a row that
+    agree to ``STILL_PX`` (the frame is drawn and still), or ``SETTLE_S``; the last one stays."""
     t_end = time.time() + SETTLE_S
+    prev = None
     time.sleep(1.0)
     while True:
         browser.screenshot(path)
-        if done(_pixels(path)) or time.time() > t_end:
+        px = _pixels(path)
+        if done(px) and prev is not None and _changed_px(px, prev) <= STILL_PX or time.time() > t_end:
             return
+        prev = px
         time.sleep(1.0)
+
+
+def _wait(cond, what: str) -> None:
+    t_end = time.time() + WAIT_S
+    while not cond():
+        assert time.time() < t_end, f"timed out waiting for {what}"
+        time.sleep(0.01)
 
 
 @pytest.mark.skipif(CHROMIUM is None and not REQUIRE_BROWSER, reason="no Chromium on this machine")
@@ -143,13 +157,17 @@ def test_browser_sees_terrain_and_rollouts_during_an_episode():
         time.sleep(2.0)                                   # first frame of the empty scene
         browser.screenshot(ARTIFACTS / "viewer_empty.png")
         log = []
+        # Paused from the start, the episode is at the same simulated time whatever this
+        # machine's speed: every tick draws, then waits for Step.
+        v.gui["pause"].value = True
         th = threading.Thread(target=viewer.run_demo, kwargs=dict(viewer=v, seed=1000, time_limit=5.0,
                                                                     out=log.append), daemon=True)
         th.start()
-        t_end = time.time() + 120
-        while v.updates < 15 and th.is_alive() and time.time() < t_end:
-            time.sleep(0.01)
-        v.gui["pause"].value = True                       # the GUI's pause holds the episode
+        _wait(lambda: v.held >= 1 or not th.is_alive(), "the first paused tick")
+        for k in range(STEPS):
+            v.request_step()                              # what the GUI's Step button does
+            _wait(lambda: v.held >= k + 2 or not th.is_alive(), f"paused tick {k + 2}")
+        assert th.is_alive(), log
         n_paused = v.updates
         # A software renderer on a loaded machine can take seconds over a new mesh (shader
         # compiles in SwiftShader): screenshot until the frame settles, with a deadline.
@@ -159,10 +177,10 @@ def test_browser_sees_terrain_and_rollouts_during_an_episode():
         v.gui["show_rollouts"].value = False              # the GUI hides the rollouts...
         v._toggle_rollouts()                              # (server-side value changes do not fire on_update)
         _settle(browser, ARTIFACTS / "viewer_no_rollouts.png", lambda px: _changed_px(px, scene) > 300)
-        assert v.updates <= n_paused + 1                  # paused: at most the tick in flight
+        assert v.updates == n_paused and v.held == STEPS + 1   # paused: nothing moved meanwhile
         v.gui["show_rollouts"].value = True
         v.gui["pause"].value = False
-        th.join(120)
+        th.join(WAIT_S)
         assert not th.is_alive()
     finally:
         browser.close()
