@@ -60,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--terrain", choices=KINDS, default="rocks", help="terrain kind (default: rocks)")
     s.add_argument("--minutes", type=_positive, default=2.0, help="minutes of driving (default: 2)")
     s.add_argument("--preset", choices=PRESETS, help="a named recording; 'paper' = 30 min rocks over six "
-                                                     "layouts + 30 min planar (ignores --terrain/--minutes)")
+                                                     "layouts + 30 min planar; 'courses' = 30 min each on tricky "
+                                                     "and hard course layouts (ignores --terrain/--minutes)")
     s.add_argument("--seed", type=_seed, default=0, help="seed of layouts, driving and noise (default: 0)")
     s.add_argument("--out", default="bags", help="output directory (default: ./bags)")
     s.add_argument("--jobs", type=_jobs, default=None, help="worker processes (default: one per core)")

@@ -242,8 +242,9 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
 # (asked for 0.03 throttle against a rock, TAL predicted a 0.9 rad pivot in 2 s where the
 # robot does not move). The floor was chosen on validation layouts 1-20 of both course
 # kinds, disjoint from the test layouts (``experiments/navigation.py --floors``): TAL-MPPI
-# reached the goal on 16 + 8 of 20 + 20 (tricky + hard) at 0.2, 18 + 14 at 0.35, 17 + 15 at
-# 0.4; 0.35 is the lower of the two best.
+# with the paper-data model reached the goal on 16 + 8 of 20 + 20 (tricky + hard) at 0.2,
+# 18 + 14 at 0.35, 17 + 15 at 0.4; 0.35 is the lower of the two best. With the shipped
+# course-trained model: 20 + 13, 19 + 14, 19 + 12 (0.35 ties 0.2, so it stays).
 NAV_MPPI = mppi.MPPIConfig(u_min=(0.35, -1.0))
 
 

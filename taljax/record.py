@@ -27,7 +27,7 @@ from taljax.sim.perception import ElevationMapper, MapConfig
 from taljax.sim.vehicle import VehicleParams
 from taljax.sim.world import CONTROL_RATE_HZ, Simulator
 
-PRESETS = ("paper",)
+PRESETS = ("paper", "courses")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +35,7 @@ class BagSpec:
     """Everything that determines one bag. Durations in seconds of recorded driving."""
 
     name: str
-    terrain: str                     # "rocks" | "planar"
+    terrain: str                     # a terrain.KINDS name
     terrain_seed: int
     seed: int                        # driver, sensor noise
     duration_s: float
@@ -54,7 +54,9 @@ def plan(terrain: str, minutes: float, seed: int, bag_minutes: float = 5.0, map_
          prefix: str | None = None) -> list[BagSpec]:
     """Split ``minutes`` of driving on ``terrain`` into bags of at most ``bag_minutes``.
 
-    Each rock bag gets its own layout (a new terrain seed), like shuffling the testbed.
+    Each rock or course bag gets its own layout (a new terrain seed), like shuffling the
+    testbed; course layouts are drawn from seeds ``>= terrain.NAV_SEEDS``, never a
+    navigation trial's.
     """
     if terrain not in terrain_mod.KINDS:
         raise ValueError(f"unknown terrain {terrain!r}; choose from {', '.join(terrain_mod.KINDS)}")
@@ -69,17 +71,25 @@ def plan(terrain: str, minutes: float, seed: int, bag_minutes: float = 5.0, map_
     specs = []
     for k in range(n):
         dur = 60.0 * min(bag_minutes, minutes - k * bag_minutes)
-        specs.append(BagSpec(name=f"{prefix}_{k:03d}", terrain=terrain, terrain_seed=seeds[2 * k] % 2**31,
+        t_seed = seeds[2 * k] % 2**31
+        if terrain in terrain_mod.COURSES:
+            t_seed = terrain_mod.NAV_SEEDS + t_seed % (2**31 - terrain_mod.NAV_SEEDS)
+        specs.append(BagSpec(name=f"{prefix}_{k:03d}", terrain=terrain, terrain_seed=t_seed,
                              seed=seeds[2 * k + 1] % 2**31, duration_s=round(dur, 6), map=map_config))
     return specs
 
 
 def preset(name: str, seed: int, map_config: MapConfig = MapConfig()) -> list[BagSpec]:
-    """``paper``: 30 min on rocks over six layouts + 30 min planar, like the paper's data."""
-    if name != "paper":
-        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
-    return (plan("rocks", 30, seed, 5.0, map_config, prefix=f"paper_rocks_s{seed}")
-            + plan("planar", 30, seed, 5.0, map_config, prefix=f"paper_planar_s{seed}"))
+    """``paper``: 30 min on rocks over six layouts + 30 min planar, like the paper's data.
+    ``courses``: 30 min on tricky and 30 min on hard navigation courses, six layouts each
+    (none of them a navigation trial's), to add to ``paper`` for the planner's terrain."""
+    if name == "paper":
+        return (plan("rocks", 30, seed, 5.0, map_config, prefix=f"paper_rocks_s{seed}")
+                + plan("planar", 30, seed, 5.0, map_config, prefix=f"paper_planar_s{seed}"))
+    if name == "courses":
+        return (plan("tricky", 30, seed, 5.0, map_config, prefix=f"courses_tricky_s{seed}")
+                + plan("hard", 30, seed, 5.0, map_config, prefix=f"courses_hard_s{seed}"))
+    raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
 
 
 def make_terrain(spec: BagSpec) -> terrain_mod.Terrain:

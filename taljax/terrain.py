@@ -25,7 +25,11 @@ import numpy as np
 from taljax._fs import atomic_file
 
 FORMAT_VERSION = 1
-KINDS = ("rocks", "planar")  # what `taljax simulate --terrain` accepts
+COURSES = ("tricky", "hard")  # navigation courses (:func:`course`)
+KINDS = ("rocks", "planar") + COURSES  # what `taljax simulate --terrain` accepts
+# Course seeds below this are navigation's (validation 1..40, test layouts from 1000):
+# recorded course layouts draw theirs above it, so no trial drives a layout seen in training.
+NAV_SEEDS = 10_000
 
 # The paper's testbed: 3.1 m x 1.3 m of boulders inside flat ground.
 TESTBED_SIZE = (3.1, 1.3)
@@ -234,9 +238,6 @@ def _place_rock(h, xs, ys, origin, resolution, cx, cy, a, b, theta, height, p, t
     patch = h[i0:i1, j0:j1]
     base = np.percentile(patch[inside], 35)  # rests on what is under it
     patch[:] = np.where(inside, np.maximum(patch, base + prof), patch)
-
-
-COURSES = ("tricky", "hard")
 
 
 def course(seed: int, level: str = "tricky", size=WORLD_SIZE, resolution=DEFAULT_RESOLUTION) -> Terrain:

@@ -255,6 +255,27 @@ def test_split_has_no_leakage_and_is_seeded(small_recording, tmp_path):
     assert np.allclose(ds.stats["delta"]["mean"], d.mean(axis=0), atol=1e-9)
 
 
+def test_new_terrain_kinds_leave_the_others_split_alone(small_recording, tmp_path):
+    """Adding course bags to a data set (``paper`` + ``courses``) keeps every rock and
+    planar transition on its side of the split, so test errors stay comparable."""
+    cfg = D.DatasetConfig(block_s=10.0)
+    specs = record.plan("tricky", 1.0, seed=0, bag_minutes=1.0)
+    record.record(specs, str(tmp_path / "courses"), jobs=1, show_progress=False)
+    D.build([str(small_recording / "bags")], str(tmp_path / "a"), cfg=cfg, show_progress=False)
+    D.build([str(small_recording / "bags"), str(tmp_path / "courses")], str(tmp_path / "b"), cfg=cfg,
+            show_progress=False)
+    a, b = D.Dataset.load(str(tmp_path / "a")), D.Dataset.load(str(tmp_path / "b"))
+    assert b.manifest["kinds"] == ["planar", "rocks", "tricky"]
+    for split in ("train", "test"):
+        for kind in ("rocks", "planar"):
+            va, vb = a.view(split, kind), b.view(split, kind)
+            pa = va.transition_arrays(va.transitions)["pose"]
+            pb = vb.transition_arrays(vb.transitions)["pose"]
+            assert pa.shape == pb.shape and np.array_equal(pa, pb), (split, kind)
+    n_tr, n_te = len(b.view("train", "tricky")), len(b.view("test", "tricky"))
+    assert n_te > 0 and 0.04 < n_te / (n_tr + n_te) < 0.25
+
+
 def test_batches_fixed_size_seeded_each_once(small_recording, tmp_path):
     D.build([str(small_recording / "bags")], str(tmp_path / "ds"), show_progress=False)
     v = D.Dataset.load(str(tmp_path / "ds")).train

@@ -21,7 +21,7 @@ def test_shipped_checkpoint_is_valid_and_small():
     c = ckpt.load_default()
     assert c.config.preset == "fast" and c.meta["stage"] == "kd" and c.train_state is None
     assert tal.param_counts(c.variables)["total"] == 987_945
-    assert c.meta["provenance"]["transitions_train"] > 30_000     # trained on the paper preset's data
+    assert c.meta["provenance"]["transitions_train"] > 60_000     # the paper + courses presets' data
 
 
 def test_training_metrics_beat_the_baselines():

@@ -117,6 +117,15 @@ def test_plan_splits_and_reshuffles():
     assert sum(s.duration_s for s in paper if s.terrain == "rocks") == 1800
     assert sum(s.duration_s for s in paper if s.terrain == "planar") == 1800
     assert len({s.terrain_seed for s in paper if s.terrain == "rocks"}) == 6
+    # The shipped checkpoints were trained on exactly these layouts: adding kinds to
+    # terrain.KINDS must not reshuffle them.
+    assert paper[0].terrain_seed == 1610069009 and paper[0].name == "paper_rocks_s0_000"
+    courses = record.preset("courses", 0)
+    for level in T.COURSES:
+        mine = [s for s in courses if s.terrain == level]
+        assert sum(s.duration_s for s in mine) == 1800 and len({s.terrain_seed for s in mine}) == 6
+    # No recorded course is a navigation trial's layout (validation 1..40, test from 1000).
+    assert all(s.terrain_seed >= T.NAV_SEEDS for s in courses + record.plan("hard", 60.0, seed=3))
     with pytest.raises(ValueError, match="positive"):
         record.plan("rocks", -1.0, 0)
     with pytest.raises(ValueError, match="unknown terrain"):
