@@ -34,7 +34,11 @@ distance (at least ``goal_scale`` m), ``roll_weight * |roll|`` and ``pitch_weigh
 each counted only above ``tilt_threshold`` rad, ``map_weight`` while outside the map (less
 a margin), ``obstacle_weight`` while the map rises more than ``obstacle_rise`` m from under
 the robot to its bumper (the reference planner's obstacle term: a wall no model is asked
-to drive through; tilt on what *can* be climbed is the model's to predict); terminal ``terminal_weight * (d_H / d0)^2``. User costs replace these:
+to drive through; tilt on what *can* be climbed is the model's to predict), and
+``belly_weight`` (0 by default, as the reference planner) while the terrain under the
+chassis middle rises more than ``belly_clearance`` above the ground under the wheels
+(:func:`belly_rise`: a rock the robot would sit on, which no model here predicts: its
+data hold few such stalls); terminal ``terminal_weight * (d_H / d0)^2``. User costs replace these:
 ``running_cost(config, x_next [12], u [2], obs) -> []`` and ``terminal_cost(config, x_H, obs)``.
 
 If several devices are visible, the samples are sharded across them (``K`` must divide).
@@ -82,6 +86,10 @@ class MPPIConfig:
     obstacle_ahead: float = 0.5                       # m: probe ahead (bumper 0.26 m + room to turn)
     map_length: float = 2.88                          # m: side of the robot-centric map
     map_margin: float = 0.15                          # m
+    belly_weight: float = 0.0                         # high-centring term (0: off)
+    belly_clearance: float = 0.06                     # m: terrain under the chassis above its wheels' ground
+    wheelbase: float = 0.312                          # m: the belly probe's wheel contacts
+    track: float = 0.204                              # m
     terminal_weight: float = 5.0
     running_cost: Callable | None = None
     terminal_cost: Callable | None = None
@@ -160,6 +168,20 @@ def obstacle_rise(config: MPPIConfig, x, obs: Observation):
     return jnp.max(map_height(obs.heights, res, pts)) - under
 
 
+def belly_rise(config: MPPIConfig, x, obs: Observation):
+    """Height (m) of the terrain under the chassis middle (the highest of three points
+    along it) above the mean ground under the four wheels at pose ``x``: above the skid
+    plate's clearance the robot sits on a rock, its wheels unloaded (high-centred)."""
+    res = config.map_length / obs.heights.shape[0]
+    c, s = jnp.cos(x[5]), jnp.sin(x[5])
+    fwd, left = jnp.stack([c, s]), jnp.stack([-s, c])
+    a = jnp.array([1.0, 1.0, -1.0, -1.0]) * config.wheelbase / 2
+    b = jnp.array([1.0, -1.0, 1.0, -1.0]) * config.track / 2
+    wheels = x[:2] + a[:, None] * fwd + b[:, None] * left - obs.center
+    belly = x[:2] + jnp.array([-0.08, 0.0, 0.08])[:, None] * fwd - obs.center
+    return jnp.max(map_height(obs.heights, res, belly)) - jnp.mean(map_height(obs.heights, res, wheels))
+
+
 def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):
     d = jnp.linalg.norm(x[:2] - obs.goal)
     roll, pitch = jnp.abs(x[3]), jnp.abs(x[4])
@@ -170,7 +192,8 @@ def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):
     return (config.goal_weight * jnp.square(d / d0)
             + config.roll_weight * jnp.where(roll > config.tilt_threshold, roll, 0.0)
             + config.pitch_weight * jnp.where(pitch > config.tilt_threshold, pitch, 0.0)
-            + config.map_weight * outside + config.obstacle_weight * blocked)
+            + config.map_weight * outside + config.obstacle_weight * blocked
+            + config.belly_weight * (belly_rise(config, x, obs) > config.belly_clearance))
 
 
 def default_terminal_cost(config: MPPIConfig, x, obs: Observation, d0):

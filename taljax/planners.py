@@ -244,8 +244,15 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
 # kinds, disjoint from the test layouts (``experiments/navigation.py --floors``): TAL-MPPI
 # with the paper-data model reached the goal on 16 + 8 of 20 + 20 (tricky + hard) at 0.2,
 # 18 + 14 at 0.35, 17 + 15 at 0.4; 0.35 is the lower of the two best. With the shipped
-# course-trained model: 20 + 13, 19 + 14, 19 + 12 (0.35 ties 0.2, so it stays).
-NAV_MPPI = mppi.MPPIConfig(u_min=(0.35, -1.0))
+# course-trained model: 20 + 13, 19 + 14, 19 + 12; with it and the belly term below: 20 + 14,
+# 19 + 16, 19 + 17 (0.35 within a goal of the best, so it stays).
+# The high-centring term (``belly_weight``): TAL-MPPI stalled on field rocks under the
+# chassis while its model predicted progress (hard validation layouts: 9 of 16 failures
+# stuck). On layouts 1-40 of both kinds it reached 39 + 24 goals without the term, 39 + 31
+# at a 0.045 m belly clearance, 39 + 32 at 0.035 (MPPI with the explicit patch: 35 + 37
+# without, hard 34 at 0.045). 0.045 m is 60% of the skid plate's 0.075 m at rest: room for
+# suspension travel, and for the 4.5 cm map cells rounding rock tops down.
+NAV_MPPI = mppi.MPPIConfig(u_min=(0.35, -1.0), belly_weight=20.0, belly_clearance=0.045)
 
 
 def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None) -> Any:

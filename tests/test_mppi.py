@@ -176,6 +176,40 @@ def test_every_model_plugs_in(name):
     assert float(u[0]) > 0.2 and np.all(np.isfinite(np.asarray(info.chosen)))
 
 
+# float32 bilinear interpolation of exact cell values.
+HEIGHT_TOL = 1e-6
+
+
+def test_belly_rise_on_a_plane_and_a_rock_under_the_chassis():
+    """The high-centring probe: on a plane it is the belly points' reach up the slope
+    (0.08 m times the slope along the heading: the wheels' mean is the plane under the
+    centre), and a 0.1 m rock under the middle between level wheels rises 0.1 m and costs
+    exactly ``belly_weight``; off the rock, nothing."""
+    n, length = 64, 2.88
+    res = length / n
+    c = (np.arange(n) - (n - 1) / 2) * res                     # cell centres, map frame
+    X, Y = np.meshgrid(c, c, indexing="ij")
+    cfg = mppi.MPPIConfig(map_length=length)
+    for slope_x, slope_y, yaw in ((0.2, 0.0, 0.0), (0.1, -0.3, 0.7), (0.0, 0.25, -2.0)):
+        h = (slope_x * X + slope_y * Y).astype(np.float32)
+        o = mppi.observation(h, [1.0, 2.0], [1.0 + 0.1, 2.0 - 0.2, 0, 0, 0, yaw], [0.0, 0.0])
+        along = slope_x * np.cos(yaw) + slope_y * np.sin(yaw)
+        got = float(mppi.belly_rise(cfg, o.state, o))
+        assert abs(got - 0.08 * abs(along)) < HEIGHT_TOL, (slope_x, slope_y, yaw, got)
+    # A flat-topped rock |x| < 0.13, |y| < 0.05: the belly points (x = 0, +-0.08) and their
+    # neighbouring cells lie on it; the wheels (+-0.156, +-0.102) rest on the ground.
+    h = np.where((np.abs(X) < 0.13) & (np.abs(Y) < 0.05), 0.1, 0.0).astype(np.float32)
+    on = mppi.observation(h, [0.0, 0.0], [0.0, 0.0, 0.05, 0, 0, 0.0], [2.0, 0.0])
+    off = mppi.observation(h, [0.0, 0.0], [-0.9, 0.0, 0.05, 0, 0, 0.0], [2.0, 0.0])
+    assert abs(float(mppi.belly_rise(cfg, on.state, on)) - 0.1) < HEIGHT_TOL
+    assert abs(float(mppi.belly_rise(cfg, off.state, off))) < HEIGHT_TOL
+    with_belly = dataclasses.replace(cfg, belly_weight=20.0, belly_clearance=0.045)
+    u = jnp.zeros(2)
+    for o, extra in ((on, 20.0), (off, 0.0)):
+        base = mppi.default_running_cost(cfg, o.state, u, o, 1.0)
+        assert float(mppi.default_running_cost(with_belly, o.state, u, o, 1.0) - base) == pytest.approx(extra)
+
+
 def test_bad_config():
     with pytest.raises(ValueError, match="u_min < u_max"):
         mppi.MPPIConfig(u_min=(1.0, -1.0)).validate()
