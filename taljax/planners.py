@@ -237,7 +237,7 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
     return c.model, c.variables
 
 
-# MPPI for navigation: the library defaults, with throttle kept at >= 0.35 forward. Below
+# MPPI for navigation: the library defaults, with a forward throttle floor (0.4). Below
 # that the robot stalls against rocks that the learned models predict it will creep over
 # (asked for 0.03 throttle against a rock, TAL predicted a 0.9 rad pivot in 2 s where the
 # robot does not move). The floor was chosen on validation layouts 1-20 of both course
@@ -245,14 +245,21 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
 # with the paper-data model reached the goal on 16 + 8 of 20 + 20 (tricky + hard) at 0.2,
 # 18 + 14 at 0.35, 17 + 15 at 0.4; 0.35 is the lower of the two best. With the shipped
 # course-trained model: 20 + 13, 19 + 14, 19 + 12; with it and the belly term below: 20 + 14,
-# 19 + 16, 19 + 17 (0.35 within a goal of the best, so it stays).
+# 19 + 16, 19 + 17; with the tilt weights below too: 19 + 18, 19 + 16, 19 + 19, and on
+# layouts 21-40 20 + 16 at 0.35, 20 + 17 at 0.4: the floor is 0.4 since then.
 # The high-centring term (``belly_weight``): TAL-MPPI stalled on field rocks under the
 # chassis while its model predicted progress (hard validation layouts: 9 of 16 failures
 # stuck). On layouts 1-40 of both kinds it reached 39 + 24 goals without the term, 39 + 31
 # at a 0.045 m belly clearance, 39 + 32 at 0.035 (MPPI with the explicit patch: 35 + 37
 # without, hard 34 at 0.045). 0.045 m is 60% of the skid plate's 0.075 m at rest: room for
 # suspension travel, and for the 4.5 cm map cells rounding rock tops down.
-NAV_MPPI = mppi.MPPIConfig(u_min=(0.35, -1.0), belly_weight=20.0, belly_clearance=0.045)
+# Tilt weights: the library's (2 and 1 per rad above 0.17 rad, as the reference planner)
+# let TAL-MPPI average 5° of roll on tricky layouts, against WMVCT's 3.4°. With 40 and 20
+# per rad above 0.05 rad it reached 39 + 32 validation goals (39 + 31 before) at 2.7° roll
+# and 1.4° pitch on tricky layouts (hard: 5.8° and 3.0°, from 10°); 15 and 8 above 0.08:
+# 40 + 31 at 3.6° and 1.9°.
+NAV_MPPI = mppi.MPPIConfig(u_min=(0.4, -1.0), belly_weight=20.0, belly_clearance=0.045,
+                           roll_weight=40.0, pitch_weight=20.0, tilt_threshold=0.05)
 
 
 def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None) -> Any:
