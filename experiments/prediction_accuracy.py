@@ -56,9 +56,7 @@ def load_models(args):
                              ("tal_fast_rollout", args.rollout, "tal")):
         if path is None:
             continue
-        if os.path.isdir(path):
-            path = os.path.join(path, "checkpoint.msgpack")
-        c = ckpt.load(path, model=kind)
+        c = ckpt.load(path, model=kind)              # a file or a run directory
         preset = name.split("_")[1] if name.startswith("tal_") else None
         if preset is not None and c.config.preset != preset:
             raise ckpt.CheckpointError(f"{path}: preset {c.config.preset!r} given as a {preset} model")

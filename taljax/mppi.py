@@ -88,8 +88,8 @@ class MPPIConfig:
     map_margin: float = 0.15                          # m
     belly_weight: float = 0.0                         # high-centring term (0: off)
     belly_clearance: float = 0.06                     # m: terrain under the chassis above its wheels' ground
-    wheelbase: float = 0.312                          # m: the belly probe's wheel contacts
-    track: float = 0.204                              # m
+    wheelbase: float = 0.312                          # m: the belly probe's wheel contacts (the
+    track: float = 0.204                              # m: V4W's, sim.vehicle.VehicleParams; tested)
     terminal_weight: float = 5.0
     running_cost: Callable | None = None
     terminal_cost: Callable | None = None

@@ -203,6 +203,10 @@ def test_belly_rise_on_a_plane_and_a_rock_under_the_chassis():
     off = mppi.observation(h, [0.0, 0.0], [-0.9, 0.0, 0.05, 0, 0, 0.0], [2.0, 0.0])
     assert abs(float(mppi.belly_rise(cfg, on.state, on)) - 0.1) < HEIGHT_TOL
     assert abs(float(mppi.belly_rise(cfg, off.state, off))) < HEIGHT_TOL
+    from taljax.sim.vehicle import VehicleParams
+
+    v = VehicleParams()                                   # the probe's wheels are the robot's
+    assert (cfg.wheelbase, cfg.track) == pytest.approx((v.wheelbase, v.track))
     with_belly = dataclasses.replace(cfg, belly_weight=20.0, belly_clearance=0.045)
     u = jnp.zeros(2)
     for o, extra in ((on, 20.0), (off, 0.0)):

@@ -77,7 +77,10 @@ def test_realtime_mode_delays_commands_by_the_scaled_compute_time():
     cfg = navigate.TrialConfig(time_limit_s=4.0, mode="realtime", compute_scale=10.0)
     slow = Scripted([0.6, 0.0], sleep_s=0.03)           # 0.3 s of simulated compute per plan
     r = navigate.run_trial(slow, FLAT, seed=0, cfg=cfg, goal=GOAL)
-    assert 1.0 / r["planning_hz"] == pytest.approx(0.3, rel=0.3)
+    # The planning period is the measured compute time times the scale (not a wall-clock
+    # target: a loaded machine sleeps longer, never shorter than 0.03 s).
+    assert 1.0 / r["planning_hz"] == pytest.approx(10.0 * r["compute_ms_median"] / 1e3, rel=1e-9)
+    assert r["compute_ms_median"] >= 30.0
     assert slow.calls - 2 <= 4.0 / 0.3 + 1                # about one plan per 0.3 s (+ warm-up)
     # The first command only acts after the first plan's delay: the robot has barely moved.
     path = np.asarray(r["path"])

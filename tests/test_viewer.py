@@ -52,6 +52,24 @@ def test_busy_port_moves_to_the_next(capsys):
             v.close()
 
 
+def test_step_lets_one_paused_tick_through_and_nothing_while_driving():
+    v = viewer.Viewer(port=free_port(), quiet=True)
+    try:
+        v.request_step()                                    # driving: not held over to a pause
+        v.gui["pause"].value = True
+        done = threading.Event()
+        th = threading.Thread(target=lambda: (v.wait_if_paused(poll=0.01), done.set()), daemon=True)
+        th.start()
+        assert not done.wait(0.3) and v.held == 1           # the stale press did not release it
+        v.request_step()
+        assert done.wait(10.0)
+        v.gui["pause"].value = False
+        v.wait_if_paused()                                  # not paused: returns, holds nothing
+        assert v.held == 1
+    finally:
+        v.close()
+
+
 def test_rollouts_redraw_in_place_best_first():
     from taljax import mppi
 
