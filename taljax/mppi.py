@@ -38,7 +38,9 @@ to drive through; tilt on what *can* be climbed is the model's to predict), and
 ``belly_weight`` (0 by default, as the reference planner) while the terrain under the
 chassis middle rises more than ``belly_clearance`` above the ground under the wheels
 (:func:`belly_rise`: a rock the robot would sit on, which no model here predicts: its
-data hold few such stalls); terminal ``terminal_weight * (d_H / d0)^2``. User costs replace these:
+data hold few such stalls). With ``map_tilt`` (off by default) the tilt terms count the
+larger of the model's |roll|, |pitch| and the ground's under the wheels (:func:`map_tilt`);
+terminal ``terminal_weight * (d_H / d0)^2``. User costs replace these:
 ``running_cost(config, x_next [12], u [2], obs) -> []`` and ``terminal_cost(config, x_H, obs)``.
 
 If several devices are visible, the samples are sharded across them (``K`` must divide).
@@ -90,6 +92,7 @@ class MPPIConfig:
     belly_clearance: float = 0.06                     # m: terrain under the chassis above its wheels' ground
     wheelbase: float = 0.312                          # m: the belly probe's wheel contacts (the
     track: float = 0.204                              # m: V4W's, sim.vehicle.VehicleParams; tested)
+    map_tilt: bool = False                            # tilt terms on max(model, ground under wheels)
     terminal_weight: float = 5.0
     running_cost: Callable | None = None
     terminal_cost: Callable | None = None
@@ -168,23 +171,44 @@ def obstacle_rise(config: MPPIConfig, x, obs: Observation):
     return jnp.max(map_height(obs.heights, res, pts)) - under
 
 
+def _wheel_contacts(config: MPPIConfig, x, obs: Observation):
+    """Map-frame x, y ``[4, 2]`` of the wheel contacts at pose ``x``: front-left,
+    front-right, rear-left, rear-right."""
+    c, s = jnp.cos(x[5]), jnp.sin(x[5])
+    fwd, left = jnp.stack([c, s]), jnp.stack([-s, c])
+    a = jnp.array([1.0, 1.0, -1.0, -1.0]) * config.wheelbase / 2
+    b = jnp.array([1.0, -1.0, 1.0, -1.0]) * config.track / 2
+    return x[:2] + a[:, None] * fwd + b[:, None] * left - obs.center
+
+
 def belly_rise(config: MPPIConfig, x, obs: Observation):
     """Height (m) of the terrain under the chassis middle (the highest of three points
     along it) above the mean ground under the four wheels at pose ``x``: above the skid
     plate's clearance the robot sits on a rock, its wheels unloaded (high-centred)."""
     res = config.map_length / obs.heights.shape[0]
-    c, s = jnp.cos(x[5]), jnp.sin(x[5])
-    fwd, left = jnp.stack([c, s]), jnp.stack([-s, c])
-    a = jnp.array([1.0, 1.0, -1.0, -1.0]) * config.wheelbase / 2
-    b = jnp.array([1.0, -1.0, 1.0, -1.0]) * config.track / 2
-    wheels = x[:2] + a[:, None] * fwd + b[:, None] * left - obs.center
+    fwd = jnp.stack([jnp.cos(x[5]), jnp.sin(x[5])])
     belly = x[:2] + jnp.array([-0.08, 0.0, 0.08])[:, None] * fwd - obs.center
-    return jnp.max(map_height(obs.heights, res, belly)) - jnp.mean(map_height(obs.heights, res, wheels))
+    wheels = map_height(obs.heights, res, _wheel_contacts(config, x, obs))
+    return jnp.max(map_height(obs.heights, res, belly)) - jnp.mean(wheels)
+
+
+def map_tilt(config: MPPIConfig, x, obs: Observation):
+    """|roll|, |pitch| (rad) ``[2]`` of the ground under the four wheel contacts at pose
+    ``x`` (the left-right and front-rear height differences over track and wheelbase):
+    the attitude the terrain alone imposes there, whatever the model predicts."""
+    res = config.map_length / obs.heights.shape[0]
+    h = map_height(obs.heights, res, _wheel_contacts(config, x, obs))
+    side = (h[0] + h[2] - h[1] - h[3]) / 2
+    along = (h[0] + h[1] - h[2] - h[3]) / 2
+    return jnp.abs(jnp.arctan(jnp.stack([side / config.track, along / config.wheelbase])))
 
 
 def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):
     d = jnp.linalg.norm(x[:2] - obs.goal)
     roll, pitch = jnp.abs(x[3]), jnp.abs(x[4])
+    if config.map_tilt:
+        ground = map_tilt(config, x, obs)
+        roll, pitch = jnp.maximum(roll, ground[0]), jnp.maximum(pitch, ground[1])
     half = config.map_length / 2 - config.map_margin
     rel = jnp.abs(x[:2] - obs.center)
     outside = jnp.any(rel > half)

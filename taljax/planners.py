@@ -258,8 +258,27 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
 # per rad above 0.05 rad it reached 39 + 32 validation goals (39 + 31 before) at 2.7° roll
 # and 1.4° pitch on tricky layouts (hard: 5.8° and 3.0°, from 10°); 15 and 8 above 0.08:
 # 40 + 31 at 3.6° and 1.9°.
+# Ground tilt (``map_tilt``): the tilt terms count the larger of the model's attitude and
+# the ground's under the four wheels (:func:`mppi.map_tilt`). The learned models are more
+# accurate than the plane fit on average but miss its tail (hard test transitions, 20-step
+# open-loop roll error: TAL fast 7.9° mean, 68° at the 99th percentile; kinematic 9.9°
+# and 58°): TAL-MPPI's hard validation failures included rollovers its model did not see
+# coming. On layouts 1-40 of both kinds TAL-MPPI reached 40 + 37 goals with it (39 + 36
+# without) at 1.4° / 0.8° mean roll / pitch on tricky layouts (2.6° / 1.5°), and 1.7° /
+# 1.5° on hard ones (5.3° / 2.4°); MPPI with the explicit patch 40 + 37 (39 + 33), with
+# the kinematic model 40 + 32 (40 + 35: its attitude is already the plane fit), with
+# WMVCT 36 + 22 (37 + 20).
+# Smoothing (a 5-step moving average of the updated sequence): without it the steering
+# jumped between plans (-1, 0.66, -1, 0.41 on four ticks before a stall on hard layout 7),
+# so the driven line left the planned one by more than the width of the gaps between field
+# rocks. TAL-MPPI: hard layouts 1-40 37 goals unsmoothed, 37 at width 3, 38 at 5, 38 at 7
+# (more roll); checked on fresh hard layouts 41-80: 38 unsmoothed, 40 at width 5, mean roll
+# / pitch 2.0° / 1.8° to 1.1° / 0.7°. Tricky 1-40 at width 5: 40, at 0.9° / 0.5°. The
+# other MPPI planners on layouts 1-40 at width 5: kinematic 40 + 39, explicit patch 40 + 35,
+# WMVCT 38 + 25.
 NAV_MPPI = mppi.MPPIConfig(u_min=(0.4, -1.0), belly_weight=20.0, belly_clearance=0.045,
-                           roll_weight=40.0, pitch_weight=20.0, tilt_threshold=0.05)
+                           roll_weight=40.0, pitch_weight=20.0, tilt_threshold=0.05, map_tilt=True,
+                           smoothing=5)
 
 
 def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None) -> Any:

@@ -178,6 +178,8 @@ def test_every_model_plugs_in(name):
 
 # float32 bilinear interpolation of exact cell values.
 HEIGHT_TOL = 1e-6
+# rad: float32 heights (~1e-7 m relative on 0.4 m) over a 0.2 m track, through arctan.
+ANGLE_TOL = 1e-5
 
 
 def test_belly_rise_on_a_plane_and_a_rock_under_the_chassis():
@@ -212,6 +214,37 @@ def test_belly_rise_on_a_plane_and_a_rock_under_the_chassis():
     for o, extra in ((on, 20.0), (off, 0.0)):
         base = mppi.default_running_cost(cfg, o.state, u, o, 1.0)
         assert float(mppi.default_running_cost(with_belly, o.state, u, o, 1.0) - base) == pytest.approx(extra)
+
+
+def test_map_tilt_is_the_slope_under_the_wheels_and_only_raises_the_tilt_cost():
+    """The ground attitude probe: on planes, |roll| and |pitch| are the arctangents of the
+    slopes across and along the heading (the wheel contacts' height differences over track
+    and wheelbase; bilinear map heights are exact on a plane). With ``map_tilt`` the tilt
+    terms count the larger of the model's and the ground's angle: a level model pose on a
+    cross slope pays for the slope, a model roll above the ground's keeps its own cost."""
+    n, length = 64, 2.88
+    res = length / n
+    c = (np.arange(n) - (n - 1) / 2) * res
+    X, Y = np.meshgrid(c, c, indexing="ij")
+    cfg = mppi.MPPIConfig(map_length=length)
+    for slope_x, slope_y, yaw in ((0.3, 0.0, 0.0), (0.0, 0.3, 0.0), (0.1, -0.3, 0.7), (0.2, 0.25, -2.0)):
+        h = (slope_x * X + slope_y * Y).astype(np.float32)
+        o = mppi.observation(h, [1.0, 2.0], [1.0 + 0.1, 2.0 - 0.2, 0, 0, 0, yaw], [0.0, 0.0])
+        along = slope_x * np.cos(yaw) + slope_y * np.sin(yaw)
+        across = -slope_x * np.sin(yaw) + slope_y * np.cos(yaw)
+        got = np.asarray(mppi.map_tilt(cfg, o.state, o))
+        np.testing.assert_allclose(got, np.abs(np.arctan([across, along])), atol=ANGLE_TOL)
+    # Cross slope 0.3 (16.7 deg) at yaw 0: the ground's roll, not the model's 0, is costed.
+    h = (0.3 * Y).astype(np.float32)
+    o = mppi.observation(h, [0.0, 0.0], [0.0, 0.0, 0.05, 0, 0, 0.0], [2.0, 0.0])
+    cfg = dataclasses.replace(cfg, roll_weight=40.0, pitch_weight=20.0, tilt_threshold=0.05)
+    on = dataclasses.replace(cfg, map_tilt=True)
+    u = jnp.zeros(2)
+    extra = float(mppi.default_running_cost(on, o.state, u, o, 1.0) - mppi.default_running_cost(cfg, o.state, u, o, 1.0))
+    assert extra == pytest.approx(40.0 * np.arctan(0.3), abs=40.0 * ANGLE_TOL)
+    rolled = o.state.at[3].set(0.5)                       # the model predicts more roll than the ground
+    assert float(mppi.default_running_cost(on, rolled, u, o, 1.0)) == pytest.approx(
+        float(mppi.default_running_cost(cfg, rolled, u, o, 1.0)), rel=1e-6)
 
 
 def test_bad_config():
