@@ -5,7 +5,8 @@ planning-frequency-versus-fidelity sweep in realtime mode.
         [--out experiments/results]
 
 1. Table 1 (lockstep): every planner on the same ``--trials`` unseen "tricky corner"
-   layouts (:func:`taljax.terrain.course`, seeds ``seed ..``): successes, time mean +- std
+   layouts (:func:`taljax.terrain.course`, seeds ``seed ..``, walled in along their length
+   so the goal is only reached across the rocks): successes, time mean +- std
    over successes, mean and max |roll| and |pitch|, planning Hz.
 2. The harder set (more and taller rocks): the same, for the main planners.
 3. Optionally (``--floors``), how the MPPI planners' throttle floor was chosen: TAL-MPPI

@@ -276,6 +276,11 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
 # / pitch 2.0° / 1.8° to 1.1° / 0.7°. Tricky 1-40 at width 5: 40, at 0.9° / 0.5°. The
 # other MPPI planners on layouts 1-40 at width 5: kinematic 40 + 39, explicit patch 40 + 35,
 # WMVCT 38 + 25.
+# Every choice above was made on courses without side walls, where the MPPI planners
+# mostly drove round the testbed on the flat floor. On the walled courses
+# (terrain.COURSE_WALL_GAP; the goal is only reachable across the rocks) this config gives,
+# on layouts 1-40 of both kinds: TAL 39 + 19, kinematic 37 + 14, explicit patch 39 + 15,
+# WMVCT model 35 + 7 (WMVCT arcs: 38 + 6); not re-tuned there.
 NAV_MPPI = mppi.MPPIConfig(u_min=(0.4, -1.0), belly_weight=20.0, belly_clearance=0.045,
                            roll_weight=40.0, pitch_weight=20.0, tilt_threshold=0.05, map_tilt=True,
                            smoothing=5)

@@ -93,6 +93,10 @@ def preset(name: str, seed: int, map_config: MapConfig = MapConfig()) -> list[Ba
 
 
 def make_terrain(spec: BagSpec) -> terrain_mod.Terrain:
+    # Course layouts are recorded without the navigation walls: the driver's goal seeking
+    # roams the whole world, and the shipped models' course data were recorded so.
+    if spec.terrain in terrain_mod.COURSES:
+        return terrain_mod.course(spec.terrain_seed, spec.terrain, walls=False)
     return terrain_mod.make(spec.terrain, spec.terrain_seed)
 
 

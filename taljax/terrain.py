@@ -36,6 +36,11 @@ TESTBED_SIZE = (3.1, 1.3)
 # Flat world around it: room to approach and leave, and for a 2.88 m robot-centric map
 # centred anywhere on the drivable area to stay inside the grid.
 WORLD_SIZE = (9.0, 4.6)
+# Navigation courses are walled in along their length, 0.1 m beside the testbed, so a trial
+# crosses the rocks as the paper's do (its goal lies across the testbed), instead of
+# driving round them on the flat floor; 0.5 m is 2.5x the robot's height: no wheel climbs it.
+COURSE_WALL_GAP = 0.1
+COURSE_WALL_HEIGHT = 0.5
 DEFAULT_RESOLUTION = 0.02  # 6 cm tyres span 6 cells; 4x fewer hfield prisms per tyre than 0.01
 
 
@@ -240,7 +245,8 @@ def _place_rock(h, xs, ys, origin, resolution, cx, cy, a, b, theta, height, p, t
     patch[:] = np.where(inside, np.maximum(patch, base + prof), patch)
 
 
-def course(seed: int, level: str = "tricky", size=WORLD_SIZE, resolution=DEFAULT_RESOLUTION) -> Terrain:
+def course(seed: int, level: str = "tricky", size=WORLD_SIZE, resolution=DEFAULT_RESOLUTION,
+           walls: bool = True) -> Terrain:
     """A navigation course: the testbed with a crawlable rock field and "tricky corners".
 
     The start lies before the testbed and the goal beyond it, both on the centre line
@@ -252,6 +258,10 @@ def course(seed: int, level: str = "tricky", size=WORLD_SIZE, resolution=DEFAULT
       radius), 3 corner rocks 0.26-0.34 m high with steep faces and slanted tops;
     * ``hard``: 160 field rocks up to 0.09 m, some box-like, 5 corner rocks 0.32-0.42 m
       high, more slanted and wider (narrower careful lines).
+
+    ``walls``: two ``COURSE_WALL_HEIGHT`` walls along the whole length, ``COURSE_WALL_GAP``
+    beside the testbed (``params["walls"]``: their inner ``y``), so the only way to the goal
+    is across the rocks. The rocks are the same with or without them.
     """
     if level not in COURSES:
         raise TerrainError(f"unknown course level {level!r}; choose from {', '.join(COURSES)}")
@@ -277,11 +287,13 @@ def course(seed: int, level: str = "tricky", size=WORLD_SIZE, resolution=DEFAULT
         _place_rock(h, xs, ys, origin, resolution, x, rng.uniform(-0.08, 0.08), a, a * rng.uniform(0.8, 1.0),
                     rng.uniform(0, np.pi), height, 5.0, tilt)
     h = _box_blur(h, 1)
-    start = [-bx - 0.9, 0.0, 0.0]
-    goal = [bx + 0.9, 0.0]
-    return Terrain(h.astype(np.float32), resolution, origin, kind=level, seed=int(seed),
-                   params={"size": list(size), "testbed": [-bx, bx, -by, by], "start": start, "goal": goal,
-                           "corners": [float(x) for x in xc]})
+    params = {"size": list(size), "testbed": [-bx, bx, -by, by], "start": [-bx - 0.9, 0.0, 0.0],
+              "goal": [bx + 0.9, 0.0], "corners": [float(x) for x in xc]}
+    if walls:
+        wall = by + COURSE_WALL_GAP
+        h[:, np.abs(ys) >= wall] = COURSE_WALL_HEIGHT
+        params["walls"] = [-wall, wall]
+    return Terrain(h.astype(np.float32), resolution, origin, kind=level, seed=int(seed), params=params)
 
 
 def _box_blur(h, r):

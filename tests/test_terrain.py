@@ -86,3 +86,26 @@ def test_saved_file_has_normal_permissions(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert stat.S_IMODE(os.stat(tmp_path / "p.npz").st_mode) == 0o666 & ~mask  # not tempfile's 0600
+
+
+def test_course_walls_close_the_testbed_and_leave_the_rocks_alone():
+    """Navigation courses are walled along their whole length, COURSE_WALL_GAP beside the
+    testbed, so the goal can only be reached across the rocks; inside the walls the
+    heights are exactly the unwalled course's, and recorded course bags use that."""
+    from taljax import record
+
+    for seed, level in ((1, "tricky"), (1000, "hard")):
+        walled, bare = T.course(seed, level), T.course(seed, level, walls=False)
+        ys = walled.origin[1] + walled.resolution * np.arange(walled.heights.shape[1])
+        wall = walled.params["testbed"][3] + T.COURSE_WALL_GAP
+        assert walled.params["walls"] == [-wall, wall] and "walls" not in bare.params
+        out = np.abs(ys) >= wall
+        assert np.all(walled.heights[:, out] == np.float32(T.COURSE_WALL_HEIGHT))
+        np.testing.assert_array_equal(walled.heights[:, ~out], bare.heights[:, ~out])
+        assert np.any(bare.heights[:, out] < T.COURSE_WALL_HEIGHT)      # the walls are new
+        for x, y in (walled.params["start"][:2], walled.params["goal"]):
+            assert abs(y) < wall - 0.3 and walled.height_at(x, y) == 0.0  # flat, inside the walls
+    spec = record.preset("courses", 0)[0]
+    got = record.make_terrain(spec)
+    assert "walls" not in got.params
+    np.testing.assert_array_equal(got.heights, T.course(spec.terrain_seed, spec.terrain, walls=False).heights)
