@@ -33,7 +33,7 @@ import multiprocessing as mp
 import os
 import statistics
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -106,11 +106,13 @@ class StopTrial(Exception):
 
 
 def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig(), goal=None,
-              callback=None) -> dict[str, Any]:
+              callback=None, timer: Callable[[], float] = time.perf_counter) -> dict[str, Any]:
     """Drive one trial; returns its record (outcome, time, path, attitude, planning rate).
 
     ``callback(t, pose, planner, compute_s)``, if given, runs after every plan (the view
-    hooks in here); it may raise :class:`StopTrial`.
+    hooks in here); it may raise :class:`StopTrial`. ``timer()`` (seconds) measures each
+    plan's compute time, which realtime mode turns into simulated delay; a test passes a
+    clock of its own to make that delay exact.
     """
     from taljax.planners import NavObservation
 
@@ -171,9 +173,9 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         p = sim.state().pose
         prev = poses[-2] if len(poses) > 1 else p
         obs = NavObservation(sim.time - t0, p, geometry.heading_delta(prev, poses[-1]), clock["emap"], goal)
-        c0 = time.perf_counter()
+        c0 = timer()
         u = np.asarray(planner.act(obs), float)
-        dt_plan = time.perf_counter() - c0
+        dt_plan = timer() - c0
         compute.append(dt_plan)
         if cfg.record_plans and hasattr(getattr(planner, "last_plan", None), "chosen"):
             plans.append(np.asarray(planner.last_plan.chosen)[:, :3])

@@ -6,7 +6,6 @@ import json
 import math
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -21,22 +20,33 @@ FLAT_CFG = navigate.TrialConfig(time_limit_s=12.0)
 GOAL = (1.2, 0.4)
 
 
+class ManualTimer:
+    """A compute clock that only moves when a planner says it computed (seconds)."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
 class Scripted:
-    """A planner that plays a fixed command (optionally slowly, for realtime mode)."""
+    """A planner that plays a fixed command; with a ``timer``, each plan takes exactly
+    ``compute_s`` of it (for realtime mode, without depending on this machine's speed)."""
 
     name = "scripted"
     last_plan = None
 
-    def __init__(self, u, sleep_s: float = 0.0):
-        self.u, self.sleep_s, self.calls = np.asarray(u, float), sleep_s, 0
+    def __init__(self, u, timer: ManualTimer | None = None, compute_s: float = 0.0):
+        self.u, self.timer, self.compute_s, self.calls = np.asarray(u, float), timer, compute_s, 0
 
     def reset(self, goal, seed=0):
         pass
 
     def act(self, obs):
         self.calls += 1
-        if self.sleep_s:
-            time.sleep(self.sleep_s)
+        if self.timer is not None:
+            self.timer.now += self.compute_s
         return self.u
 
 
@@ -75,12 +85,12 @@ def test_trials_repeat_exactly_by_seed():
 
 def test_realtime_mode_delays_commands_by_the_scaled_compute_time():
     cfg = navigate.TrialConfig(time_limit_s=4.0, mode="realtime", compute_scale=10.0)
-    slow = Scripted([0.6, 0.0], sleep_s=0.03)           # 0.3 s of simulated compute per plan
-    r = navigate.run_trial(slow, FLAT, seed=0, cfg=cfg, goal=GOAL)
-    # The planning period is the measured compute time times the scale (not a wall-clock
-    # target: a loaded machine sleeps longer, never shorter than 0.03 s).
+    timer = ManualTimer()
+    slow = Scripted([0.6, 0.0], timer, compute_s=0.03)   # 0.3 s of simulated compute per plan
+    r = navigate.run_trial(slow, FLAT, seed=0, cfg=cfg, goal=GOAL, timer=timer)
+    # The planning period is the measured compute time times the scale.
     assert 1.0 / r["planning_hz"] == pytest.approx(10.0 * r["compute_ms_median"] / 1e3, rel=1e-9)
-    assert r["compute_ms_median"] >= 30.0
+    assert r["compute_ms_median"] == pytest.approx(30.0, rel=1e-9)
     assert slow.calls - 2 <= 4.0 / 0.3 + 1                # about one plan per 0.3 s (+ warm-up)
     # The first command only acts after the first plan's delay: the robot has barely moved.
     path = np.asarray(r["path"])
