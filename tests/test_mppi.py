@@ -180,6 +180,13 @@ def test_every_model_plugs_in(name):
 HEIGHT_TOL = 1e-6
 # rad: float32 heights (~1e-7 m relative on 0.4 m) over a 0.2 m track, through arctan.
 ANGLE_TOL = 1e-5
+MAP_LENGTH = 2.88
+
+
+def _map_cells(n: int = 64):
+    """Map-frame x, y ``[n, n]`` of the cell centres of an ``n``-cell, MAP_LENGTH map."""
+    c = (np.arange(n) - (n - 1) / 2) * (MAP_LENGTH / n)
+    return np.meshgrid(c, c, indexing="ij")
 
 
 def test_belly_rise_on_a_plane_and_a_rock_under_the_chassis():
@@ -187,11 +194,8 @@ def test_belly_rise_on_a_plane_and_a_rock_under_the_chassis():
     (0.08 m times the slope along the heading: the wheels' mean is the plane under the
     centre), and a 0.1 m rock under the middle between level wheels rises 0.1 m and costs
     exactly ``belly_weight``; off the rock, nothing."""
-    n, length = 64, 2.88
-    res = length / n
-    c = (np.arange(n) - (n - 1) / 2) * res                     # cell centres, map frame
-    X, Y = np.meshgrid(c, c, indexing="ij")
-    cfg = mppi.MPPIConfig(map_length=length)
+    X, Y = _map_cells()
+    cfg = mppi.MPPIConfig(map_length=MAP_LENGTH)
     for slope_x, slope_y, yaw in ((0.2, 0.0, 0.0), (0.1, -0.3, 0.7), (0.0, 0.25, -2.0)):
         h = (slope_x * X + slope_y * Y).astype(np.float32)
         o = mppi.observation(h, [1.0, 2.0], [1.0 + 0.1, 2.0 - 0.2, 0, 0, 0, yaw], [0.0, 0.0])
@@ -222,11 +226,8 @@ def test_map_tilt_is_the_slope_under_the_wheels_and_only_raises_the_tilt_cost():
     and wheelbase; bilinear map heights are exact on a plane). With ``map_tilt`` the tilt
     terms count the larger of the model's and the ground's angle: a level model pose on a
     cross slope pays for the slope, a model roll above the ground's keeps its own cost."""
-    n, length = 64, 2.88
-    res = length / n
-    c = (np.arange(n) - (n - 1) / 2) * res
-    X, Y = np.meshgrid(c, c, indexing="ij")
-    cfg = mppi.MPPIConfig(map_length=length)
+    X, Y = _map_cells()
+    cfg = mppi.MPPIConfig(map_length=MAP_LENGTH)
     for slope_x, slope_y, yaw in ((0.3, 0.0, 0.0), (0.0, 0.3, 0.0), (0.1, -0.3, 0.7), (0.2, 0.25, -2.0)):
         h = (slope_x * X + slope_y * Y).astype(np.float32)
         o = mppi.observation(h, [1.0, 2.0], [1.0 + 0.1, 2.0 - 0.2, 0, 0, 0, yaw], [0.0, 0.0])
