@@ -1,14 +1,17 @@
 """Closed-loop navigation: the paper's Table 1 in simulation, a harder set, and the
 planning-frequency-versus-fidelity sweep in realtime mode.
 
-    python experiments/navigation.py [--trials 10] [--seed 1000] [--reference runs/kd_ref]
-        [--out experiments/results]
+    python experiments/navigation.py [--trials 10] [--seed 1000] [--hard-trials 40]
+        [--hard-seed 1000] [--reference runs/kd_ref] [--out experiments/results]
 
 1. Table 1 (lockstep): every planner on the same ``--trials`` unseen "tricky corner"
    layouts (:func:`taljax.terrain.course`, seeds ``seed ..``, walled in along their length
    so the goal is only reached across the rocks): successes, time mean +- std
    over successes, mean and max |roll| and |pitch|, planning Hz.
-2. The harder set (more and taller rocks): the same, for the main planners.
+2. The harder set (more and taller rocks): the same on ``--hard-trials`` layouts (seeds
+   ``--hard-seed ..``; 40 by default: at 40-50% success ten layouts cannot rank planners),
+   with each rate's 95% Wilson interval and TAL-MPPI paired against every other planner
+   on the same layouts (layouts only one of the two got across, exact sign test).
 3. Optionally (``--floors``), how the MPPI planners' throttle floor was chosen: TAL-MPPI
    on ``--val-trials`` validation layouts of both kinds (seeds ``--val-seed ..``, disjoint
    from the test seeds) for each floor.
@@ -52,6 +55,8 @@ HEADER = ["| planner | success | time (s) | mean / max roll | mean / max pitch |
 
 
 def markdown(res: dict) -> str:
+    from taljax.navigate import wilson_interval
+
     lines = ["# Navigation", "", f"Made by `{res['command']}` ({res['machine']}).", "",
              "Success: within 0.3 m of the goal in 60 s, no rollover (|roll| or |pitch| > 75° for 0.5 s), "
              "never stuck (< 5 cm progress in 5 s). Time over successes; roll and pitch over every trial "
@@ -59,8 +64,20 @@ def markdown(res: dict) -> str:
              "compute rate (lockstep) or of the realtime rate after the compute scale.", "",
              f"## Table 1: {res['trials']} unseen tricky-corner layouts (lockstep)", "", *HEADER]
     lines += [_row(n, r) for n, r in res["table1"].items()]
-    lines += ["", f"## Harder set: {res['trials']} layouts, more and taller rocks (lockstep)", "", *HEADER]
-    lines += [_row(n, r) for n, r in res["hard"].items()]
+    n_hard, s_hard = res.get("hard_trials", res["trials"]), res.get("hard_seed", res["seed"])
+    lines += ["", f"## Harder set: {n_hard} layouts (seeds {s_hard}..{s_hard + n_hard - 1}), more and taller rocks "
+              "(lockstep)", "", HEADER[0] + " success 95% interval |", HEADER[1] + "---|"]
+    for n, r in res["hard"].items():
+        lo, hi = wilson_interval(r["successes"], r["n_trials"])
+        lines.append(_row(n, r) + f" {100 * lo:.0f}-{100 * hi:.0f}% |")
+    if res.get("hard_paired"):
+        lines += ["", "TAL-MPPI (fast) paired with each planner on the same harder layouts: layouts both, only "
+                  "TAL, only the other and neither got across; p: exact two-sided sign test on the layouts only "
+                  "one got across.", "", "| other planner | both | only TAL | only other | neither | p |",
+                  "|---|---|---|---|---|---|"]
+        for n, c in res["hard_paired"].items():
+            p = "< 0.001" if c["p_value"] < 0.001 else f"{c['p_value']:.3f}"
+            lines.append(f"| {n} | {c['both']} | {c['only_a']} | {c['only_b']} | {c['neither']} | {p} |")
     if res.get("floors"):
         lines += ["", f"## Choosing the throttle floor: TAL-MPPI on {res['val_trials']} validation layouts "
                   f"(seeds {res['val_seed']}..{res['val_seed'] + res['val_trials'] - 1})", "",
@@ -151,6 +168,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--hard-trials", type=int, default=40, help="layouts of the harder set (default: 40)")
+    ap.add_argument("--hard-seed", type=int, default=1000, help="first layout of the harder set (default: 1000)")
     ap.add_argument("--reference", help="TAL reference checkpoint for the realtime sweep (not shipped)")
     ap.add_argument("--scales", default="1,3,10", help="realtime compute scales (comma-separated)")
     ap.add_argument("--sweep-trials", type=int, default=5)
@@ -167,8 +186,9 @@ def main(argv=None) -> int:
     from taljax import navigate as N
     from taljax import planners
 
-    if args.trials < 1 or args.sweep_trials < 1 or args.val_trials < 1:
-        print("navigation: error: --trials, --sweep-trials and --val-trials must be >= 1", file=sys.stderr)
+    if min(args.trials, args.hard_trials, args.sweep_trials, args.val_trials) < 1:
+        print("navigation: error: --trials, --hard-trials, --sweep-trials and --val-trials must be >= 1",
+              file=sys.stderr)
         return 2
     try:
         scales = [float(s) for s in args.scales.split(",")]
@@ -183,25 +203,31 @@ def main(argv=None) -> int:
     if not all(-1.0 <= f < 1.0 for f in floors):    # below the throttle's upper bound, 1
         print(f"navigation: error: --floors must lie in [-1, 1), got {args.floors!r}", file=sys.stderr)
         return 2
-    if floors and (args.val_seed + args.val_trials > args.seed and args.val_seed < args.seed + args.trials):
+    if floors and any(args.val_seed + args.val_trials > s and args.val_seed < s + n
+                      for s, n in ((args.seed, args.trials), (args.hard_seed, args.hard_trials))):
         print("navigation: error: validation seeds overlap the test seeds", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     chosen = args.planners.split(",") if args.planners else None
     res = {"command": "python experiments/navigation.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "machine": f"{os.cpu_count()} CPU cores", "trials": args.trials, "seed": args.seed,
+           "hard_trials": args.hard_trials, "hard_seed": args.hard_seed, "hard_paired": {},
            "sweep_trials": args.sweep_trials, "table1": {}, "hard": {}, "realtime": {}, "floors": {},
            "val_seed": args.val_seed, "val_trials": args.val_trials, "nav_floor": planners.NAV_MPPI.u_min[0]}
     full: dict = {"table1": {}, "hard": {}}
     try:
-        for key, level, names in (("table1", "tricky", TABLE1), ("hard", "hard", HARD)):
+        for key, level, names, n, seed in (("table1", "tricky", TABLE1, args.trials, args.seed),
+                                           ("hard", "hard", HARD, args.hard_trials, args.hard_seed)):
             for name in names:
                 if chosen and name not in chosen:
                     continue
-                r = N.run_trials(name, args.trials, args.seed, N.TrialConfig(level=level), jobs=args.jobs)
+                r = N.run_trials(name, n, seed, N.TrialConfig(level=level), jobs=args.jobs)
                 full[key][name] = r
                 res[key][name] = _strip(r)
                 print(_row(name, r), flush=True)
+        if "tal" in full["hard"]:
+            res["hard_paired"] = {name: N.paired_comparison(full["hard"]["tal"], r)
+                                  for name, r in full["hard"].items() if name != "tal"}
         for f in floors:
             res["floors"][f"{f:g}"] = {}
             for level in ("tricky", "hard"):
@@ -228,7 +254,7 @@ def main(argv=None) -> int:
     if full["table1"]:
         plot_paths(full["table1"], "tricky", args.seed, os.path.join(args.out, "navigation_tricky.png"))
     if full["hard"]:
-        plot_paths(full["hard"], "hard", args.seed, os.path.join(args.out, "navigation_hard.png"))
+        plot_paths(full["hard"], "hard", args.hard_seed, os.path.join(args.out, "navigation_hard.png"))
     if res["realtime"]:
         plot_sweep(res["realtime"], os.path.join(args.out, "navigation_realtime.png"))
     from taljax._fs import atomic_file

@@ -23,6 +23,10 @@ Timing modes:
 Trials are seeded: trial ``i`` of ``run_trials(seed=s)`` drives course layout ``s + i`` with
 sensor noise and MPPI keys from the same number. Lockstep trials are reproducible
 exactly; realtime trials depend on measured compute times.
+
+Comparing planners on the same layouts: :func:`wilson_interval` (a success rate's 95%
+interval) and :func:`paired_comparison` (layouts only one of two planners got across, and
+the exact sign test on them: the layouts are shared, so they are paired samples).
 """
 
 from __future__ import annotations
@@ -70,6 +74,35 @@ class TrialConfig:
             raise NavigationError("time limit, goal tolerance and compute scale must be positive")
         if self.level not in T.COURSES:
             raise NavigationError(f"unknown course {self.level!r}; choose from {', '.join(T.COURSES)}")
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval (default 95%) of a success rate ``successes / trials``: unlike
+    the normal approximation it stays inside [0, 1] and is not empty at 0 or n successes."""
+    if trials < 1 or not 0 <= successes <= trials:
+        raise ValueError(f"need 0 <= successes <= trials and trials >= 1, got {successes} / {trials}")
+    p, n, z2 = successes / trials, trials, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    # Exact at the ends (0 and n successes), where rounding would leave 1e-16 off.
+    return (0.0 if successes == 0 else centre - half), (1.0 if successes == trials else centre + half)
+
+
+def paired_comparison(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """Two :func:`run_trials` results on the same layouts: counts of layouts both, only
+    ``a``, only ``b`` and neither reached, and the exact two-sided sign (McNemar) test's
+    p-value on the discordant ones (1 when there are none)."""
+    sa = {t["seed"]: t["outcome"] == "success" for t in a["trials"]}
+    sb = {t["seed"]: t["outcome"] == "success" for t in b["trials"]}
+    if sorted(sa) != sorted(sb):
+        raise NavigationError("paired comparison needs the same layouts (seeds) in both results")
+    only_a = sum(sa[s] and not sb[s] for s in sa)
+    only_b = sum(sb[s] and not sa[s] for s in sa)
+    both = sum(sa[s] and sb[s] for s in sa)
+    n = only_a + only_b
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2.0 ** n if n else 0.5
+    return {"both": both, "only_a": only_a, "only_b": only_b, "neither": len(sa) - both - n,
+            "p_value": min(1.0, 2 * tail)}
 
 
 def start_and_goal(ter: T.Terrain, goal=None) -> tuple[np.ndarray, np.ndarray]:

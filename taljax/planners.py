@@ -280,7 +280,15 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
 # mostly drove round the testbed on the flat floor. On the walled courses
 # (terrain.COURSE_WALL_GAP; the goal is only reachable across the rocks) this config gives,
 # on layouts 1-40 of both kinds: TAL 39 + 19, kinematic 37 + 14, explicit patch 39 + 15,
-# WMVCT model 35 + 7 (WMVCT arcs: 38 + 6); not re-tuned there.
+# WMVCT model 35 + 7 (WMVCT arcs: 38 + 6). Checked there afterwards, hard layouts 1-40,
+# TAL-MPPI goals (kinematic in brackets), one change each: no map_tilt 20; horizon 15:
+# 14 (15), 30: 13, 40: 6; 1000 samples 15; 2 iterations 18; goal and terminal weights 15:
+# 15 (15), 40: 20 (16); floor 0.55: 16 (16); backing out of stalls (MPPI in reverse for
+# 1.5 s after 2 s with under 3 cm of progress) 19 (15), on layouts 41-80 19 (19); a cost
+# on the model predicting under half the commanded speed, weight 10: 16 (14), 30: 14.
+# None is clearly better than the config as it stands (19), so it stays. Across 15 such
+# runs (both models) a layout was reached by 0-14 of them, 3 by none, none by all: here
+# one layout's outcome is close to a coin flip, and only many layouts rank planners.
 NAV_MPPI = mppi.MPPIConfig(u_min=(0.4, -1.0), belly_weight=20.0, belly_clearance=0.045,
                            roll_weight=40.0, pitch_weight=20.0, tilt_threshold=0.05, map_tilt=True,
                            smoothing=5)

@@ -108,7 +108,48 @@ def test_bad_input():
         planners.make("nope")
 
 
-def test_navigation_experiment_rejects_bad_input(tmp_path, capsys):
+# The 95% Wilson interval of 5 / 10 as textbooks quote it (4 decimals).
+WILSON_QUOTED = 1e-4
+# Root of a quadratic from the closed form, in double precision.
+ROOT_TOL = 1e-12
+
+
+def test_wilson_interval_solves_the_score_equation_and_the_ends_are_exact():
+    z = 1.959963984540054
+    for k, n in ((1, 10), (5, 10), (19, 40), (39, 40), (0, 40)):
+        lo, hi = navigate.wilson_interval(k, n)
+        p_hat = k / n
+        assert lo <= p_hat <= hi
+        for p in (lo, hi):   # the interval's ends are where the score test is exactly at z
+            assert n * (p_hat - p) ** 2 == pytest.approx(z * z * p * (1 - p), abs=ROOT_TOL)
+    lo, hi = navigate.wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=WILSON_QUOTED) and hi == pytest.approx(0.7634, abs=WILSON_QUOTED)
+    assert navigate.wilson_interval(0, 10)[0] == 0.0 and navigate.wilson_interval(10, 10)[1] == 1.0
+    for bad in ((3, 0), (-1, 10), (11, 10)):
+        with pytest.raises(ValueError, match="successes <= trials"):
+            navigate.wilson_interval(*bad)
+
+
+def _outcomes(successes):
+    return {"trials": [{"seed": 100 + i, "outcome": "success" if ok else "stuck"} for i, ok in enumerate(successes)]}
+
+
+def test_paired_comparison_counts_layouts_and_is_the_exact_sign_test():
+    a = _outcomes([1, 1, 1, 1, 1, 1, 1, 1, 0, 0])
+    b = _outcomes([1, 0, 0, 0, 0, 0, 0, 0, 1, 0])
+    c = navigate.paired_comparison(a, b)
+    # 7 layouts only a, 1 only b: p = 2 * (C(8,0) + C(8,1)) / 2^8 = 18 / 256.
+    assert (c["both"], c["only_a"], c["only_b"], c["neither"]) == (1, 7, 1, 1)
+    assert c["p_value"] == 18 / 256
+    assert navigate.paired_comparison(b, a)["p_value"] == 18 / 256           # symmetric
+    assert navigate.paired_comparison(a, a)["p_value"] == 1.0                # nothing discordant
+    even = navigate.paired_comparison(_outcomes([1, 0]), _outcomes([0, 1]))
+    assert even["p_value"] == 1.0                                            # 1 vs 1: capped at 1
+    with pytest.raises(navigate.NavigationError, match="same layouts"):
+        navigate.paired_comparison(a, _outcomes([1] * 9))
+
+
+def _experiment():
     import importlib.util
     import pathlib
 
@@ -116,10 +157,41 @@ def test_navigation_experiment_rejects_bad_input(tmp_path, capsys):
     spec = importlib.util.spec_from_file_location("navigation_experiment", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def _summary(name, successes):
+    """A run_trials-shaped result with the given per-layout successes."""
+    r = _outcomes(successes)
+    for t in r["trials"]:
+        t.update(time_s=5.0, roll_mean=0.1, roll_max=0.2, pitch_mean=0.05, pitch_max=0.1, compute_ms_median=20.0)
+    n, k = len(successes), sum(successes)
+    return {**r, "planner": name, "successes": k, "n_trials": n, "time_s_mean": 5.0 if k else None,
+            "time_s_std": 0.0 if k else None, "roll_mean": 0.1, "roll_max": 0.2, "pitch_mean": 0.05, "pitch_max": 0.1,
+            "planning_hz_median": 50.0, "outcomes": {"success": k, "rollover": 0, "stuck": n - k, "timeout": 0}}
+
+
+def test_navigation_markdown_gives_the_harder_sets_intervals_and_pairing():
+    mod = _experiment()
+    tal, kin = _summary("tal", [1, 1, 1, 1, 1, 1, 1, 1, 0, 0]), _summary("mppi_kinematic", [1, 0, 0, 0, 0, 0, 0, 0, 1, 0])
+    res = {"command": "python experiments/navigation.py", "machine": "2 CPU cores", "trials": 10, "seed": 1000,
+           "hard_trials": 10, "hard_seed": 100, "table1": {}, "hard": {"tal": tal, "mppi_kinematic": kin},
+           "hard_paired": {"mppi_kinematic": navigate.paired_comparison(tal, kin)}, "wall_s": 60.0}
+    md = mod.markdown(res)
+    assert "## Harder set: 10 layouts (seeds 100..109)" in md
+    lo, hi = navigate.wilson_interval(8, 10)
+    assert "| tal | 8/10 |" in md and f" {100 * lo:.0f}-{100 * hi:.0f}% |" in md
+    assert "| mppi_kinematic | 1 | 7 | 1 | 1 | 0.070 |" in md     # both, only TAL, only other, neither, p
+
+
+def test_navigation_experiment_rejects_bad_input(tmp_path, capsys):
+    mod = _experiment()
     out = str(tmp_path / "o")
     for argv, reason in ((["--scales", "1,fast"], "bad --scales"), (["--floors", "0.2,low"], "bad --floors"),
                          (["--floors", "1.5"], "must lie in [-1, 1)"), (["--val-trials", "0"], "must be >= 1"),
-                         (["--floors", "0.3", "--val-seed", "995"], "validation seeds overlap the test seeds")):
+                         (["--hard-trials", "0"], "must be >= 1"),
+                         (["--floors", "0.3", "--val-seed", "995"], "validation seeds overlap the test seeds"),
+                         (["--floors", "0.3", "--val-seed", "1030"], "validation seeds overlap the test seeds")):
         assert mod.main(argv + ["--out", out]) == 2, argv
         err = capsys.readouterr().err.strip()
         assert reason in err and "\n" not in err, (argv, err)
