@@ -64,7 +64,7 @@ def markdown(res: dict) -> str:
              "compute rate (lockstep) or of the realtime rate after the compute scale.", "",
              f"## Table 1: {res['trials']} unseen tricky-corner layouts (lockstep)", "", *HEADER]
     lines += [_row(n, r) for n, r in res["table1"].items()]
-    n_hard, s_hard = res.get("hard_trials", res["trials"]), res.get("hard_seed", res["seed"])
+    n_hard, s_hard = res["hard_trials"], res["hard_seed"]
     lines += ["", f"## Harder set: {n_hard} layouts (seeds {s_hard}..{s_hard + n_hard - 1}), more and taller rocks "
               "(lockstep)", "", HEADER[0] + " success 95% interval |", HEADER[1] + "---|"]
     for n, r in res["hard"].items():

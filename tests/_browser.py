@@ -34,9 +34,9 @@ class Browser:
              "--disable-background-networking", "--disable-extensions", f"--user-data-dir={self.profile}",
              f"--window-size={size[0]},{size[1]}", f"--remote-debugging-port={self.port}", url],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        t_end = time.time() + timeout
+        t_end = time.monotonic() + timeout
         ws_url = None
-        while time.time() < t_end and ws_url is None:
+        while time.monotonic() < t_end and ws_url is None:
             try:
                 with urllib.request.urlopen(f"http://127.0.0.1:{self.port}/json", timeout=2) as r:
                     pages = [p for p in json.load(r) if p.get("type") == "page"]

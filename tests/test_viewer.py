@@ -144,23 +144,25 @@ def _changed(a, b) -> float:
 def _settle(browser, path, done) -> None:
     """Screenshot to ``path`` until ``done(pixels)`` holds for two screenshots in a row that
     agree to ``STILL_PX`` (the frame is drawn and still), or ``SETTLE_S``; the last one stays."""
-    t_end = time.time() + SETTLE_S
+    t_end = time.monotonic() + SETTLE_S
     prev = None
     time.sleep(1.0)
     while True:
         browser.screenshot(path)
         px = _pixels(path)
-        if done(px) and prev is not None and _changed_px(px, prev) <= STILL_PX or time.time() > t_end:
+        if done(px) and prev is not None and _changed_px(px, prev) <= STILL_PX or time.monotonic() > t_end:
             return
         prev = px
         time.sleep(1.0)
 
 
 def _wait(cond, what: str) -> None:
-    t_end = time.time() + WAIT_S
-    while not cond():
-        assert time.time() < t_end, f"timed out waiting for {what}"
+    """Poll until ``cond()`` holds; the deadline only guards against a hang, and what is
+    asserted is the event, never how long it took."""
+    t_end = time.monotonic() + WAIT_S
+    while not cond() and time.monotonic() < t_end:
         time.sleep(0.01)
+    assert cond(), f"never happened: {what}"
 
 
 @pytest.mark.skipif(CHROMIUM is None and not REQUIRE_BROWSER, reason="no Chromium on this machine")
