@@ -190,6 +190,9 @@ def main(argv=None) -> int:
         print("navigation: error: --trials, --hard-trials, --sweep-trials and --val-trials must be >= 1",
               file=sys.stderr)
         return 2
+    if min(args.seed, args.hard_seed, args.val_seed) < 0:    # layout seeds seed numpy generators
+        print("navigation: error: --seed, --hard-seed and --val-seed must be >= 0", file=sys.stderr)
+        return 2
     try:
         scales = [float(s) for s in args.scales.split(",")]
     except ValueError:

@@ -189,7 +189,7 @@ def test_navigation_experiment_rejects_bad_input(tmp_path, capsys):
     out = str(tmp_path / "o")
     for argv, reason in ((["--scales", "1,fast"], "bad --scales"), (["--floors", "0.2,low"], "bad --floors"),
                          (["--floors", "1.5"], "must lie in [-1, 1)"), (["--val-trials", "0"], "must be >= 1"),
-                         (["--hard-trials", "0"], "must be >= 1"),
+                         (["--hard-trials", "0"], "must be >= 1"), (["--hard-seed", "-5"], "must be >= 0"),
                          (["--floors", "0.3", "--val-seed", "995"], "validation seeds overlap the test seeds"),
                          (["--floors", "0.3", "--val-seed", "1030"], "validation seeds overlap the test seeds")):
         assert mod.main(argv + ["--out", out]) == 2, argv
