@@ -61,7 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--minutes", type=_positive, default=2.0, help="minutes of driving (default: 2)")
     s.add_argument("--preset", choices=PRESETS, help="a named recording; 'paper' = 30 min rocks over six "
                                                      "layouts + 30 min planar; 'courses' = 30 min each on tricky "
-                                                     "and hard course layouts (ignores --terrain/--minutes)")
+                                                     "and hard course layouts; 'walled' = the same on other layouts, "
+                                                     "walled in as in navigation (ignores --terrain/--minutes)")
+    s.add_argument("--walls", action="store_true", help="course terrains: record them walled in, as navigation "
+                                                        "drives them")
     s.add_argument("--seed", type=_seed, default=0, help="seed of layouts, driving and noise (default: 0)")
     s.add_argument("--out", default="bags", help="output directory (default: ./bags)")
     s.add_argument("--jobs", type=_jobs, default=None, help="worker processes (default: one per core)")
@@ -210,7 +213,7 @@ def _simulate(args) -> int:
             return _fail(str(e))
     try:
         specs = (record.preset(args.preset, args.seed, mc) if args.preset else
-                 record.plan(args.terrain, args.minutes, args.seed, args.bag_minutes, mc))
+                 record.plan(args.terrain, args.minutes, args.seed, args.bag_minutes, mc, walls=args.walls))
         record.check_out_dir(args.out)
     except (ValueError, OSError) as e:
         return _fail(str(e))

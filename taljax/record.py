@@ -27,7 +27,7 @@ from taljax.sim.perception import ElevationMapper, MapConfig
 from taljax.sim.vehicle import VehicleParams
 from taljax.sim.world import CONTROL_RATE_HZ, Simulator
 
-PRESETS = ("paper", "courses")
+PRESETS = ("paper", "courses", "walled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,27 +45,32 @@ class BagSpec:
     vehicle: VehicleParams = VehicleParams()
     driver: DriverConfig = DriverConfig()
     monitor: MonitorConfig = MonitorConfig()
+    walls: bool = False              # course layouts only: with the navigation trials' walls
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
 
 def plan(terrain: str, minutes: float, seed: int, bag_minutes: float = 5.0, map_config: MapConfig = MapConfig(),
-         prefix: str | None = None) -> list[BagSpec]:
+         prefix: str | None = None, walls: bool = False) -> list[BagSpec]:
     """Split ``minutes`` of driving on ``terrain`` into bags of at most ``bag_minutes``.
 
     Each rock or course bag gets its own layout (a new terrain seed), like shuffling the
     testbed; course layouts are drawn from seeds ``>= terrain.NAV_SEEDS``, never a
-    navigation trial's.
+    navigation trial's. ``walls`` (courses only) records them walled in, as the navigation
+    trials drive them, on other layouts than the unwalled recording of the same ``seed``.
     """
     if terrain not in terrain_mod.KINDS:
         raise ValueError(f"unknown terrain {terrain!r}; choose from {', '.join(terrain_mod.KINDS)}")
+    if walls and terrain not in terrain_mod.COURSES:
+        raise ValueError(f"walls are for course terrains ({', '.join(terrain_mod.COURSES)}), not {terrain!r}")
     if not (minutes > 0 and math.isfinite(minutes)):
         raise ValueError(f"minutes must be positive, got {minutes}")
     if not bag_minutes > 0:
         raise ValueError(f"bag minutes must be positive, got {bag_minutes}")
     n = max(1, math.ceil(minutes / bag_minutes - 1e-9))
-    ss = np.random.SeedSequence([seed, terrain_mod.KINDS.index(terrain)])
+    # The walled entry keeps the unwalled recordings' layouts (the shipped models' data) as they were.
+    ss = np.random.SeedSequence([seed, terrain_mod.KINDS.index(terrain)] + ([1] if walls else []))
     seeds = [int(s.generate_state(1)[0]) for s in ss.spawn(2 * n)]
     prefix = prefix or f"{terrain}_s{seed}"
     specs = []
@@ -75,28 +80,33 @@ def plan(terrain: str, minutes: float, seed: int, bag_minutes: float = 5.0, map_
         if terrain in terrain_mod.COURSES:
             t_seed = terrain_mod.NAV_SEEDS + t_seed % (2**31 - terrain_mod.NAV_SEEDS)
         specs.append(BagSpec(name=f"{prefix}_{k:03d}", terrain=terrain, terrain_seed=t_seed,
-                             seed=seeds[2 * k + 1] % 2**31, duration_s=round(dur, 6), map=map_config))
+                             seed=seeds[2 * k + 1] % 2**31, duration_s=round(dur, 6), map=map_config,
+                             walls=walls))
     return specs
 
 
 def preset(name: str, seed: int, map_config: MapConfig = MapConfig()) -> list[BagSpec]:
     """``paper``: 30 min on rocks over six layouts + 30 min planar, like the paper's data.
     ``courses``: 30 min on tricky and 30 min on hard navigation courses, six layouts each
-    (none of them a navigation trial's), to add to ``paper`` for the planner's terrain."""
+    (none of them a navigation trial's), to add to ``paper`` for the planner's terrain.
+    ``walled``: the same, on six other layouts each, walled in as the navigation trials are."""
     if name == "paper":
         return (plan("rocks", 30, seed, 5.0, map_config, prefix=f"paper_rocks_s{seed}")
                 + plan("planar", 30, seed, 5.0, map_config, prefix=f"paper_planar_s{seed}"))
     if name == "courses":
         return (plan("tricky", 30, seed, 5.0, map_config, prefix=f"courses_tricky_s{seed}")
                 + plan("hard", 30, seed, 5.0, map_config, prefix=f"courses_hard_s{seed}"))
+    if name == "walled":
+        return (plan("tricky", 30, seed, 5.0, map_config, prefix=f"walled_tricky_s{seed}", walls=True)
+                + plan("hard", 30, seed, 5.0, map_config, prefix=f"walled_hard_s{seed}", walls=True))
     raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
 
 
 def make_terrain(spec: BagSpec) -> terrain_mod.Terrain:
-    # Course layouts are recorded without the navigation walls: the driver's goal seeking
-    # roams the whole world, and the shipped models' course data were recorded so.
+    # Course layouts are recorded without the navigation walls unless asked: the `courses`
+    # preset (the shipped models' course data) let the driver roam the whole world.
     if spec.terrain in terrain_mod.COURSES:
-        return terrain_mod.course(spec.terrain_seed, spec.terrain, walls=False)
+        return terrain_mod.course(spec.terrain_seed, spec.terrain, walls=spec.walls)
     return terrain_mod.make(spec.terrain, spec.terrain_seed)
 
 

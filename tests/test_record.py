@@ -132,6 +132,32 @@ def test_plan_splits_and_reshuffles():
         record.plan("moon", 1.0, 0)
 
 
+def test_walled_preset_records_other_layouts_walled_in(tmp_path):
+    courses, walled = record.preset("courses", 0), record.preset("walled", 0)
+    # The unwalled recording is the shipped models' data: the walled one must not reshuffle it.
+    assert (courses[0].terrain_seed, courses[6].terrain_seed) == (1706525667, 1467336133)
+    assert not any(s.walls for s in courses) and all(s.walls for s in walled)
+    assert [s.terrain for s in walled] == [s.terrain for s in courses]
+    assert sum(s.duration_s for s in walled) == 3600
+    assert not {s.terrain_seed for s in walled} & {s.terrain_seed for s in courses}
+    assert all(s.terrain_seed >= T.NAV_SEEDS for s in walled)
+    spec = dataclasses.replace(walled[-1], duration_s=6.0)
+    ter = record.make_terrain(spec)
+    ref = T.course(spec.terrain_seed, "hard", walls=True)
+    np.testing.assert_array_equal(ter.heights, ref.heights)
+    ys = ter.origin[1] + ter.resolution * np.arange(ter.heights.shape[1])
+    assert (ter.heights[:, np.abs(ys) >= ref.params["walls"][1]] == T.COURSE_WALL_HEIGHT).all()
+    # The bag carries the walled ground truth and says so in its metadata.
+    path = tmp_path / "walled.mcap"
+    record.record_bag(spec, str(path))
+    d = bag.read_bag(path)
+    np.testing.assert_array_equal(d.terrain.heights, ref.heights)  # float32 both ways
+    assert d.metadata["spec"]["walls"] is True
+    assert d.metadata["terrain_params"]["walls"] == ref.params["walls"]
+    with pytest.raises(ValueError, match="walls are for course terrains"):
+        record.plan("rocks", 1.0, 0, walls=True)
+
+
 def test_interrupted_recording_leaves_no_partial_bag(tmp_path):
     spec = record.plan("planar", 0.5, seed=0)[0]
 
@@ -178,6 +204,13 @@ def test_cli_rejects_bad_arguments(argv, message, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err
+
+
+def test_cli_walls_only_on_courses(tmp_path, capsys):
+    assert cli.main(["simulate", "--walls", "--minutes", "0.1", "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "walls are for course terrains" in err and "\n" not in err
+    assert not (tmp_path / "b").exists()
 
 
 def test_cli_unwritable_out(tmp_path, capsys):
