@@ -20,7 +20,9 @@ planning-frequency-versus-fidelity sweep in realtime mode.
    computer); the simulation does not wait.
 
 Writes ``navigation.json``, ``navigation.md`` and PNG plots (trajectories over the first
-layout of each set, success against compute scale) to ``--out``.
+layout of each set, success against compute scale) to ``--out``. ``--report JSON`` runs no
+trials: it re-renders ``navigation.md`` from a ``navigation.json`` (after a change to the
+report's format, without the 20 minutes of trials).
 """
 
 from __future__ import annotations
@@ -54,10 +56,19 @@ HEADER = ["| planner | success | time (s) | mean / max roll | mean / max pitch |
           "planning Hz |", "|---|---|---|---|---|---|---|"]
 
 
-def markdown(res: dict) -> str:
-    from taljax.navigate import wilson_interval
+def _p(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
 
-    lines = ["# Navigation", "", f"Made by `{res['command']}` ({res['machine']}).", "",
+
+def markdown(res: dict, rendered_by: str | None = None) -> str:
+    """The Markdown report of a result dict (``navigation.json``); ``rendered_by``: the
+    command that re-rendered it from that JSON, said under the one that ran the trials."""
+    from taljax.navigate import holm_adjust, wilson_interval
+
+    made = f"Made by `{res['command']}` ({res['machine']})."
+    if rendered_by:
+        made += f" Rendered from its JSON by `{rendered_by}`."
+    lines = ["# Navigation", "", made, "",
              "Success: within 0.3 m of the goal in 60 s, no rollover (|roll| or |pitch| > 75° for 0.5 s), "
              "never stuck (< 5 cm progress in 5 s). Time over successes; roll and pitch over every trial "
              "(mean of the per-trial mean |angle|, max over trials). Planning Hz: median of the planner's "
@@ -71,13 +82,17 @@ def markdown(res: dict) -> str:
         lo, hi = wilson_interval(r["successes"], r["n_trials"])
         lines.append(_row(n, r) + f" {100 * lo:.0f}-{100 * hi:.0f}% |")
     if res.get("hard_paired"):
+        paired = res["hard_paired"]
+        holm = dict(zip(paired, holm_adjust([c["p_value"] for c in paired.values()])))
         lines += ["", "TAL-MPPI (fast) paired with each planner on the same harder layouts: layouts both, only "
                   "TAL, only the other and neither got across; p: exact two-sided sign test on the layouts only "
-                  "one got across.", "", "| other planner | both | only TAL | only other | neither | p |",
-                  "|---|---|---|---|---|---|"]
-        for n, c in res["hard_paired"].items():
-            p = "< 0.001" if c["p_value"] < 0.001 else f"{c['p_value']:.3f}"
-            lines.append(f"| {n} | {c['both']} | {c['only_a']} | {c['only_b']} | {c['neither']} | {p} |")
+                  f"one got across; Holm: p adjusted for the {len(paired)} comparisons (Holm's step-down), to "
+                  "compare with 0.05 for all of them at once.", "",
+                  "| other planner | both | only TAL | only other | neither | p | p (Holm) |",
+                  "|---|---|---|---|---|---|---|"]
+        for n, c in paired.items():
+            lines.append(f"| {n} | {c['both']} | {c['only_a']} | {c['only_b']} | {c['neither']} | "
+                         f"{_p(c['p_value'])} | {_p(holm[n])} |")
     if res.get("floors"):
         lines += ["", f"## Choosing the throttle floor: TAL-MPPI on {res['val_trials']} validation layouts "
                   f"(seeds {res['val_seed']}..{res['val_seed'] + res['val_trials'] - 1})", "",
@@ -164,6 +179,27 @@ def _strip(r: dict) -> dict:
     return {**r, "trials": [{k: v for k, v in t.items() if k != "path"} for t in r["trials"]]}
 
 
+def _report(args, argv) -> int:
+    from taljax._fs import atomic_file
+
+    try:
+        with open(args.report) as f:
+            res = json.load(f)
+        text = markdown(res, "python experiments/navigation.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    except OSError as e:
+        print(f"navigation: error: cannot read {args.report}: {e.strerror}", file=sys.stderr)
+        return 2
+    except (ValueError, KeyError, TypeError) as e:
+        detail = f"missing {e}" if isinstance(e, KeyError) else str(e).splitlines()[0]
+        print(f"navigation: error: {args.report}: not a navigation.json ({detail})", file=sys.stderr)
+        return 2
+    os.makedirs(args.out, exist_ok=True)
+    with atomic_file(os.path.join(args.out, "navigation.md"), "w") as f:
+        f.write(text)
+    print(text)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=10)
@@ -181,10 +217,15 @@ def main(argv=None) -> int:
     ap.add_argument("--val-trials", type=int, default=20)
     ap.add_argument("--jobs", type=int, default=None)
     ap.add_argument("--out", default=DEFAULT_OUT)
+    ap.add_argument("--report", metavar="JSON", help="no trials: re-render navigation.md in --out from a "
+                                                     "navigation.json this script wrote")
     args = ap.parse_args(argv)
     from taljax import checkpoint as ckpt
     from taljax import navigate as N
     from taljax import planners
+
+    if args.report:
+        return _report(args, argv)
 
     if min(args.trials, args.hard_trials, args.sweep_trials, args.val_trials) < 1:
         print("navigation: error: --trials, --hard-trials, --sweep-trials and --val-trials must be >= 1",

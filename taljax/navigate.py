@@ -248,6 +248,22 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
     return rec
 
 
+def holm_adjust(p_values) -> list[float]:
+    """Holm's step-down adjusted p-values, in the order given: comparing each with the
+    family-wise error rate ``alpha`` rejects what Holm's procedure at ``alpha`` rejects
+    (the smallest of m p-values against alpha / m, the next against alpha / (m - 1), ...,
+    stopping at the first that fails). ``adjusted_(i) = max_(j <= i) min(1, (m - j + 1) p_(j))``
+    over the p-values sorted ascending."""
+    p = [float(v) for v in p_values]
+    if not all(0.0 <= v <= 1.0 for v in p):    # also rejects NaN
+        raise ValueError(f"p-values must lie in [0, 1], got {p}")
+    m, out, running = len(p), [0.0] * len(p), 0.0
+    for rank, i in enumerate(sorted(range(m), key=p.__getitem__)):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        out[i] = running
+    return out
+
+
 # ---------------------------------------------------------------------------------------
 # Many trials, on both cores
 

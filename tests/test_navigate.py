@@ -149,6 +149,35 @@ def test_paired_comparison_counts_layouts_and_is_the_exact_sign_test():
         navigate.paired_comparison(a, _outcomes([1] * 9))
 
 
+def _holm_rejects(p, alpha):
+    """Holm's procedure as textbooks state it, independently of the adjusted p-values."""
+    order = sorted(range(len(p)), key=lambda i: p[i])
+    rejected = set()
+    for rank, i in enumerate(order):
+        if p[i] > alpha / (len(p) - rank):
+            break
+        rejected.add(i)
+    return rejected
+
+
+def test_holm_adjust_matches_the_step_down_procedure():
+    # By hand: sorted 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1 = 0.02, 0.03, 0.06, 0.04 -> 0.06.
+    adj = navigate.holm_adjust([0.01, 0.04, 0.03, 0.005])
+    assert adj == pytest.approx([0.03, 0.06, 0.06, 0.02], abs=ROOT_TOL)
+    assert navigate.holm_adjust([0.5, 0.9]) == [1.0, 1.0]                      # capped at 1
+    assert navigate.holm_adjust([0.2]) == [0.2] and navigate.holm_adjust([]) == []
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        p = list(rng.uniform(0, 0.2, rng.integers(1, 9)) ** 2)
+        adj = navigate.holm_adjust(p)
+        assert all(a >= q for a, q in zip(adj, p))
+        for alpha in (0.01, 0.05, 0.1):
+            assert {i for i, a in enumerate(adj) if a <= alpha} == _holm_rejects(p, alpha)
+    for bad in ([0.1, 1.5], [float("nan")], [-0.1]):
+        with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+            navigate.holm_adjust(bad)
+
+
 def _experiment():
     import importlib.util
     import pathlib
@@ -171,17 +200,45 @@ def _summary(name, successes):
             "planning_hz_median": 50.0, "outcomes": {"success": k, "rollover": 0, "stuck": n - k, "timeout": 0}}
 
 
+def _result():
+    tal, kin = _summary("tal", [1, 1, 1, 1, 1, 1, 1, 1, 0, 0]), _summary("mppi_kinematic", [1, 0, 0, 0, 0, 0, 0, 0, 1, 0])
+    arcs = _summary("wmvct", [1, 1, 1, 1, 1, 1, 1, 1, 0, 0])
+    return {"command": "python experiments/navigation.py", "machine": "2 CPU cores", "trials": 10, "seed": 1000,
+            "hard_trials": 10, "hard_seed": 100, "table1": {}, "hard": {"tal": tal, "mppi_kinematic": kin, "wmvct": arcs},
+            "hard_paired": {"mppi_kinematic": navigate.paired_comparison(tal, kin),
+                            "wmvct": navigate.paired_comparison(tal, arcs)}, "wall_s": 60.0}
+
+
 def test_navigation_markdown_gives_the_harder_sets_intervals_and_pairing():
     mod = _experiment()
-    tal, kin = _summary("tal", [1, 1, 1, 1, 1, 1, 1, 1, 0, 0]), _summary("mppi_kinematic", [1, 0, 0, 0, 0, 0, 0, 0, 1, 0])
-    res = {"command": "python experiments/navigation.py", "machine": "2 CPU cores", "trials": 10, "seed": 1000,
-           "hard_trials": 10, "hard_seed": 100, "table1": {}, "hard": {"tal": tal, "mppi_kinematic": kin},
-           "hard_paired": {"mppi_kinematic": navigate.paired_comparison(tal, kin)}, "wall_s": 60.0}
-    md = mod.markdown(res)
+    md = mod.markdown(_result())
     assert "## Harder set: 10 layouts (seeds 100..109)" in md
     lo, hi = navigate.wilson_interval(8, 10)
     assert "| tal | 8/10 |" in md and f" {100 * lo:.0f}-{100 * hi:.0f}% |" in md
-    assert "| mppi_kinematic | 1 | 7 | 1 | 1 | 0.070 |" in md     # both, only TAL, only other, neither, p
+    # both, only TAL, only other, neither, p, Holm's p of two: 2 x 18/256 (the smaller) and 1.
+    assert "| mppi_kinematic | 1 | 7 | 1 | 1 | 0.070 | 0.141 |" in md
+    assert "| wmvct | 8 | 0 | 0 | 2 | 1.000 | 1.000 |" in md
+
+
+def test_navigation_report_rerenders_the_markdown_from_its_json(tmp_path, capsys):
+    mod = _experiment()
+    src, out = tmp_path / "navigation.json", tmp_path / "o"
+    src.write_text(json.dumps(_result()))
+    assert mod.main(["--report", str(src), "--out", str(out)]) == 0
+    md = (out / "navigation.md").read_text()
+    assert md == mod.markdown(_result(), f"python experiments/navigation.py --report {src} --out {out}")
+    assert "Made by `python experiments/navigation.py` (2 CPU cores). Rendered from its JSON by `" in md
+    capsys.readouterr()
+    bad = tmp_path / "bad.json"
+    for content, reason in (("{}", "missing 'command'"), ("[1, 2", "Expecting")):
+        bad.write_text(content)
+        assert mod.main(["--report", str(bad), "--out", str(tmp_path / "p")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "not a navigation.json" in err and reason in err and "\n" not in err, err
+    assert mod.main(["--report", str(tmp_path / "none.json"), "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot read" in err and "No such file" in err and "\n" not in err
+    assert not (tmp_path / "p").exists()                     # nothing written
 
 
 def test_navigation_experiment_rejects_bad_input(tmp_path, capsys):
