@@ -179,13 +179,18 @@ def _strip(r: dict) -> dict:
     return {**r, "trials": [{k: v for k, v in t.items() if k != "path"} for t in r["trials"]]}
 
 
+def _command(argv) -> str:
+    """How this script was called, for the report."""
+    return "python experiments/navigation.py " + " ".join(argv if argv is not None else sys.argv[1:])
+
+
 def _report(args, argv) -> int:
     from taljax._fs import atomic_file
 
     try:
         with open(args.report) as f:
             res = json.load(f)
-        text = markdown(res, "python experiments/navigation.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+        text = markdown(res, _command(argv))
     except OSError as e:
         print(f"navigation: error: cannot read {args.report}: {e.strerror}", file=sys.stderr)
         return 2
@@ -253,7 +258,7 @@ def main(argv=None) -> int:
         return 2
     t0 = time.perf_counter()
     chosen = args.planners.split(",") if args.planners else None
-    res = {"command": "python experiments/navigation.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    res = {"command": _command(argv),
            "machine": f"{os.cpu_count()} CPU cores", "trials": args.trials, "seed": args.seed,
            "hard_trials": args.hard_trials, "hard_seed": args.hard_seed, "hard_paired": {},
            "sweep_trials": args.sweep_trials, "table1": {}, "hard": {}, "realtime": {}, "floors": {},

@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--preset", choices=PRESETS, help="a named recording; 'paper' = 30 min rocks over six "
                                                      "layouts + 30 min planar; 'courses' = 30 min each on tricky "
                                                      "and hard course layouts; 'walled' = the same on other layouts, "
-                                                     "walled in as in navigation (ignores --terrain/--minutes)")
+                                                     "walled in as in navigation (ignores --terrain/--minutes/--walls)")
     s.add_argument("--walls", action="store_true", help="course terrains: record them walled in, as navigation "
                                                         "drives them")
     s.add_argument("--seed", type=_seed, default=0, help="seed of layouts, driving and noise (default: 0)")

@@ -25,8 +25,9 @@ sensor noise and MPPI keys from the same number. Lockstep trials are reproducibl
 exactly; realtime trials depend on measured compute times.
 
 Comparing planners on the same layouts: :func:`wilson_interval` (a success rate's 95%
-interval) and :func:`paired_comparison` (layouts only one of two planners got across, and
-the exact sign test on them: the layouts are shared, so they are paired samples).
+interval), :func:`paired_comparison` (layouts only one of two planners got across, and
+the exact sign test on them: the layouts are shared, so they are paired samples) and
+:func:`holm_adjust` (p-values of several such comparisons, adjusted for their number).
 """
 
 from __future__ import annotations
@@ -103,6 +104,22 @@ def paired_comparison(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2.0 ** n if n else 0.5
     return {"both": both, "only_a": only_a, "only_b": only_b, "neither": len(sa) - both - n,
             "p_value": min(1.0, 2 * tail)}
+
+
+def holm_adjust(p_values) -> list[float]:
+    """Holm's step-down adjusted p-values, in the order given: comparing each with the
+    family-wise error rate ``alpha`` rejects what Holm's procedure at ``alpha`` rejects
+    (the smallest of m p-values against alpha / m, the next against alpha / (m - 1), ...,
+    stopping at the first that fails). ``adjusted_(i) = max_(j <= i) min(1, (m - j + 1) p_(j))``
+    over the p-values sorted ascending."""
+    p = [float(v) for v in p_values]
+    if not all(0.0 <= v <= 1.0 for v in p):    # also rejects NaN
+        raise ValueError(f"p-values must lie in [0, 1], got {p}")
+    m, out, running = len(p), [0.0] * len(p), 0.0
+    for rank, i in enumerate(sorted(range(m), key=p.__getitem__)):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        out[i] = running
+    return out
 
 
 def start_and_goal(ter: T.Terrain, goal=None) -> tuple[np.ndarray, np.ndarray]:
@@ -246,22 +263,6 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
     if cfg.record_plans:
         rec["plans_xyz"] = [p.round(4).tolist() for p in plans]
     return rec
-
-
-def holm_adjust(p_values) -> list[float]:
-    """Holm's step-down adjusted p-values, in the order given: comparing each with the
-    family-wise error rate ``alpha`` rejects what Holm's procedure at ``alpha`` rejects
-    (the smallest of m p-values against alpha / m, the next against alpha / (m - 1), ...,
-    stopping at the first that fails). ``adjusted_(i) = max_(j <= i) min(1, (m - j + 1) p_(j))``
-    over the p-values sorted ascending."""
-    p = [float(v) for v in p_values]
-    if not all(0.0 <= v <= 1.0 for v in p):    # also rejects NaN
-        raise ValueError(f"p-values must lie in [0, 1], got {p}")
-    m, out, running = len(p), [0.0] * len(p), 0.0
-    for rank, i in enumerate(sorted(range(m), key=p.__getitem__)):
-        running = max(running, min(1.0, (m - rank) * p[i]))
-        out[i] = running
-    return out
 
 
 # ---------------------------------------------------------------------------------------

@@ -93,12 +93,10 @@ def preset(name: str, seed: int, map_config: MapConfig = MapConfig()) -> list[Ba
     if name == "paper":
         return (plan("rocks", 30, seed, 5.0, map_config, prefix=f"paper_rocks_s{seed}")
                 + plan("planar", 30, seed, 5.0, map_config, prefix=f"paper_planar_s{seed}"))
-    if name == "courses":
-        return (plan("tricky", 30, seed, 5.0, map_config, prefix=f"courses_tricky_s{seed}")
-                + plan("hard", 30, seed, 5.0, map_config, prefix=f"courses_hard_s{seed}"))
-    if name == "walled":
-        return (plan("tricky", 30, seed, 5.0, map_config, prefix=f"walled_tricky_s{seed}", walls=True)
-                + plan("hard", 30, seed, 5.0, map_config, prefix=f"walled_hard_s{seed}", walls=True))
+    if name in ("courses", "walled"):
+        return [s for level in terrain_mod.COURSES
+                for s in plan(level, 30, seed, 5.0, map_config, prefix=f"{name}_{level}_s{seed}",
+                              walls=name == "walled")]
     raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
 
 
