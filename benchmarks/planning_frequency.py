@@ -100,7 +100,7 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
     obs = _obs(rng)
     with PeakMemory() as mem:
         t = time.perf_counter()
-        lowered = mppi.plan.lower(cfg, model, variables, state, obs)
+        lowered = mppi._plan.lower(cfg, model, variables, state, obs)   # the jit boundary behind plan's checks
         compiled = lowered.compile()
         compile_s = time.perf_counter() - t
         u, state, _ = mppi.plan(cfg, model, variables, state, obs)     # warm the dispatch path

@@ -1,12 +1,33 @@
 """Model Predictive Path Integral control (MPPI) with any taljax model, one XLA program per plan.
 
-``plan(config, model, variables, state, obs) -> (control, new_state, info)`` is the jit
-boundary: ``config`` and ``model`` are static (frozen, hashable), everything that changes
-per call (map, robot state, goal, nominal sequence, key, even the model's variables) is
-traced, so new maps, states and goals never recompile. Inside: the map embedding once
+``plan(config, model, variables, state, obs) -> (control, new_state, info)`` checks its
+inputs on the host, then calls the jit boundary ``_plan``: ``config`` and ``model`` are
+static (frozen, hashable), everything that changes per call (map, robot state, goal,
+nominal sequence, key, even the model's variables) is traced, so new maps, states and
+goals never recompile. Inside: unknown cells filled (below), the map embedding once
 (``model.embed_map``, for TAL ``fast`` the exact fold of :mod:`taljax.models.tal`), then
 ``iterations`` rounds of sample -> ``vmap``-over-samples ``lax.scan``-over-steps rollout ->
 cost -> weights -> update.
+
+Nothing fails silently:
+
+* **Unknown cells.** A robot-centric elevation map is NaN (any non-finite value) where
+  nothing was seen. Inside the program, before the model and every cost term read it, each
+  unknown cell takes the height of the nearest known cell (:func:`fill_unknown`: exact
+  Euclidean distance in cells, ties to the smallest (row, col)), the same for every model;
+  a fully known map costs one reduction. :func:`taljax.planners.filled_map`, what
+  navigation passes in, fills with OpenCV's 5 x 5 distance transform (within 2% of
+  Euclidean), so the two fills agree except where two known cells are nearly equally near.
+* **Bad input** raises ``ValueError`` naming the argument, before anything is traced:
+  an invalid config (:meth:`MPPIConfig.validate`, once per distinct config), a map that is
+  not square or not the model's ``map_cells``, a state, centre, goal or nominal of the wrong
+  shape, a map with no known cell, a non-finite state, centre, goal or nominal. Shapes are
+  checked on tracers too (``plan`` inside a user's ``jit`` / ``vmap``); values only on
+  concrete arrays. (Traced, a map with no known cell stays unknown, and a non-finite
+  state or goal gives non-finite costs: every sample then fails, the nominal is kept and
+  ``PlanInfo.finite`` is 0.)
+* **A model that returns NaN** for some samples gives them weight 0 (below);
+  ``PlanInfo.finite`` counts the samples that stayed finite.
 
 Choices where implementations disagree (``../shared/REFERENCE.md``), made once here:
 
@@ -21,7 +42,8 @@ Choices where implementations disagree (``../shared/REFERENCE.md``), made once h
   (v_t - u_t)`` with the *clipped* perturbation; ``gamma = control_cost`` defaults to 0 (the
   reference TAL planner has none; smoothness comes from ``smoothing``).
 * **Weights**: ``w = softmax(-(S - min S) / lambda)`` over finite costs; a non-finite cost
-  (a model that returned NaN) gets weight 0; if no cost is finite the nominal is kept.
+  (a model that returned NaN) gets weight 0; if no cost is finite the nominal is kept
+  (``PlanInfo.finite == 0`` tells the caller).
 * **Update**: ``u <- sum_k w_k v_k``, then optionally a moving average of width
   ``smoothing`` over time (edges padded with the end values).
 * **Shift after the update**: the first control of the updated sequence is returned; the
@@ -105,20 +127,27 @@ class MPPIConfig:
             object.__setattr__(self, f, tuple(float(x) for x in getattr(self, f)))
 
     def validate(self) -> None:
-        if len(self.noise_sigma) != 2 or len(self.u_min) != 2 or len(self.u_max) != 2:
-            raise ValueError("noise_sigma, u_min and u_max need 2 values each (throttle, steering)")
-        if self.samples < 2 or self.horizon < 1 or self.iterations < 1:
-            raise ValueError("MPPI needs samples >= 2, horizon >= 1, iterations >= 1")
-        if self.temperature <= 0 or min(self.noise_sigma) < 0:
-            raise ValueError("temperature must be > 0 and noise sigma >= 0")
-        if any(lo >= hi for lo, hi in zip(self.u_min, self.u_max)):
-            raise ValueError(f"control bounds must have u_min < u_max, got {self.u_min}, {self.u_max}")
+        """Raise ``ValueError`` naming the first field out of range."""
+        for f in ("noise_sigma", "u_min", "u_max"):
+            if len(getattr(self, f)) != 2:
+                raise ValueError(f"MPPIConfig.{f} needs 2 values (throttle, steering), got {getattr(self, f)}")
+        for f in ("samples", "horizon", "iterations"):
+            least = 2 if f == "samples" else 1      # one sample has nothing to weigh against
+            if getattr(self, f) < least:
+                raise ValueError(f"MPPIConfig.{f} must be >= {least}, got {getattr(self, f)}")
+        if not self.temperature > 0:
+            raise ValueError(f"MPPIConfig.temperature must be > 0, got {self.temperature}")
+        if min(self.noise_sigma) < 0:
+            raise ValueError(f"MPPIConfig.noise_sigma must be >= 0, got {self.noise_sigma}")
+        if any(not lo < hi for lo, hi in zip(self.u_min, self.u_max)):
+            raise ValueError(f"MPPIConfig control bounds must have u_min < u_max, got u_min={self.u_min}, "
+                             f"u_max={self.u_max}")
         if self.smoothing < 1 or self.smoothing % 2 == 0:
-            raise ValueError("smoothing must be an odd width >= 1")
+            raise ValueError(f"MPPIConfig.smoothing must be an odd width >= 1, got {self.smoothing}")
         if self.tail not in ("repeat", "zero"):
-            raise ValueError(f"tail must be 'repeat' or 'zero', got {self.tail!r}")
+            raise ValueError(f"MPPIConfig.tail must be 'repeat' or 'zero', got {self.tail!r}")
         if not 0 <= self.pure_noise < 1:
-            raise ValueError("pure_noise must be a fraction in [0, 1)")
+            raise ValueError(f"MPPIConfig.pure_noise must be a fraction in [0, 1), got {self.pure_noise}")
 
 
 class MPPIState(NamedTuple):
@@ -147,6 +176,8 @@ class PlanInfo(NamedTuple):
     nominal: jax.Array       # [H, 6] trajectory of sample 0 (the warm start, for one iteration)
     chosen: jax.Array        # [H, 6] trajectory of the updated sequence
     sequence: jax.Array      # [H, 2] updated control sequence (before the shift)
+    # Last so that positional users are unaffected; None only where built outside plan.
+    finite: jax.Array | None = None  # [] int32, samples with a finite total cost (last iteration)
 
 
 def init_state(config: MPPIConfig, key: jax.Array) -> MPPIState:
@@ -158,6 +189,43 @@ def observation(heights, center, pose, goal, prev_delta=None) -> Observation:
     """An :class:`Observation` from a pose ``[6]`` (and the last increment, default standing)."""
     return Observation(jnp.asarray(heights, jnp.float32), jnp.asarray(center, jnp.float32),
                        initial_state(pose, prev_delta), jnp.asarray(goal, jnp.float32))
+
+
+def fill_unknown(heights: jax.Array) -> jax.Array:
+    """``heights [n, m]`` (m) with each unknown (non-finite) cell set to the height of the
+    nearest known cell: exact Euclidean distance in cell units, ties to the smallest
+    (row, col) in row-major order. Known cells come back bitwise unchanged; a map with no
+    known cell comes back all unknown. Pure and jittable.
+
+    Exact in ``[n, n, m]`` work (262 k for 64 x 64), not the brute force's ``[n m, n m]``:
+    the nearest known cell to ``(i, j)`` within row ``i'`` is the nearest known column left
+    or right of ``j`` there, so per row a cumulative max / min of column indices finds it,
+    and a minimum over the ``n`` rows finishes."""
+    h = jnp.asarray(heights)
+    n, m = h.shape
+    known = jnp.isfinite(h)
+    col = jnp.arange(m, dtype=jnp.int32)
+    left = jax.lax.cummax(jnp.where(known, col, -1), axis=1)                  # -1: none at or left
+    right = jax.lax.cummin(jnp.where(known, col, m), axis=1, reverse=True)    # m: none at or right
+    # Farther than any cell on the map, so that a row without a known cell never wins; small
+    # enough that its square stays far inside int32.
+    far = n + m
+    d_left = jnp.where(left >= 0, col - left, far)
+    d_right = jnp.where(right < m, right - col, far)
+    # Equidistant left and right: the left, the smaller column of the tie-break.
+    near_col = jnp.where(d_left <= d_right, left, right)                      # [n (i'), m (j)]
+    row = jnp.arange(n, dtype=jnp.int32)
+    d2 = (jnp.square(row[:, None, None] - row[None, :, None])
+          + jnp.square(jnp.minimum(d_left, d_right))[None])                   # [i, i', j]
+    src_row = jnp.argmin(d2, axis=1)                                          # first minimum: smallest row
+    src_col = jnp.clip(jnp.take_along_axis(near_col, src_row, axis=0), 0, m - 1)
+    return jnp.where(known, h, h[src_row, src_col])
+
+
+def _fill_if_unknown(heights):
+    # A fully known map (every map navigation passes in) costs one reduction: off a vmap,
+    # cond runs one branch.
+    return jax.lax.cond(jnp.any(~jnp.isfinite(heights)), fill_unknown, lambda h: h, heights)
 
 
 def obstacle_rise(config: MPPIConfig, x, obs: Observation):
@@ -259,9 +327,62 @@ def _rollout_costs(config, model, variables, ctx, obs, controls, d0):
     return jax.vmap(one)(controls)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "model"))
+@functools.lru_cache(maxsize=64)
+def _validated(config: MPPIConfig) -> bool:
+    # Once per distinct config: a config is static, so a valid one stays valid (an invalid
+    # one raises, and lru_cache does not remember exceptions).
+    config.validate()
+    return True
+
+
+def _shape(x) -> tuple:
+    return tuple(np.shape(x))      # a tracer's too: .shape, no value
+
+
+def _check_inputs(config: MPPIConfig, model, state: MPPIState, obs: Observation) -> None:
+    """Raise ``ValueError`` naming the argument if ``plan``'s inputs are bad (see the module
+    docstring). Shapes always; values only of concrete arrays (not of a caller's tracers)."""
+    _validated(config)
+    hs = _shape(obs.heights)
+    cells = getattr(getattr(model, "config", None), "map_cells", None)
+    if cells is not None and hs != (cells, cells):
+        raise ValueError(f"obs.heights must be [{cells}, {cells}] (the model's map_cells), got {hs}")
+    if len(hs) != 2 or hs[0] != hs[1]:
+        raise ValueError(f"obs.heights must be a square 2-D map [n, n], got {hs}")
+    for name, x, want, what in (
+            ("obs.center", obs.center, (2,), "world x, y of the map centre"),
+            ("obs.state", obs.state, (12,), "pose [6] and last increment [6]; mppi.observation builds it from a pose"),
+            ("obs.goal", obs.goal, (2,), "world x, y"),
+            ("state.nominal", state.nominal, (config.horizon, 2), "config.horizon x (throttle, steering)")):
+        if _shape(x) != want:
+            raise ValueError(f"{name} must be {list(want)} ({what}), got {_shape(x)}")
+    if not isinstance(obs.heights, jax.core.Tracer) and not np.isfinite(np.asarray(obs.heights)).any():
+        raise ValueError("obs.heights has no known (finite) cell: nothing to plan on")
+    for name, x, what in (("obs.state", obs.state, "the robot's pose and last increment"),
+                          ("obs.goal", obs.goal, "the goal"), ("obs.center", obs.center, "the map centre"),
+                          ("state.nominal", state.nominal, "the warm start; mppi.init_state gives a zero one")):
+        if not isinstance(x, jax.core.Tracer):
+            a = np.asarray(x)
+            bad = ~np.isfinite(a)
+            if bad.any():
+                where = (a.tolist() if a.size <= 12 else
+                         f"{bad.sum()} of {a.size} values, the first at {np.argwhere(bad)[0].tolist()}")
+                raise ValueError(f"{name} ({what}) is not finite: {where}")
+
+
 def plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
-    """One planning cycle. Returns ``(control [2], new MPPIState, PlanInfo)``."""
+    """One planning cycle. Returns ``(control [2], new MPPIState, PlanInfo)``.
+
+    Checks the inputs (:func:`_check_inputs`: ``ValueError`` naming the bad one), then runs
+    the jitted program ``_plan`` (``config``, ``model`` static)."""
+    _check_inputs(config, model, state, obs)
+    return _plan(config, model, variables, state, obs)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "model"))
+def _plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
+    """:func:`plan` without the checks: the jit boundary."""
+    obs = obs._replace(heights=_fill_if_unknown(jnp.asarray(obs.heights, jnp.float32)))
     k_, h = config.samples, config.horizon
     lo = jnp.asarray(config.u_min, jnp.float32)
     hi = jnp.asarray(config.u_max, jnp.float32)
@@ -292,10 +413,11 @@ def plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Obser
         w = jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), jax.nn.one_hot(0, k_))
         new = _smooth(jnp.einsum("k,khc->hc", w, v), config.smoothing)
         new = jnp.clip(new, lo, hi)
-        return (new, key), (xs, v, costs, w)
+        return (new, key), (xs, v, costs, w, jnp.sum(finite, dtype=jnp.int32))
 
-    (new, key), (xs, v, costs, w) = jax.lax.scan(iteration, (nominal, key), None, length=config.iterations)
-    xs, v, costs, w = xs[-1], v[-1], costs[-1], w[-1]
+    (new, key), (xs, v, costs, w, n_finite) = jax.lax.scan(iteration, (nominal, key), None,
+                                                           length=config.iterations)
+    xs, v, costs, w, n_finite = xs[-1], v[-1], costs[-1], w[-1], n_finite[-1]
 
     def traj(seq):
         return jax.lax.scan(lambda x, u: (model.step(variables, ctx, x, u),) * 2, obs.state, seq)[1][:, :6]
@@ -304,5 +426,5 @@ def plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Obser
     fill = new[-1:] if config.tail == "repeat" else jnp.zeros((1, 2), new.dtype)
     shifted = jnp.concatenate([new[1:], fill])
     info = PlanInfo(rollouts=xs[:, :, :6], controls=v, costs=costs, weights=w, nominal=xs[0, :, :6],
-                    chosen=chosen, sequence=new)
+                    chosen=chosen, sequence=new, finite=n_finite)
     return new[0], MPPIState(shifted, key), info

@@ -17,7 +17,8 @@ steering in [-1, 1]) and ``last_plan`` (what the view draws: for MPPI the
 * ``tal`` (fast), ``tal_reference``, ``mppi_wmvct``, ``mppi_explicit``, ``mppi_kinematic``:
   MPPI (:mod:`taljax.mppi`) with that model.
 
-Jit boundaries: :func:`taljax.mppi.plan`, :func:`score_arcs` and :func:`bc_control`.
+Jit boundaries: :func:`taljax.mppi.plan` (its jitted core, behind host-side input checks),
+:func:`score_arcs` and :func:`bc_control`.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
 """MPPI: the known optimum of a quadratic problem, bounds, determinism, no recompiles, NaN
-guards, warm-start shift, one XLA program, and samples sharded over two devices."""
+guards and the finite-sample count, warm-start shift, one XLA program, and samples sharded
+over two devices. Unknown map cells and input checks: tests/test_mppi_inputs.py."""
 
 import dataclasses
 import os
@@ -123,10 +124,15 @@ def test_nan_samples_do_not_poison_the_control():
     assert np.any(~np.isfinite(np.asarray(info.costs)))
     assert np.all(np.isfinite(np.asarray(u))) and np.all(np.isfinite(np.asarray(new.nominal)))
     assert np.asarray(info.weights)[~np.isfinite(np.asarray(info.costs))].max() == 0.0
-    # Every sample NaN: the nominal is kept.
-    u, _, _ = mppi.plan(cfg, Integrator(nan_above=-2.0), {}, mppi.MPPIState(jnp.full((H, 2), 0.25),
+    # PlanInfo.finite counts the finite costs; independently, a sample diverges exactly when
+    # its throttle ever exceeds nan_above (the model's NaN then carries through the scan).
+    diverged = (np.asarray(info.controls)[:, :, 0] > 0.3).any(axis=1)
+    assert 0 < int(info.finite) < cfg.samples and info.finite.dtype == jnp.int32
+    assert int(info.finite) == np.isfinite(np.asarray(info.costs)).sum() == cfg.samples - diverged.sum()
+    # Every sample NaN: the nominal is kept, and the count says so.
+    u, _, info = mppi.plan(cfg, Integrator(nan_above=-2.0), {}, mppi.MPPIState(jnp.full((H, 2), 0.25),
                                                                              jax.random.PRNGKey(0)), _obs())
-    assert np.allclose(np.asarray(u), 0.25)
+    assert np.allclose(np.asarray(u), 0.25) and int(info.finite) == 0
 
 
 def _tal():
@@ -138,18 +144,22 @@ SMALL_TAL = mppi.MPPIConfig(samples=32, horizon=6)
 
 
 def test_new_maps_states_and_goals_do_not_recompile():
+    """Nor do unknown (NaN) cells: the fill is inside the one program, whatever the map."""
     model, v = _tal()
     state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     before = None
-    for i in range(4):
-        obs = mppi.observation(rng.normal(0, 0.05, (64, 64)), rng.uniform(-1, 1, 2),
+    for i in range(6):
+        heights = rng.normal(0, 0.05, (64, 64))
+        if i % 2:
+            heights[rng.random((64, 64)) < 0.3 * i / 5] = np.nan
+        obs = mppi.observation(heights, rng.uniform(-1, 1, 2),
                                [*rng.uniform(-1, 1, 2), 0.06, 0.0, 0.0, rng.uniform(-3, 3)], rng.uniform(-1, 1, 2))
         u, state, info = mppi.plan(SMALL_TAL, model, v, state, obs)
         if before is None:
-            before = mppi.plan._cache_size()
-        assert np.all(np.isfinite(np.asarray(u)))
-    assert mppi.plan._cache_size() == before
+            before = mppi._plan._cache_size()
+        assert np.all(np.isfinite(np.asarray(u))) and int(info.finite) == SMALL_TAL.samples
+    assert mppi._plan._cache_size() == before
     assert info.rollouts.shape == (32, 6, 6) and info.chosen.shape == (6, 6)
 
 
@@ -157,7 +167,7 @@ def test_the_plan_is_one_xla_program():
     model, v = _tal()
     state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
     obs = mppi.observation(np.zeros((64, 64)), [0, 0], [0, 0, 0.06, 0, 0, 0], [1, 0])
-    text = mppi.plan.lower(SMALL_TAL, model, v, state, obs).as_text()
+    text = mppi._plan.lower(SMALL_TAL, model, v, state, obs).as_text()
     assert text.count("func.func public @main") == 1
     assert "while" in text                                     # lax.scan over steps
     assert "callback" not in text                              # no host round trips
@@ -253,7 +263,7 @@ def test_bad_config():
         mppi.MPPIConfig(u_min=(1.0, -1.0)).validate()
     with pytest.raises(ValueError, match="odd width"):
         mppi.MPPIConfig(smoothing=2).validate()
-    with pytest.raises(ValueError, match="2 values each"):
+    with pytest.raises(ValueError, match="MPPIConfig.u_min needs 2 values"):
         mppi.MPPIConfig(u_min=(0.0, 0.0, 0.0)).validate()
     # Lists (from JSON or a command line) become tuples: the config stays a valid static argument.
     c = mppi.MPPIConfig(u_min=[0.2, -1], noise_sigma=[0.1, 0.3])
