@@ -1,5 +1,3 @@
-import sys
+from taljax.cli import entry
 
-from taljax.cli import main
-
-sys.exit(main())
+entry()

@@ -6,6 +6,8 @@ import contextlib
 import os
 import tempfile
 
+from taljax import _interrupt
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -30,8 +32,26 @@ def atomic_file(path: str, mode: str = "wb"):
         with os.fdopen(fd, mode) as f:
             yield f
         publish(tmp)
+        _interrupt.check()  # an interrupt that a callback swallowed must not commit the file
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def check_output_file(path: str, overwrite: bool, flag: str) -> None:
+    """Before any work: ``path`` can become an output file. Raises ValueError with a
+    one-line reason if it is a directory, exists without ``overwrite``, or cannot be
+    created (its nearest existing folder is not writable)."""
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path} is a directory; give a file path")
+    if os.path.exists(path) and not overwrite:
+        raise ValueError(f"{flag} {path} already exists (use --overwrite to replace it)")
+    d = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(d):
+        d = os.path.dirname(d)
+    if not os.path.isdir(d):
+        raise ValueError(f"{flag} {path}: {d} is not a directory")
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: {d} is not writable")

@@ -80,11 +80,9 @@ def _config_from(cls, d: dict):
     return cls(**d)
 
 
-def load(path: str | os.PathLike, preset: str | None = None, model: str | None = None) -> Checkpoint:
-    """Read and validate a checkpoint; ``model`` (kind) and ``preset`` (TAL), if given, must match.
-
-    ``path`` is a checkpoint file or a training run's directory (its ``checkpoint.msgpack``).
-    """
+def _read(path: str | os.PathLike) -> tuple[str, dict]:
+    """``(file path, raw blob)`` of a checkpoint file or a run directory's checkpoint, its
+    format and version checked."""
     path = os.fspath(path)
     if os.path.isdir(path):
         path = os.path.join(path, "checkpoint.msgpack")
@@ -100,6 +98,28 @@ def load(path: str | os.PathLike, preset: str | None = None, model: str | None =
     if blob.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format version {blob.get('format_version')}, "
                               f"this taljax reads {FORMAT_VERSION}")
+    return path, blob
+
+
+def read_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """A checkpoint's metadata (stage, steps, provenance, train_config, ...) without building
+    and checking its variables (:func:`load` does): enough to describe or compare a run."""
+    path, blob = _read(path)
+    try:
+        meta = json.loads(blob["meta"])
+    except (KeyError, TypeError, ValueError):
+        raise CheckpointError(f"{path}: not a taljax checkpoint (no metadata)") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path}: not a taljax checkpoint (no metadata)")
+    return meta
+
+
+def load(path: str | os.PathLike, preset: str | None = None, model: str | None = None) -> Checkpoint:
+    """Read and validate a checkpoint; ``model`` (kind) and ``preset`` (TAL), if given, must match.
+
+    ``path`` is a checkpoint file or a training run's directory (its ``checkpoint.msgpack``).
+    """
+    path, blob = _read(path)
     kind = blob.get("model")
     if kind not in models.CONFIGS:
         raise CheckpointError(f"{path}: unknown model kind {kind!r}")

@@ -37,6 +37,7 @@ x_t+1 is tick i+1), ``map_*`` per map, ``patch_*`` per patch, ``manifest.json`` 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -44,7 +45,9 @@ import math
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import tempfile
+import threading
 import zlib
 from typing import Any, Iterator
 
@@ -52,6 +55,7 @@ import cv2
 import numpy as np
 
 from taljax import geometry
+from taljax import _interrupt
 from taljax._fs import publish
 from taljax.bag import REAL_TOPICS, SIM_TOPICS, BagError, Topics, check_topics, iter_bag, read_metadata
 from taljax.patches import PatchGeometry, extract_patch_cv2
@@ -190,8 +194,10 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]))
 
 
-def process_bag(path: str, topics: Topics, cfg: DatasetConfig, index: int = 0, kind: str | None = None) -> BagPart:
-    """Align one bag into ticks, maps and patches. Raises :class:`BagError` with the reason."""
+def process_bag(path: str, topics: Topics, cfg: DatasetConfig, index: int = 0, kind: str | None = None,
+                sha256: str | None = None) -> BagPart:
+    """Align one bag into ticks, maps and patches. Raises :class:`BagError` with the reason.
+    ``sha256``: the file's digest if already known (:func:`build` hashes every input first)."""
     check_topics(path, topics)
     meta = read_metadata(path)
     kind = kind or meta.get("spec", {}).get("terrain") or "unknown"
@@ -312,7 +318,8 @@ def process_bag(path: str, topics: Topics, cfg: DatasetConfig, index: int = 0, k
               "time": np.array([maps[i][1] for i in order], np.float64)}
     patches = _patches(mp_out, ticks, cfg, np.random.default_rng([cfg.seed, index]))
     odom_t = np.array([x[1] for x in odom])
-    info = {"path": os.path.abspath(path), "sha256": _sha256(path), "bytes": os.path.getsize(path), "kind": kind,
+    info = {"path": os.path.abspath(path), "sha256": sha256 or _sha256(path), "bytes": os.path.getsize(path),
+            "kind": kind,
             "counts": {"odometry": len(odom) + n_dup, "commands": len(cmds), "maps": n_maps_in,
                        "maps_empty": n_maps_empty, "maps_used": len(order), "duplicate_stamps": n_dup,
                        "backward_stamps": n_back, "resets": len(resets), "segments": n_segments,
@@ -412,10 +419,16 @@ def _stats(x: np.ndarray) -> dict[str, list[float]]:
 # ---------------------------------------------------------------------------------------
 # Building
 
+def _ignore_sigint() -> None:
+    # Pool initializer: a terminal's Ctrl-C reaches the whole process group; only the
+    # parent handles it (terminates the pool, removes the temporary directory).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _work(args):
-    path, topics, cfg, index, kind = args
+    path, topics, cfg, index, kind, digest = args
     try:
-        return process_bag(path, topics, cfg, index, kind)
+        return process_bag(path, topics, cfg, index, kind, digest)
     except (BagError, OSError) as e:
         return str(e)
 
@@ -438,22 +451,142 @@ def expand_inputs(inputs: list[str]) -> list[str]:
     return out
 
 
+def is_dataset(path: str) -> bool:
+    """Whether directory ``path`` holds a data set of this project (any format version)."""
+    try:
+        with open(os.path.join(path, "manifest.json")) as f:
+            return json.load(f).get("format") == "taljax-dataset"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _check_out(out: str, paths: list[str], overwrite: bool) -> None:
+    """Before any bag is read: ``out`` may receive the data set built from bag files ``paths``.
+
+    Refused (:class:`DatasetError` naming it): an ``out`` that is or contains one of the
+    bags (real paths, so links and ``..`` do not hide it; even with ``overwrite``); an
+    existing ``out`` without ``overwrite``; with ``overwrite``, anything but a data set
+    (a file, a link, a directory without a data-set manifest), so that nothing else is
+    ever deleted.
+    """
+    real_out = os.path.realpath(out)
+    for p in paths:
+        rp = os.path.realpath(p)
+        if rp == real_out:
+            raise DatasetError(f"--out {out} is the input {p}; write the data set elsewhere")
+        if rp.startswith(real_out.rstrip(os.sep) + os.sep):
+            raise DatasetError(f"--out {out} contains the input {p}; write the data set elsewhere")
+    if not os.path.lexists(out):
+        return
+    if not overwrite:
+        raise DatasetError(f"--out {out} already exists (use --overwrite to replace it)")
+    if os.path.islink(out):
+        raise DatasetError(f"--out {out} is a symbolic link; --overwrite replaces only a data set: "
+                           f"give its real path")
+    if not os.path.isdir(out):
+        raise DatasetError(f"--out {out} is a file, not a data set; --overwrite replaces only a data set")
+    if not is_dataset(out):
+        raise DatasetError(f"--out {out} is not a taljax data set (no data-set manifest.json); "
+                           f"--overwrite replaces only a data set")
+
+
+def _unique_bags(paths: list[str]) -> tuple[list[tuple[str, str | None]], list[dict]]:
+    """Drop repeated bags: ``(kept [(path, sha256)], duplicates [{path, same_as, reason}])``,
+    ``reason`` "same file" or "same content" (sha256), ``same_as`` the kept bag's absolute path.
+
+    A bag given twice (a directory and a file in it, two paths to one file, a link) or a
+    copy with the same content would be read twice, and a copy's ticks could land on both
+    sides of the split. The first of each is kept; each file is hashed once.
+    """
+    kept, dups, by_real, by_digest = [], [], {}, {}
+    for p in paths:
+        rp = os.path.realpath(p)
+        if rp in by_real:
+            dups.append({"path": os.path.abspath(p), "same_as": by_real[rp], "reason": "same file"})
+            continue
+        try:
+            digest = _sha256(p)
+        except OSError:  # unreadable: reading it fails with the reason (or skips it, with skip_bad)
+            kept.append((p, None))
+            continue
+        if digest in by_digest:
+            dups.append({"path": os.path.abspath(p), "same_as": by_digest[digest], "reason": "same content"})
+            by_real[rp] = by_digest[digest]
+            continue
+        by_real[rp] = by_digest[digest] = os.path.abspath(p)
+        kept.append((p, digest))
+    return kept, dups
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Hold SIGINT / SIGTERM back over a few renames that belong together: yields the list of
+    those that arrived; the first is delivered again (to the handler in force before) at the
+    end. A signal the process ignores stays ignored. Only the main thread can change
+    handlers: elsewhere this holds nothing."""
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    previous = {s: signal.signal(s, lambda signum, _frame: got.append(signum))
+                for s in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(s) not in (signal.SIG_IGN, None)}
+    try:
+        yield got
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        for s in got[:1]:
+            signal.raise_signal(s)
+
+
+def _move_into_place(tmp: str, out: str) -> None:
+    """Rename the finished directory ``tmp`` to ``out``, replacing the data set there if any.
+
+    The old data set stays whole until the new one is renamed into place, and is put back
+    if that rename fails or an interrupt (SIGINT, SIGTERM: held back meanwhile) arrives
+    during the renames; an interrupt while the old one is then deleted ends the command
+    with the new one complete. No ``.old-*`` directory is left either way.
+    """
+    _interrupt.check()  # an interrupt a callback swallowed earlier must not commit the build
+    old = out + ".old-" + os.path.basename(tmp) if os.path.lexists(out) else None
+    try:
+        with _signals_held() as interrupted:
+            if old is not None:
+                os.replace(out, old)
+            try:
+                os.replace(tmp, out)
+                if interrupted:  # undo: an interrupt before the commit keeps what was there
+                    os.replace(out, tmp)
+                    raise KeyboardInterrupt
+            except BaseException:
+                if old is not None:
+                    os.replace(old, out)
+                raise
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+    except OSError as e:
+        raise DatasetError(f"cannot move the data set into {out} ({e.strerror})") from None
+
+
 def build(inputs: list[str], out: str, topics: Topics = SIM_TOPICS, cfg: DatasetConfig = DatasetConfig(),
           jobs: int | None = None, skip_bad: bool = False, kind: str | None = None, overwrite: bool = False,
           show_progress: bool = True) -> dict:
     """Build a data set from bags into directory ``out``; returns the manifest.
 
-    The directory appears only when complete (built under a temporary name, then renamed).
-    A bad bag stops the build with its reason, or with ``skip_bad`` is listed in the
-    manifest's ``skipped`` and left out.
+    ``out`` is checked before any bag is read (:func:`_check_out`: never one of the inputs
+    or a folder holding one; with ``overwrite`` only a data set is replaced). The directory
+    appears only when complete (built under a temporary name, then renamed); until then an
+    old data set there is untouched, and an error or interrupt leaves it as it was and no
+    temporary directory behind. A bag given twice or a copy of one is read once and listed
+    in the manifest's ``duplicates`` (:func:`_unique_bags`). A bad bag stops the build with
+    its reason, or with ``skip_bad`` is listed in the manifest's ``skipped`` and left out.
     """
     from tqdm import tqdm
 
     cfg.validate()
-    paths = expand_inputs(inputs)
+    all_paths = expand_inputs(inputs)
     out = os.path.abspath(out)
-    if os.path.exists(out) and not overwrite:
-        raise DatasetError(f"--out {out} already exists (use --overwrite to replace it)")
+    _check_out(out, all_paths, overwrite)
     parent = os.path.dirname(out)
     try:
         os.makedirs(parent, exist_ok=True)
@@ -461,18 +594,21 @@ def build(inputs: list[str], out: str, topics: Topics = SIM_TOPICS, cfg: Dataset
     except OSError as e:
         raise DatasetError(f"cannot write to {parent} ({e.strerror})") from None
     try:
+        bags, duplicates = _unique_bags(all_paths)
         parts, skipped = [], []
-        jobs = max(1, min(jobs or os.cpu_count() or 1, len(paths)))
-        args = [(p, topics, cfg, i, kind) for i, p in enumerate(paths)]
-        bar = tqdm(total=len(paths), unit="bag", desc="building data set", disable=not show_progress)
+        jobs = max(1, min(jobs or os.cpu_count() or 1, len(bags)))
+        # The index (the seed of the bag's patch draw) counts unique bags: a duplicate
+        # changes nothing in the data set.
+        args = [(p, topics, cfg, i, kind, digest) for i, (p, digest) in enumerate(bags)]
+        bar = tqdm(total=len(bags), unit="bag", desc="building data set", disable=not show_progress)
         if jobs == 1:
             results = map(_work, args)
             pool = None
         else:
-            pool = mp.get_context("spawn").Pool(jobs)
+            pool = mp.get_context("spawn").Pool(jobs, initializer=_ignore_sigint)
             results = pool.imap(_work, args)
         try:
-            for p, r in zip(paths, results):
+            for (p, _), r in zip(bags, results):
                 bar.update()
                 if isinstance(r, str):
                     if not skip_bad:
@@ -487,22 +623,17 @@ def build(inputs: list[str], out: str, topics: Topics = SIM_TOPICS, cfg: Dataset
                 pool.join()
         if not parts:
             raise DatasetError("no usable bags" + (f" ({len(skipped)} skipped)" if skipped else ""))
-        manifest = _assemble(parts, skipped, tmp, topics, cfg)
+        manifest = _assemble(parts, skipped, tmp, topics, cfg, duplicates)
         publish(tmp, directory=True)
-        if os.path.exists(out):
-            old = out + ".old-" + os.path.basename(tmp)
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        _move_into_place(tmp, out)
         return manifest
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 
-def _assemble(parts: list[BagPart], skipped: list, d: str, topics: Topics, cfg: DatasetConfig) -> dict:
+def _assemble(parts: list[BagPart], skipped: list, d: str, topics: Topics, cfg: DatasetConfig,
+              duplicates: list | tuple = ()) -> dict:
     """Concatenate the bags' arrays with global indices, split, compute stats, write ``d``."""
     tick_off = map_off = seg_off = 0
     T = {k: [] for k in parts[0].ticks}
@@ -577,7 +708,7 @@ def _assemble(parts: list[BagPart], skipped: list, d: str, topics: Topics, cfg: 
                                           for k in kinds_list}}
     manifest = {"format": "taljax-dataset", "format_version": FORMAT_VERSION, "config": dataclasses.asdict(cfg),
                 "topics": dataclasses.asdict(topics), "sources": [p.info for p in parts], "skipped": skipped,
-                "kinds": kinds_list,
+                "duplicates": list(duplicates), "kinds": kinds_list,
                 "map_geometry": {"cells": cfg.map_cells, "length": cfg.map_length,
                                  "resolution": cfg.map_resolution, "frame": "map centre, axes of odom"},
                 "patch_geometry": {"shape": list(cfg.patch_geometry.shape), "footprint": list(cfg.footprint)},

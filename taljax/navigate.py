@@ -36,6 +36,7 @@ import dataclasses
 import math
 import multiprocessing as mp
 import os
+import signal
 import statistics
 import time
 from typing import Any, Callable
@@ -51,6 +52,7 @@ from taljax.sim.world import Simulator
 MODES = ("lockstep", "realtime")
 OUTCOMES = ("success", "rollover", "stuck", "timeout")
 TICK = 0.1  # s: the control period
+MAX_TRIALS = 100_000  # one run's trials: their records are held in memory until it ends
 
 
 class NavigationError(ValueError):
@@ -277,6 +279,13 @@ def _init_worker(threads: int):
                                        f"intra_op_parallelism_threads={threads}")
 
 
+def _pool_worker(threads: int):
+    # Ctrl-C at a terminal reaches the whole process group: the parent alone handles it
+    # (terminates the pool, reports), workers do not print a traceback each.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker(threads)
+
+
 def _trial_job(args):
     name, checkpoint, mppi_kw, terrain_path, seed, cfg, goal = args
     from taljax import planners
@@ -301,8 +310,8 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     cfg.validate()
     if planner not in planners.PLANNERS:
         raise NavigationError(f"unknown planner {planner!r}; choose from {', '.join(planners.PLANNERS)}")
-    if trials < 1:
-        raise NavigationError("trials must be >= 1")
+    if not 1 <= trials <= MAX_TRIALS:
+        raise NavigationError(f"trials must be in 1..{MAX_TRIALS}, got {trials}")
     if terrain_path is not None:
         try:
             ter = T.Terrain.load(terrain_path)
@@ -326,7 +335,7 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
             bar.update()
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(jobs, initializer=_init_worker, initargs=(max(1, (os.cpu_count() or 1) // jobs),)) as pool:
+        with ctx.Pool(jobs, initializer=_pool_worker, initargs=(max(1, (os.cpu_count() or 1) // jobs),)) as pool:
             try:
                 for r in pool.imap(_trial_job, args):
                     results.append(r)

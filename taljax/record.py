@@ -4,7 +4,9 @@ A recording is a list of :class:`BagSpec`; :func:`record` runs them in worker pr
 (one per core) and writes ``manifest.json`` beside the bags. Every bag is written under a
 hidden temporary name and renamed when complete, so an interrupted recording leaves only
 finished bags under ``*.mcap`` names; bags already present are kept, not redone (the same
-spec always gives the same bag).
+spec always gives the same bag). A folder receives only recordings: recording into one
+that holds bags adds to it (the manifest lists them all), and a bag there of the same name
+but another spec is refused, never silently taken for this run's.
 """
 
 from __future__ import annotations
@@ -14,20 +16,22 @@ import json
 import math
 import multiprocessing as mp
 import os
+import signal
 import tempfile
 import time
-from typing import Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from taljax import terrain as terrain_mod
-from taljax.bag import SIM_TOPICS, BagError, BagWriter, bag_info
+from taljax.bag import SIM_TOPICS, BagError, BagWriter, bag_info, read_metadata
 from taljax.sim.driver import Driver, DriverConfig, Monitor, MonitorConfig
 from taljax.sim.perception import ElevationMapper, MapConfig
 from taljax.sim.vehicle import VehicleParams
 from taljax.sim.world import CONTROL_RATE_HZ, Simulator
 
 PRESETS = ("paper", "courses", "walled")
+FORMAT = "taljax-recording/1"     # the manifest's "format"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,6 +197,9 @@ _queue = None
 def _init_worker(q):
     global _queue
     _queue = q
+    # A terminal's Ctrl-C reaches the whole process group; only the parent handles it
+    # (terminates the pool, removes the bags being written).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _work(spec: BagSpec, path: str) -> tuple[str, dict, float]:
@@ -201,11 +208,116 @@ def _work(spec: BagSpec, path: str) -> tuple[str, dict, float]:
     return spec.name, stats, time.perf_counter() - t0
 
 
-def check_out_dir(out: str) -> str:
-    """Create ``out`` if needed and make sure we can write there; raises OSError with a reason."""
+def _is_partial(name: str) -> bool:
+    """Hidden leftovers of an interrupted run: a bag or manifest being written, a write test."""
+    return name.startswith(".") and (name.endswith(".partial") or name.startswith(".write-test-"))
+
+
+def _spec_data(spec: BagSpec) -> dict:
+    """``spec.to_json()`` as it reads back from JSON (lists for tuples): what manifests hold."""
+    return json.loads(json.dumps(spec.to_json()))
+
+
+def _spec_defaults() -> dict:
+    """Spec JSON of the fields with defaults: a field a manifest lacks was recorded before it
+    existed, with the behaviour its default keeps."""
+    d = _spec_data(BagSpec("", "", 0, 0, 0.0))
+    required = {f.name for f in dataclasses.fields(BagSpec)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    return {k: v for k, v in d.items() if k not in required}
+
+
+def _spec_differences(old: dict, new: dict, defaults: dict, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """``(field, old value, new value)`` where spec JSON ``old`` differs from ``new``;
+    nested fields as ``map.resolution``. Fields ``old`` lacks compare as their ``defaults``."""
+    diff = []
+    for k, v in new.items():
+        o = old.get(k, defaults.get(k))
+        if isinstance(v, dict) and isinstance(o, dict):
+            sub = defaults.get(k)
+            diff += _spec_differences(o, v, sub if isinstance(sub, dict) else {}, prefix + k + ".")
+        elif o != v:
+            diff.append((prefix + k, o, v))
+    return diff
+
+
+def _existing_bags(out: str) -> dict[str, dict]:
+    """The recording in directory ``out``: ``{name: manifest entry}`` for every ``*.mcap``
+    there (``{"file", "spec"}`` and ``"stats"`` where the manifest has them), in manifest
+    order, then by name. A bag the manifest lacks (a run killed before writing it) gives the
+    spec stored in the bag. Raises ValueError with a one-line reason if ``out`` holds
+    anything else: a data set, other files or folders, a bag without a taljax spec."""
+    names = sorted(os.listdir(out))
+    old = {}
+    if "manifest.json" in names:
+        mpath = os.path.join(out, "manifest.json")
+        try:
+            with open(mpath) as f:
+                m = json.load(f)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"--out {out}: unreadable manifest.json ({e}); record into another --out") from None
+        fmt = m.get("format") if isinstance(m, dict) else None
+        if fmt == "taljax-dataset":
+            raise ValueError(f"--out {out} is a taljax data set, not a recording: record into another --out")
+        if fmt != FORMAT:
+            raise ValueError(f"--out {out} has a manifest.json that is not a taljax recording's "
+                             f"(format {fmt!r}): record into another --out")
+        old = {b["file"]: b for b in m.get("bags", []) if isinstance(b, dict) and "file" in b}
+    for n in names:
+        if n == "manifest.json" or _is_partial(n):
+            continue
+        if not (n.endswith(".mcap") and not n.startswith(".") and os.path.isfile(os.path.join(out, n))):
+            raise ValueError(f"--out {out} holds {n}, which is not part of a taljax recording (only its .mcap "
+                             f"bags and manifest.json): record into an empty or new directory")
+    bags = [n for n in names if n.endswith(".mcap") and not n.startswith(".")]
+    order = {f: i for i, f in enumerate(old)}
+    found = {}
+    for n in sorted(bags, key=lambda n: (order.get(n, len(order)), n)):
+        if n in old and isinstance(old[n].get("spec"), dict):
+            entry = {k: old[n][k] for k in ("file", "spec", "stats") if k in old[n]}
+        else:
+            try:
+                spec = read_metadata(os.path.join(out, n)).get("spec")
+            except (BagError, OSError):
+                spec = None
+            if not isinstance(spec, dict):
+                raise ValueError(f"{os.path.join(out, n)} is not in the recording's manifest and holds no taljax "
+                                 f"spec (not recorded by taljax simulate): record into another --out")
+            entry = {"file": n, "spec": spec}
+        found[n[:-len(".mcap")]] = entry
+    return found
+
+
+def _check_bags(out: str, specs: Sequence[BagSpec], found: dict[str, dict]) -> None:
+    """Raise ValueError if a bag in ``out`` (``found``: :func:`_existing_bags`) has the name
+    of one of ``specs`` but was recorded with another spec; it names the bag and the fields."""
+    defaults = _spec_defaults()
+    for s in specs:
+        if s.name not in found:
+            continue
+        diff = _spec_differences(found[s.name]["spec"], _spec_data(s), defaults)
+        if diff:
+            shown = diff[:3]
+            more = f" (and {len(diff) - 3} more)" if len(diff) > 3 else ""
+            was = ", ".join(f"{k} {json.dumps(o)}" for k, o, _ in shown)
+            now = ", ".join(f"{k} {json.dumps(v)}" for k, _, v in shown)
+            raise ValueError(f"{os.path.join(out, found[s.name]['file'])} was recorded with {was}; this run's "
+                             f"{s.name} has {now}{more}: record into another --out")
+
+
+def check_out_dir(out: str, specs: Sequence[BagSpec] = ()) -> str:
+    """Before anything is written: create ``out`` if needed, make sure we can write there
+    and that it holds nothing but a taljax recording whose bags of the names of ``specs``
+    were recorded with those specs. Returns its absolute path; raises OSError (cannot
+    create or write) or ValueError (what it holds) with a one-line reason."""
     out = os.path.abspath(out)
     if os.path.exists(out) and not os.path.isdir(out):
         raise OSError(f"--out {out} exists and is not a directory")
+    if os.path.isdir(out):
+        try:
+            _check_bags(out, specs, _existing_bags(out))
+        except PermissionError as e:
+            raise OSError(f"--out {out} is not readable ({e.strerror})") from None
     try:
         os.makedirs(out, exist_ok=True)
     except OSError as e:
@@ -228,13 +340,18 @@ def _valid_bag(path: str) -> bool:
 
 
 def record(specs: list[BagSpec], out: str, jobs: int | None = None, show_progress: bool = True) -> dict:
-    """Record all ``specs`` into ``out`` with ``jobs`` processes; returns the manifest."""
+    """Record all ``specs`` into ``out`` with ``jobs`` processes; returns the manifest.
+
+    ``out`` (checked first, :func:`check_out_dir`) is new, empty or holds a recording: its
+    bags are kept, those of ``specs`` already there (same spec) are not recorded again, and
+    the manifest lists every bag in ``out``; its ``last_run`` describes this run only."""
     from tqdm import tqdm
 
-    out = check_out_dir(out)
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
         raise ValueError("bag names must be unique")
+    out = check_out_dir(out, specs)
+    found = _existing_bags(out)
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(specs)))
     paths = {s.name: os.path.join(out, s.name + ".mcap") for s in specs}
     todo = [s for s in specs if not (os.path.exists(paths[s.name]) and _valid_bag(paths[s.name]))]
@@ -247,7 +364,7 @@ def record(specs: list[BagSpec], out: str, jobs: int | None = None, show_progres
         _run_pool(todo, paths, jobs, results, bar, show_progress)
     finally:  # also on interruption: the finished bags keep their statistics
         bar.close()
-        manifest = _write_manifest(out, specs, todo, results, time.perf_counter() - t0, jobs)
+        manifest = _write_manifest(out, specs, found, todo, results, time.perf_counter() - t0, jobs)
     return manifest
 
 
@@ -294,34 +411,36 @@ def _run_pool(todo, paths, jobs, results, bar, show_progress):
             manager.shutdown()
 
 
-def _write_manifest(out, specs, todo, results, wall, jobs) -> dict:
-    """``manifest.json``: every finished bag with its spec and statistics (atomic write)."""
-    old = _read_manifest(out)
-    manifest = {"format": "taljax-recording/1", "bags": []}
+def _write_manifest(out, specs, found, todo, results, wall, jobs) -> dict:
+    """``manifest.json`` (atomic write): every bag in ``out`` with its spec and statistics,
+    those found before (``found``, in their order) and then this run's (``specs``).
+
+    ``total_sim_s``: driving in all listed bags. ``last_run``: this run only, ``planned``
+    (this run's bags), ``recorded`` (files recorded now; ``recorded_sim_s`` their driving),
+    ``already_present`` (this run's bags found recorded and kept), ``complete`` (all of
+    this run's bags exist)."""
+    def present(name):
+        return os.path.exists(os.path.join(out, name + ".mcap"))
+
+    entries = {name: dict(e) for name, e in found.items() if present(name)}
     for s in specs:
-        path = os.path.join(out, s.name + ".mcap")
-        if not os.path.exists(path):
+        if not present(s.name):
             continue
-        entry = {"file": s.name + ".mcap", "spec": s.to_json()}
+        entry = entries.setdefault(s.name, {"file": s.name + ".mcap"})
+        entry["spec"] = _spec_data(s)
         if s.name in results:
             entry["stats"] = results[s.name]
-        elif "stats" in old.get(s.name, {}):
-            entry["stats"] = old[s.name]["stats"]
-        manifest["bags"].append(entry)
-    sim_s = sum(s.duration_s for s in todo if s.name in results)
-    manifest["last_run"] = {"jobs": jobs, "wall_s": round(wall, 3), "recorded_sim_s": sim_s,
+    recorded = [s for s in todo if s.name in results]
+    sim_s = sum(s.duration_s for s in recorded)
+    manifest = {"format": FORMAT, "bags": list(entries.values()),
+                "total_sim_s": round(sum(float(e["spec"].get("duration_s", 0.0)) for e in entries.values()), 6)}
+    manifest["last_run"] = {"jobs": jobs, "wall_s": round(wall, 3), "planned": len(specs),
+                            "recorded": [s.name + ".mcap" for s in recorded], "recorded_sim_s": sim_s,
+                            "already_present": len(specs) - len(todo),
                             "real_time_factor": round(sim_s / wall, 2) if sim_s and wall > 0 else None,
-                            "complete": all(os.path.exists(os.path.join(out, s.name + ".mcap")) for s in specs)}
+                            "complete": all(present(s.name) for s in specs)}
     tmp = os.path.join(out, ".manifest.json.partial")
     with open(tmp, "w") as f:
         json.dump(manifest, f, indent=1, sort_keys=True)
     os.replace(tmp, os.path.join(out, "manifest.json"))
     return manifest
-
-
-def _read_manifest(out: str) -> dict:
-    try:
-        with open(os.path.join(out, "manifest.json")) as f:
-            return {os.path.splitext(b["file"])[0]: b for b in json.load(f)["bags"]}
-    except (OSError, ValueError, KeyError):
-        return {}

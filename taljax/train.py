@@ -37,6 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from taljax import checkpoint as ckpt
 from taljax import geometry, optim
+from taljax._fs import atomic_file
 from taljax.dataset import Dataset, DatasetView, pad_rows
 from taljax.models import base, tal
 
@@ -78,6 +79,12 @@ class TrainConfig:
     kd_loss: str = "huber"
     # Stage 2 only: 1 = the paper's one-step loss; K > 1 = K-step open-loop rollouts.
     rollout_steps: int = 1
+    # Steps between the checkpoints inside an epoch (the exact resume state, no test
+    # evaluation; that stays at epoch ends), so an interrupt loses at most this many steps.
+    # A save of the fast preset costs ~20 ms (stage 1, 9 MiB) / ~10 ms (stage 2, 6 MiB) on
+    # a 2-core CPU; at 200 steps that is one save per ~66 s of stage 1 (330 ms steps) and
+    # per ~3 s of stage 2 (15 ms steps): under 0.5 % of the training time either way.
+    checkpoint_every: int = 200
 
     def validate(self, n_devices: int) -> None:
         if self.stage not in STAGES:
@@ -90,6 +97,8 @@ class TrainConfig:
             raise TrainError(f"unknown stage-2 loss {self.kd_loss!r}; choose huber or mse")
         if self.epochs < 1 or (self.max_steps is not None and self.max_steps < 1):
             raise TrainError("epochs and max steps must be >= 1")
+        if self.checkpoint_every < 1:
+            raise TrainError(f"checkpoint every must be >= 1 steps, got {self.checkpoint_every}")
         per = self.maps_per_batch if self.stage == "tal" else self.batch_size
         if per % n_devices:
             raise TrainError(f"batch of {per} does not split over {n_devices} devices")
@@ -386,6 +395,215 @@ def evaluate_rollout(model, variables, z_all, ds: Dataset, k: int, split: str = 
 
 
 # ---------------------------------------------------------------------------------------
+# Where a run is written: one rule for every training command
+#
+# A run directory holds a run's files only: ``checkpoint.msgpack``, ``metrics.json`` and
+# their temporary ``.<name>.*.partial`` files (:func:`taljax._fs.atomic_file`). Training
+# never replaces a run unless asked (``overwrite``), never replaces anything but a run,
+# and never writes where its own inputs are.
+
+CHECKPOINT = "checkpoint.msgpack"
+METRICS = "metrics.json"
+RUN_FILES = (CHECKPOINT, METRICS)
+# Settings a resume may change: where to stop and how often to save (neither changes a step).
+RESUME_MAY_CHANGE = ("max_steps", "checkpoint_every")
+
+
+def _is_run_file(name: str) -> bool:
+    return name in RUN_FILES or any(name.startswith(f".{f}.") and name.endswith(".partial") for f in RUN_FILES)
+
+
+def _real(path: str) -> str:
+    return os.path.realpath(os.fspath(path))
+
+
+def _within(path: str, root: str) -> bool:
+    """Whether ``path`` is ``root`` or lies under it (real paths: links resolved)."""
+    p, r = _real(path), _real(root)
+    return p == r or os.path.commonpath([p, r]) == r
+
+
+def _checkpoint_file(run: str) -> str:
+    """The checkpoint a run argument names: a run directory's ``checkpoint.msgpack``, or the file."""
+    return os.path.join(run, CHECKPOINT) if os.path.isdir(run) else run
+
+
+def _run_summary(out: str) -> str:
+    """"checkpoint.msgpack, 120 steps": which run files ``out`` holds and how far the run got."""
+    held = [f for f in RUN_FILES if os.path.lexists(os.path.join(out, f))]
+    steps = None
+    try:
+        steps = ckpt.read_meta(os.path.join(out, CHECKPOINT)).get("steps")
+    except ckpt.CheckpointError:
+        try:
+            with open(os.path.join(out, METRICS)) as f:
+                steps = json.load(f).get("steps")
+        except (OSError, ValueError, AttributeError):
+            pass
+    return ", ".join(held) + (f", {steps} steps" if isinstance(steps, int) else "")
+
+
+def check_output(out: str, inputs: tuple[tuple[str, str, str], ...] = (), data: str | None = None,
+                 resume: bool = False, overwrite: bool = False, resumable: bool = True) -> None:
+    """Refuse (:class:`TrainError`) an output directory that training must not write; writes nothing.
+
+    ``inputs``: the runs a call starts from, ``(flag, path, noun)`` (a run directory or a
+    checkpoint file, e.g. ``("--tal", "runs/tal1", "stage-1 run")``); ``data``: its data
+    set. Refused, in this order and even with ``overwrite``: ``out`` that is such a run's
+    directory or contains its checkpoint, or is or contains the data set; ``out`` that
+    exists and is not a directory, or cannot be made (a file above it). Then, with
+    ``resume``: ``out`` without a checkpoint; without: ``out`` that holds a run (a
+    checkpoint or metrics), unless ``overwrite``; with ``overwrite``: ``out`` that holds
+    anything but a run's files (only a run is replaced, so no ``--out ~ --overwrite`` can
+    destroy anything). ``resumable``: whether the command can resume (the remedy named).
+    """
+    for flag, path, noun in inputs:
+        if path is None:
+            continue
+        ck = _checkpoint_file(path)
+        if os.path.isdir(path) and _real(path) == _real(out):
+            raise TrainError(f"--out {out} is the {noun} {flag} {path}; {_elsewhere(flag)}")
+        if os.path.lexists(ck) and _within(ck, out):
+            how = "is" if _real(ck) == _real(out) else "contains"
+            raise TrainError(f"--out {out} {how} the {noun} {flag} {path}; {_elsewhere(flag)}")
+    if data is not None and os.path.lexists(data) and _within(data, out):
+        how = "is" if _real(data) == _real(out) else "contains"
+        raise TrainError(f"--out {out} {how} the data set --data {data}; write the run elsewhere")
+    if os.path.lexists(out) and not os.path.isdir(out):
+        raise TrainError(f"--out {out} exists and is not a directory")
+    up = os.path.dirname(os.path.abspath(out))
+    while not os.path.lexists(up):
+        up = os.path.dirname(up)
+    if not os.path.isdir(up):                        # fail now, not when the first checkpoint is due
+        raise TrainError(f"cannot create --out {out}: {up} is not a directory")
+    if resume:
+        if not os.path.isfile(os.path.join(out, CHECKPOINT)):
+            raise TrainError(f"--resume: no checkpoint in {out}")
+        return
+    if not os.path.isdir(out):
+        return
+    if any(os.path.lexists(os.path.join(out, f)) for f in RUN_FILES) and not overwrite:
+        remedy = "use --resume to continue it or --overwrite to replace it" if resumable else \
+            "use --overwrite to replace it"
+        raise TrainError(f"{out} already holds a run ({_run_summary(out)}); {remedy}")
+    if overwrite:
+        others = sorted(n for n in os.listdir(out) if not _is_run_file(n))
+        if others:
+            listed = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+            raise TrainError(f"--overwrite: {out} holds other files than a run's ({listed}); "
+                             f"only a run directory is replaced")
+
+
+def _elsewhere(flag: str) -> str:
+    return "write stage 2 elsewhere" if flag == "--tal" else "write the new run elsewhere"
+
+
+def _make_out(out: str) -> None:
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        raise TrainError(f"cannot create --out {out}: {e.strerror or e}") from None
+
+
+def _file_id(path: str) -> tuple[int, int] | None:
+    """``(device, inode)`` of a file, or None: a checkpoint renamed into place has a new one."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _clear_stale(out: str) -> None:
+    """Remove what is left of the run ``out`` held before this call's first checkpoint: its
+    metrics (they describe other weights now) and temporary files of a killed writer."""
+    for name in os.listdir(out):
+        if name == METRICS or (_is_run_file(name) and name.endswith(".partial")):
+            try:
+                os.unlink(os.path.join(out, name))
+            except FileNotFoundError:
+                pass
+
+
+def _write_metrics(out: str, result: dict) -> None:
+    with atomic_file(os.path.join(out, METRICS), "w") as f:
+        json.dump(result, f, indent=1)
+
+
+def recorded_config(out: str) -> TrainConfig:
+    """The settings the run in ``out`` was trained with (its checkpoint's ``train_config``).
+
+    For a resume that names only what it changes (where to stop, how often to save):
+    ``dataclasses.replace(recorded_config(out), max_steps=...)``; a resume with other
+    settings is refused by :func:`train`.
+    """
+    path = os.path.join(out, CHECKPOINT)
+    if not os.path.isfile(path):
+        raise TrainError(f"--resume: no checkpoint in {out}")
+    try:
+        saved = ckpt.read_meta(path).get("train_config")
+    except ckpt.CheckpointError as e:
+        raise TrainError(str(e)) from None
+    if not isinstance(saved, dict):
+        raise TrainError(f"{path}: not a resumable checkpoint (no training settings)")
+    return _config_of(saved)
+
+
+def _config_of(saved: dict) -> TrainConfig:
+    # Fields a newer taljax recorded and this one lacks are dropped; fields an older one did
+    # not record take their defaults.
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in saved.items() if k in names})
+
+
+def _short(key: str, v) -> str:
+    if key.endswith("sources") and isinstance(v, list):  # sha256 digests: their first 8 hex digits
+        return "[" + ", ".join(str(h)[:8] for h in v[:3]) + (f", +{len(v) - 3}" if len(v) > 3 else "") + "]"
+    return repr(v) if isinstance(v, str) and key in ("stage", "kd_loss", "preset") else str(v)
+
+
+def resume_differences(meta: dict, cfg: TrainConfig, provenance: dict, preset: str | None = None,
+                       run_preset: str | None = None, tal_run: str | None = None) -> list[tuple[str, Any, Any]]:
+    """``[(setting, recorded, asked)]`` where a resume asks other than the run had (its
+    checkpoint's ``meta``, and ``run_preset`` its model's preset): every :class:`TrainConfig`
+    field but :data:`RESUME_MAY_CHANGE`, the data (path, sources' sha256, split sizes),
+    ``preset`` (stage 1) and the stage-1 checkpoint ``tal_run``, where given and recorded."""
+    rec = _config_of(meta.get("train_config") or {})
+    diff = [(f.name, getattr(rec, f.name), getattr(cfg, f.name)) for f in dataclasses.fields(TrainConfig)
+            if f.name not in RESUME_MAY_CHANGE and getattr(rec, f.name) != getattr(cfg, f.name)]
+    if preset is not None and run_preset is not None and preset != run_preset:
+        diff.append(("preset", run_preset, preset))
+    if tal_run is not None and meta.get("tal_run") is not None and \
+            _real(meta["tal_run"]) != _real(_checkpoint_file(tal_run)):
+        diff.append(("tal", meta["tal_run"], _real(_checkpoint_file(tal_run))))
+    rec_p = meta.get("provenance") or {}
+    for k, v in provenance.items():
+        if k not in rec_p:
+            continue
+        same = _real(rec_p[k]) == _real(v) if k == "data" else rec_p[k] == v
+        if not same:
+            diff.append(("data" if k == "data" else f"data {k}", rec_p[k], v))
+    return diff
+
+
+def _stored_result(out: str, ck_path: str, meta: dict, key: str, preset: str, n_dev: int) -> dict:
+    """The metrics of the finished run in ``out``: its ``metrics.json`` (left as it is), or,
+    where that is missing or from another step (an interrupt between the last checkpoint and
+    the metrics), the same rebuilt from the checkpoint and written."""
+    try:
+        with open(os.path.join(out, METRICS)) as f:
+            r = json.load(f)
+    except (OSError, ValueError):
+        r = None
+    if not isinstance(r, dict) or r.get("steps") != meta.get("steps"):
+        r = {"checkpoint": ck_path, "stage": meta["stage"], "preset": preset, "steps": meta["steps"],
+             "devices": meta.get("devices", n_dev), "test": {key: meta[key]} if key in meta else {},
+             "history": meta.get("history", [])}
+        _write_metrics(out, r)
+    return {**r, "already_complete": True}
+
+
+# ---------------------------------------------------------------------------------------
 # The training loop
 
 def _mesh(devices: int | None = None):
@@ -396,49 +614,89 @@ def _mesh(devices: int | None = None):
     return Mesh(np.array(avail[:n]), ("data",))
 
 
-def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run: str | None = None,
+def _step_config(cfg: TrainConfig) -> TrainConfig:
+    # Where to stop and how often to save do not change a step: one compilation of
+    # train_step for a cut run, its resume and an uninterrupted run.
+    return dataclasses.replace(cfg, max_steps=None, checkpoint_every=TrainConfig.checkpoint_every)
+
+
+def train(data: str, out: str, stage: str = "tal", preset: str | None = None, tal_run: str | None = None,
           cfg: TrainConfig | None = None, resume: bool = False, show_progress: bool = True,
-          devices: int | None = None, init: str | None = None) -> dict:
+          devices: int | None = None, init: str | None = None, overwrite: bool = False) -> dict:
     """Train one stage; writes ``out/checkpoint.msgpack`` and ``out/metrics.json``; returns the metrics.
 
     Stage ``kd`` starts from the stage-1 checkpoint in ``tal_run`` (from a stage-2 one, its
-    heads too: fine-tuning). Stage ``tal`` starts from fresh weights, or with ``init`` (a
-    TAL run or checkpoint) from that model's weights, preset and normalisation, with a
-    fresh optimiser and schedule: more training of a finished run. ``devices``: train on
-    the first N of ``jax.devices()`` (default: all of them).
+    heads too: fine-tuning). Stage ``tal`` starts from fresh weights of ``preset`` (default
+    "fast"), or with ``init`` (a TAL run or checkpoint) from that model's weights, preset and
+    normalisation, with a fresh optimiser and schedule: more training of a finished run.
+    ``devices``: train on the first N of ``jax.devices()`` (default: all of them).
+
+    Outputs (:func:`check_output`): ``out`` must not be or contain an input (``tal_run``,
+    ``init``, ``data``), and must not already hold a run, unless ``resume`` (continue it)
+    or ``overwrite`` (replace it; only a directory of a run's files is replaced). With
+    ``overwrite`` the old run's files stay as they were until this run writes its first
+    checkpoint (an interrupt or a NaN before then leaves the old run intact); that first
+    checkpoint replaces the old one and removes the old metrics.
+
+    Checkpoints, each with the exact resume state, are written every
+    ``cfg.checkpoint_every`` steps inside an epoch and at each epoch end (the latter with
+    the test evaluation); ``metrics.json`` when the run ends. An interrupt
+    (``KeyboardInterrupt``) propagates and leaves the last complete checkpoint and no
+    temporary files; ``resume`` continues from that checkpoint and ends bitwise as a run
+    that never stopped.
+
+    ``resume`` continues the run in ``out`` with the settings it was trained with:
+    ``cfg=None`` takes them (to the end of the schedule), a given ``cfg`` must equal them in
+    every field but ``max_steps`` and ``checkpoint_every``, and ``data``, ``preset`` (stage
+    1, if given) and ``tal_run`` (stage 2, if given and recorded) must be the run's; else a
+    :class:`TrainError` lists what differs. A run already at its last step is left as it
+    is (no file written) and its metrics returned with ``"already_complete": True``.
     """
     from tqdm import tqdm
 
-    cfg = cfg or TrainConfig(stage=stage)
+    if init is not None and (stage != "tal" or resume):
+        raise TrainError("init starts a new stage-1 run; stage kd starts from --tal, and --resume from --out")
+    if resume and overwrite:
+        raise TrainError("--resume continues the run in --out and --overwrite replaces it; choose one")
+    tal_noun = "stage-1 run"
+    if stage == "kd" and tal_run is not None:
+        try:
+            tal_noun = "stage-2 run" if ckpt.read_meta(tal_run).get("stage") == "kd" else tal_noun
+        except ckpt.CheckpointError:
+            pass                                     # reported when it is loaded
+    check_output(out, (("--tal", tal_run if stage == "kd" else None, tal_noun), ("--init", init, "run")),
+                 data, resume=resume, overwrite=overwrite)
+    if cfg is None:
+        cfg = dataclasses.replace(recorded_config(out), max_steps=None) if resume else TrainConfig(stage=stage)
     cfg = dataclasses.replace(cfg, stage=stage)
     mesh = _mesh(devices)
     n_dev = mesh.devices.size
     cfg.validate(n_dev)
-    if init is not None and (stage != "tal" or resume):
-        raise TrainError("init starts a new stage-1 run; stage kd starts from --tal, and --resume from --out")
     ds = Dataset.load(data)
-    os.makedirs(out, exist_ok=True)
-    ck_path = os.path.join(out, "checkpoint.msgpack")
+    ck_path = os.path.join(out, CHECKPOINT)
     provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
                   "transitions_train": len(ds.train), "patches_train": int(len(ds.train.patches))}
+    key = "stage1" if stage == "tal" else "stage2"  # the test metrics' entry
 
     if resume:
-        if not os.path.exists(ck_path):
-            raise TrainError(f"--resume: no checkpoint in {out}")
         start = ckpt.load(ck_path, model="tal")
         config, variables, meta = start.config, start.variables, start.meta
         if meta.get("stage") != stage or start.train_state is None:
             raise TrainError(f"{ck_path}: not a resumable stage-{stage} checkpoint")
-        # Continue with the run's own settings; only where to stop may change.
-        saved = {k: v for k, v in meta["train_config"].items() if k != "max_steps"}
-        cfg = TrainConfig(**saved, max_steps=cfg.max_steps)
+        diff = resume_differences(meta, cfg, provenance, preset if stage == "tal" else None, config.preset,
+                                  tal_run if stage == "kd" else None)
+        if diff:
+            raise TrainError(f"--resume: {out} was trained with "
+                             + ", ".join(f"{k}={_short(k, a)}" for k, a, _ in diff) + "; this call asks "
+                             + ", ".join(f"{k}={_short(k, b)}" for k, _, b in diff))
     elif stage == "kd":
         if tal_run is None:
             raise TrainError("stage kd needs the stage-1 run (--tal RUN)")
         start = ckpt.load(tal_run, model="tal")
         if start.meta.get("stage") not in ("tal", "kd"):
             raise TrainError(f"{tal_run}: not a trained TAL checkpoint")
-        config, variables, meta = start.config, start.variables, {"stage1": start.meta.get("stage1")}
+        config, variables = start.config, start.variables
+        meta = {"stage1": start.meta.get("stage1"), "tal_run": _real(_checkpoint_file(tal_run))}
         # Stage 2's output normalisation comes from its own training data; the map scale
         # stays the one the frozen encoder was trained with.
         variables = {**variables, "norm": {**tal.norm_from_stats(ds.stats), **residual_stats(ds.train),
@@ -450,7 +708,7 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
                          "steps": start.meta.get("steps")}}
     else:
         n = ds.config.map_cells
-        config = tal.preset(preset, map_cells=n, map_length=ds.config.map_length,
+        config = tal.preset(preset or "fast", map_cells=n, map_length=ds.config.map_length,
                             patch_shape=tuple(ds.manifest["patch_geometry"]["shape"]))
         variables = tal.TAL(config).init(jax.random.PRNGKey(cfg.seed))
         variables["norm"] = tal.norm_from_stats(ds.stats)
@@ -466,19 +724,14 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
     frozen = {"params": {k: v for k, v in variables["params"].items() if k not in trained},
               "batch_stats": variables["batch_stats"], "norm": variables["norm"]}
 
+    starts = None
     if stage == "tal":
         groups = patch_groups(ds.train)
-        per_epoch = len(groups) // cfg.maps_per_batch
-        n_items = len(groups)
-        z_all = jnp.zeros((1,))
-        mean_patch = mean_train_patch(ds)
+        n_items, per_item = len(groups), cfg.maps_per_batch
     else:
         starts = ds.train.sequence_starts(cfg.rollout_steps) if cfg.rollout_steps > 1 else None
-        n_items = len(ds.train) if starts is None else len(starts)
-        per_epoch = n_items // cfg.batch_size
-        heights = ds.arrays["map_heights"]
-        z_all = jnp.concatenate([embed_maps(model, variables, jnp.asarray(np.asarray(heights[k:k + 256])))
-                                 for k in range(0, len(heights), 256)])
+        n_items, per_item = (len(ds.train) if starts is None else len(starts)), cfg.batch_size
+    per_epoch = n_items // per_item
     if per_epoch < 1:
         raise TrainError(f"the train split is smaller than one batch ({n_items} items)")
     # The schedule spans the configured epochs; --max-steps only stops early, so a run cut
@@ -495,26 +748,53 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
                                                          jax.tree_util.tree_map(jnp.asarray, ts["nu"])),
                            frozen["batch_stats"])
         step0, history = int(ts["count"]), meta.get("history", [])
+        if step0 > total:
+            raise TrainError(f"--resume: {out} is at step {step0}, past this call's last step {total} "
+                             f"(--max-steps {cfg.max_steps})")
+        if step0 == total:                           # nothing to train: leave every file as it is
+            return _stored_result(out, ck_path, meta, key, config.preset, n_dev)
+        # This run's test metrics of its last epoch end describe older weights than the
+        # checkpoints to come inside an epoch; epoch ends write them anew.
+        meta = {k: v for k, v in meta.items() if k != key}
+
+    if stage == "tal":
+        z_all = jnp.zeros((1,))
+        mean_patch = mean_train_patch(ds)
+    else:
+        heights = ds.arrays["map_heights"]
+        z_all = jnp.concatenate([embed_maps(model, variables, jnp.asarray(np.asarray(heights[k:k + 256])))
+                                 for k in range(0, len(heights), 256)])
     repl = NamedSharding(mesh, PartitionSpec())
     shard = NamedSharding(mesh, PartitionSpec("data"))
     state = jax.device_put(state, repl)
     frozen = jax.device_put(frozen, repl)
     z_all = jax.device_put(z_all, repl)
+    step_cfg = _step_config(cfg)
+    _make_out(out)
+    wrote = False                                    # has this call written a checkpoint?
 
     def save(step, metrics_now):
+        nonlocal wrote
         v = {"params": {**jax.device_get(frozen["params"]), **jax.device_get(state.params)},
              "batch_stats": jax.device_get(state.batch_stats), "norm": jax.device_get(frozen["norm"])}
         m = {**meta, "stage": stage, "provenance": provenance, "train_config": dataclasses.asdict(cfg),
-             "history": history, "steps": step, **metrics_now}
+             "devices": n_dev, "history": history, "steps": step, **metrics_now}
         ts = {"count": np.asarray(state.opt.count), "mu": jax.device_get(state.opt.mu),
               "nu": jax.device_get(state.opt.nu)}
-        ckpt.save(ck_path, config, v, m, ts)
-        return v, m
+        before = _file_id(ck_path)
+        try:
+            ckpt.save(ck_path, config, v, m, ts)
+        finally:
+            # Once this call's first checkpoint is in place (even if an interrupt came just
+            # after the rename), the old metrics (of the run overwritten, or of this run's
+            # last call) describe other weights: they go, before the interrupt propagates.
+            if not wrote and _file_id(ck_path) != before:
+                _clear_stale(out)
+                wrote = True
 
     bar = tqdm(total=total, initial=step0, unit="step", desc=f"stage {stage} ({config.preset})",
                disable=not show_progress, dynamic_ncols=True)
     step, t_last, seen = step0, time.perf_counter(), 0
-    per_item = cfg.maps_per_batch if stage == "tal" else cfg.batch_size
     metrics_now: dict = {}
     try:
         while step < total:
@@ -531,12 +811,11 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
                 else:
                     host = stage2_batch(ds.train, ds.train.transitions[sel], frozen["norm"])
                 batch = jax.device_put(host, shard)
-                state, m = train_step(state, frozen, batch, z_all, model, cfg, schedule_len)
+                state, m = train_step(state, frozen, batch, z_all, model, step_cfg, schedule_len)
                 loss = float(m["loss"])
                 if not math.isfinite(loss):
-                    raise NonFiniteLoss(f"loss became {loss} at step {step + 1}; stopped, the last good "
-                                     f"checkpoint is kept in {ck_path}" if os.path.exists(ck_path) else
-                                     f"loss became {loss} at step {step + 1}; stopped before any checkpoint")
+                    raise NonFiniteLoss(_nonfinite(loss, step + 1, ck_path if wrote or resume else None,
+                                                   out if overwrite else None))
                 step += 1
                 seen += per_item
                 now = time.perf_counter()
@@ -544,6 +823,9 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
                     bar.set_postfix(loss=f"{loss:.4f}", items_per_s=f"{seen / (now - t_last):.0f}")
                     t_last, seen = now, 0
                 bar.update()
+                # Inside an epoch: the resume state only (the epoch end below evaluates).
+                if step % cfg.checkpoint_every == 0 and b + 1 < per_epoch and step < total:
+                    save(step, {})
             # End of an epoch (or of the run): evaluate on the test split and checkpoint.
             v = {"params": {**frozen["params"], **state.params}, "batch_stats": state.batch_stats,
                  "norm": frozen["norm"]}
@@ -554,15 +836,22 @@ def train(data: str, out: str, stage: str = "tal", preset: str = "fast", tal_run
                 if cfg.rollout_steps > 1:
                     ev["rollout"] = evaluate_rollout(model, v, z_all, ds, cfg.rollout_steps)
             history.append({"step": step, "epoch": step / per_epoch, "train_loss": loss, "test": ev})
-            metrics_now = {("stage1" if stage == "tal" else "stage2"): ev}
+            metrics_now = {key: ev}
             save(step, metrics_now)
     finally:
         bar.close()
     result = {"checkpoint": ck_path, "stage": stage, "preset": config.preset, "steps": step,
               "devices": n_dev, "test": metrics_now, "history": history}
-    with open(os.path.join(out, "metrics.json"), "w") as f:
-        json.dump(result, f, indent=1)
+    _write_metrics(out, result)
     return result
+
+
+def _nonfinite(loss: float, step: int, kept: str | None, old_run: str | None) -> str:
+    if kept is not None:
+        return f"loss became {loss} at step {step}; stopped, the last good checkpoint is kept in {kept}"
+    if old_run is not None and any(os.path.lexists(os.path.join(old_run, f)) for f in RUN_FILES):
+        return f"loss became {loss} at step {step}; stopped before any checkpoint, {old_run} still holds the old run"
+    return f"loss became {loss} at step {step}; stopped before any checkpoint"
 
 
 # ---------------------------------------------------------------------------------------
@@ -681,14 +970,18 @@ def _baseline_arrays(model, inp: dict, norm) -> dict[str, np.ndarray]:
 
 
 def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = None,
-                   show_progress: bool = True) -> dict:
+                   show_progress: bool = True, overwrite: bool = False) -> dict:
     """Fit the WMVCT model (``kind="wmvct"``) or train the explicit-patch model (``"explicit"``).
 
     WMVCT: Ackermann gains by least squares and the ride height as the mean of z above the
     map (closed form, :func:`taljax.models.wmvct.fit_ackermann`), then the attitude MLP on
     (patch at the next pose -> its roll and pitch), MSE. Explicit-patch: the map branch and
     heads on TAL's residual targets, Huber, as TAL's stage 2. Writes ``out/checkpoint.msgpack``
-    and ``out/metrics.json`` (test one-step MAE per DoF); returns the metrics.
+    and ``out/metrics.json`` (test one-step MAE per DoF) when training ends; returns the metrics.
+
+    Outputs as :func:`train` (:func:`check_output`; there is no resume): ``out`` must not be
+    or contain ``data`` nor hold a run unless ``overwrite``, which replaces only a run
+    directory, and leaves the old run as it was until the new checkpoint is written.
     """
     from tqdm import tqdm
 
@@ -699,6 +992,7 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
         raise TrainError(f"unknown baseline {kind!r}; choose from {', '.join(BASELINES)}")
     cfg = cfg or BaselineConfig()
     cfg.validate()
+    check_output(out, data=data, overwrite=overwrite, resumable=False)
     ds = Dataset.load(data)
     dc = ds.config
     shape = tuple(ds.manifest["patch_geometry"]["shape"])
@@ -738,6 +1032,7 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
     opt = optim.adam_init(params)
     fixed = {k: v for k, v in variables.items() if k != "params"}
     loss = float("nan")
+    _make_out(out)                                   # before training: a bad --out fails now, not after it
     with tqdm(total=total, unit="step", desc=f"train {kind}", disable=not show_progress, dynamic_ncols=True) as bar:
         for epoch in range(cfg.epochs):
             order = epoch_order(n, cfg.seed, epoch)
@@ -760,14 +1055,17 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
         pred, true = evaluation.one_step(model, variables, ds.test)
         err = evaluation.pose_errors(pred, true)
         ev = {"transitions": int(len(err)), "mae": {d: float(err[:, i].mean()) for i, d in enumerate(DOFS)}}
-    os.makedirs(out, exist_ok=True)
-    ck_path = os.path.join(out, "checkpoint.msgpack")
+    ck_path = os.path.join(out, CHECKPOINT)
     provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
                   "transitions_train": len(ds.train)}
     meta.update({"provenance": provenance, "train_config": dataclasses.asdict(cfg), "steps": total,
                  "final_train_loss": loss, "test": ev})
-    ckpt.save(ck_path, config, jax.device_get(variables), meta)
+    before = _file_id(ck_path)
+    try:
+        ckpt.save(ck_path, config, jax.device_get(variables), meta)
+    finally:
+        if _file_id(ck_path) != before:              # an overwritten run's metrics are not this one's
+            _clear_stale(out)
     result = {"checkpoint": ck_path, "stage": kind, "steps": total, "test": ev}
-    with open(os.path.join(out, "metrics.json"), "w") as f:
-        json.dump(result, f, indent=1)
+    _write_metrics(out, result)
     return result

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from taljax import geometry
+from taljax import _interrupt, geometry
 from taljax.sim.vehicle import VehicleParams
 from taljax.terrain import Terrain
 
@@ -62,6 +62,43 @@ def terrain_mesh(terrain: Terrain, max_cells: int = 60_000) -> tuple[np.ndarray,
     return verts, faces, verts[faces, 2].mean(axis=1)
 
 
+class ViewerError(Exception):
+    """The view cannot be served (no port can be bound)."""
+
+
+PORT_TRIES = 100   # a busy port moves on to the next, this many at most
+
+
+def free_port(host: str, port: int, tries: int = PORT_TRIES) -> int:
+    """The first port from ``port`` on that ``host`` can bind (a busy one moves on, as
+    viser does, but within ``tries`` ports). Raises :class:`ViewerError` with the reason
+    at once where viser would retry forever: a port outside 1-65535, a port the process
+    may not bind (below 1024 without the privilege), a host that is not this machine's."""
+    import errno
+    import socket
+
+    if not 1 <= port <= 65535:
+        raise ViewerError(f"port {port} is outside 1-65535")
+    last = None
+    for p in range(port, min(port + tries, 65536)):
+        try:
+            infos = socket.getaddrinfo(host, p, type=socket.SOCK_STREAM)
+        except socket.gaierror as e:
+            raise ViewerError(f"cannot serve on host {host!r} ({e.strerror})") from None
+        family, _, _, _, addr = infos[0]
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(addr)
+                return p
+            except OSError as e:
+                if e.errno != errno.EADDRINUSE:
+                    hint = " (ports below 1024 need privileges)" if e.errno == errno.EACCES and p < 1024 else ""
+                    raise ViewerError(f"cannot bind port {p} on {host}: {e.strerror}{hint}") from None
+                last = e
+    raise ViewerError(f"ports {port}-{min(port + tries, 65536) - 1} on {host} are all busy ({last.strerror})")
+
+
 class Viewer:
     """A viser server with the taljax scene and controls. Thread-safe for one writer."""
 
@@ -69,7 +106,9 @@ class Viewer:
                  controls: bool = True, quiet: bool = False):
         import viser
 
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        # viser moves past a port it cannot bind and, when none binds, waits forever:
+        # find one first (the same rule, bounded, with the reason when there is none).
+        self.server = viser.ViserServer(host=host, port=free_port(host, port), verbose=False)
         self.port = int(self.server.get_port())
         self.host = host
         self.url = f"http://{'localhost' if host in ('0.0.0.0', '127.0.0.1') else host}:{self.port}"
@@ -392,8 +431,8 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
             try:
                 while True:
                     time.sleep(1.0)
-            except KeyboardInterrupt:
-                pass
+            except KeyboardInterrupt:  # the way to end --keep-open: the record is still written
+                _interrupt.acknowledge()
         if own:
             viewer.close()
     return rec
@@ -412,8 +451,8 @@ def _serve(v: Viewer, seconds: float | None) -> None:
         t_end = None if seconds is None else time.time() + seconds
         while t_end is None or time.time() < t_end:
             time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
+    except KeyboardInterrupt:  # serving until Ctrl-C is the normal end
+        _interrupt.acknowledge()
 
 
 def replay_bag(path: str, port: int = 8080, horizon: int = 40, speed: float = 1.0, seconds: float | None = None,
@@ -467,6 +506,6 @@ def replay_bag(path: str, port: int = 8080, horizon: int = 40, speed: float = 1.
                     preds[name] = np.concatenate([pose[i:i + 1, :3], np.asarray(r)[0, :, :3]])
                 v.show_predictions(pose[i:i + horizon + 1, :3], preds)
             time.sleep(max(0.0, 0.1 / speed - (time.perf_counter() - c0)))
-    except KeyboardInterrupt:
-        pass
+    except KeyboardInterrupt:  # replaying until Ctrl-C is the normal end
+        _interrupt.acknowledge()
     return v

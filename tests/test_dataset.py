@@ -425,3 +425,125 @@ def test_real_robot_like_bag(tmp_path):
     expected = ramp.height_at(c[0] + kk[:, None], c[1] + kk[None, :])
     known = a["map_known"][0].astype(bool)
     assert np.allclose(a["map_heights"][0][known], expected[known], atol=RESAMPLE_TOL)
+
+
+# ---------------------------------------------------------------------------------------
+# Where a data set may be written; bags given twice; interrupts
+
+def _tree(d):
+    """{relative path: bytes} of every file under ``d`` (what must survive, byte for byte)."""
+    out = {}
+    for root, _dirs, files in os.walk(d):
+        for f in files:
+            p = os.path.join(root, f)
+            with open(p, "rb") as fh:
+                out[os.path.relpath(p, d)] = fh.read()
+    return out
+
+
+def _no_strays(d):
+    return not [f for f in os.listdir(d) if ".partial-" in f or ".old-" in f]
+
+
+def test_out_that_is_or_holds_an_input_is_refused(tmp_path):
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    _write_synthetic(str(bags / "a.mcap"), duration=2.0)
+    (tmp_path / "link").symlink_to(bags)
+    before = _tree(tmp_path)
+    cases = [([bags], bags, "contains the input"),                  # out == the input folder
+             ([bags / "a.mcap"], bags / "a.mcap", "is the input"),    # out == the input file
+             ([bags], tmp_path, "contains the input"),                # out above the input
+             ([tmp_path / "link"], bags, "contains the input"),       # through a link
+             ([bags / "a.mcap"], tmp_path / "link", "contains the input")]
+    for inputs, out, what in cases:
+        with pytest.raises(D.DatasetError, match=f"^--out {out} {what} .*a.mcap; write the data set elsewhere$"):
+            D.build([str(p) for p in inputs], str(out), overwrite=True, show_progress=False, jobs=1)
+    assert _tree(tmp_path) == before and _no_strays(tmp_path) and _no_strays(bags)
+
+
+def test_overwrite_replaces_only_a_data_set(tmp_path):
+    _write_synthetic(str(tmp_path / "a.mcap"), duration=2.0)
+    _write_synthetic(str(tmp_path / "b.mcap"), duration=3.0)
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "precious.txt").write_text("keep me")
+    (tmp_path / "file").write_text("keep me too")
+    before = _tree(tmp_path)
+    for out, what in [("home", "is not a taljax data set"), ("file", "is a file, not a data set")]:
+        with pytest.raises(D.DatasetError, match=f"^--out {tmp_path / out} {what}.*replaces only a data set"):
+            D.build([str(tmp_path / "a.mcap")], str(tmp_path / out), overwrite=True, show_progress=False, jobs=1)
+    assert _tree(tmp_path) == before and _no_strays(tmp_path)
+    # A data set is replaced, with nothing of the old one left.
+    m1 = D.build([str(tmp_path / "a.mcap")], str(tmp_path / "ds"), show_progress=False, jobs=1)
+    m2 = D.build([str(tmp_path / "b.mcap")], str(tmp_path / "ds"), overwrite=True, show_progress=False, jobs=1)
+    assert D.Dataset.load(str(tmp_path / "ds")).manifest["sources"] == m2["sources"] != m1["sources"]
+    assert m2["split"]["train"]["ticks"] + m2["split"]["test"]["ticks"] > \
+        m1["split"]["train"]["ticks"] + m1["split"]["test"]["ticks"]
+    assert _no_strays(tmp_path)
+
+
+def test_interrupt_leaves_the_old_data_set_as_it_was(tmp_path, monkeypatch):
+    """KeyboardInterrupt while assembling, while renaming the new data set into place, or a
+    Ctrl-C (SIGINT) arriving during the renames: the old data set byte for byte, no temp dirs."""
+    import signal
+
+    _write_synthetic(str(tmp_path / "a.mcap"), duration=2.0)
+    _write_synthetic(str(tmp_path / "b.mcap"), duration=3.0)
+    D.build([str(tmp_path / "a.mcap")], str(tmp_path / "ds"), show_progress=False, jobs=1)
+    before = _tree(tmp_path)
+    real_replace = os.replace
+
+    def interrupt(*_a, **_k):
+        raise KeyboardInterrupt
+
+    def replace_interrupted(src, dst):  # the new data set's rename into place (from .ds.partial-*)
+        if os.path.basename(src).startswith(".ds.partial-"):
+            raise KeyboardInterrupt
+        real_replace(src, dst)
+
+    def replace_signalled(src, dst):    # a Ctrl-C arrives during the first rename
+        signal.raise_signal(signal.SIGINT)
+        real_replace(src, dst)
+
+    for target, fake in [(D, ("_assemble", interrupt)), (D.os, ("replace", replace_interrupted)),
+                         (D.os, ("replace", replace_signalled))]:
+        with monkeypatch.context() as mp_:
+            mp_.setattr(target, *fake)
+            with pytest.raises(KeyboardInterrupt):
+                D.build([str(tmp_path / "b.mcap")], str(tmp_path / "ds"), overwrite=True, show_progress=False,
+                        jobs=1)
+        assert _tree(tmp_path) == before, fake[0]
+        assert sorted(os.listdir(tmp_path)) == ["a.mcap", "b.mcap", "ds"]
+
+
+def test_duplicate_bags_are_read_once(small_recording, tmp_path):
+    """A folder and a file in it, two paths to one file, a copy: each bag read once, the data
+    set exactly the one built from the unique bags, no tick on both sides of the split."""
+    import shutil
+
+    src = small_recording / "bags"
+    bags, copy = tmp_path / "bags", tmp_path / "copy"
+    bags.mkdir()
+    copy.mkdir()
+    for f in ("rocks_s0_000.mcap", "planar_s0_000.mcap"):
+        shutil.copy(src / f, bags / f)
+    shutil.copy(src / "rocks_s0_000.mcap", copy / "again.mcap")
+    cfg = D.DatasetConfig(block_s=10.0)
+    ref = D.build([str(bags)], str(tmp_path / "ref"), cfg=cfg, show_progress=False, jobs=1)
+    m = D.build([str(bags), str(bags / "planar_s0_000.mcap"), str(tmp_path / "." / "bags" / "rocks_s0_000.mcap"),
+                 str(copy)], str(tmp_path / "dup"), cfg=cfg, show_progress=False, jobs=1)
+    kept = {f: str(bags / f) for f in ("rocks_s0_000.mcap", "planar_s0_000.mcap")}
+    assert m["duplicates"] == [
+        {"path": kept["planar_s0_000.mcap"], "same_as": kept["planar_s0_000.mcap"], "reason": "same file"},
+        {"path": kept["rocks_s0_000.mcap"], "same_as": kept["rocks_s0_000.mcap"], "reason": "same file"},
+        {"path": str(copy / "again.mcap"), "same_as": kept["rocks_s0_000.mcap"], "reason": "same content"}]
+    assert ref["duplicates"] == [] and m["sources"] == ref["sources"] and m["split"] == ref["split"]
+    a, b = D.Dataset.load(str(tmp_path / "ref")), D.Dataset.load(str(tmp_path / "dup"))
+    assert a.arrays.keys() == b.arrays.keys()
+    for name in a.arrays:
+        assert np.array_equal(a.arrays[name], b.arrays[name]), name
+    tt = np.asarray(b.arrays["trans_tick"])
+    pose = np.asarray(b.arrays["tick_pose"])
+    train = {tuple(p) for p in pose[np.concatenate([tt[b.train.transitions], tt[b.train.transitions] + 1])]}
+    test = {tuple(p) for p in pose[np.concatenate([tt[b.test.transitions], tt[b.test.transitions] + 1])]}
+    assert test and not train & test

@@ -190,12 +190,102 @@ def test_record_runs_in_parallel_and_resumes(tmp_path):
         assert json.load(f)["bags"][0]["file"] == files[0]
 
 
+@pytest.fixture(scope="module")
+def three_seconds(tmp_path_factory):
+    """A recording of one 3 s planar bag (seed 1): ``DIR/bags``; tests copy it."""
+    d = tmp_path_factory.mktemp("three")
+    specs = record.plan("planar", 0.05, seed=1)
+    record.record(specs, str(d / "bags"), jobs=1, show_progress=False)
+    return specs, d / "bags"
+
+
+def _files(d):
+    return {f: (d / f).read_bytes() for f in sorted(os.listdir(d))}
+
+
+def test_simulate_into_a_data_set_or_other_files_is_refused(three_seconds, tmp_path, capsys):
+    import shutil
+
+    from taljax import dataset as D
+
+    specs, bags = three_seconds
+    D.build([str(bags)], str(tmp_path / "ds"), cfg=D.DatasetConfig(block_s=1.0), show_progress=False, jobs=1)
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "precious.txt").write_text("keep me")
+    shutil.copytree(bags, tmp_path / "bags")
+    (tmp_path / "bags" / "notes.txt").write_text("mine")
+    for out, reason in [("ds", "is a taljax data set, not a recording: record into another --out"),
+                        ("home", "holds precious.txt, which is not part of a taljax recording"),
+                        ("bags", "holds notes.txt, which is not part of a taljax recording")]:
+        before = _files(tmp_path / out)
+        assert cli.main(["simulate", "--terrain", "planar", "--minutes", "0.05", "--seed", "1", "--out",
+                         str(tmp_path / out), "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert f"--out {tmp_path / out} {reason}" in err and "\n" not in err
+        with pytest.raises(ValueError, match=reason.split(":")[0]):
+            record.record(specs, str(tmp_path / out), jobs=1, show_progress=False)
+        assert _files(tmp_path / out) == before                 # manifest bytes and all unchanged
+    D.Dataset.load(str(tmp_path / "ds"))                         # still loads
+
+
+def test_recording_into_a_folder_with_other_bags_adds_to_it(three_seconds, tmp_path):
+    import shutil
+
+    specs1, bags = three_seconds
+    shutil.copytree(bags, tmp_path / "b")
+    with open(tmp_path / "b" / "manifest.json") as f:
+        m1 = json.load(f)
+    specs2 = record.plan("rocks", 0.1, seed=2)
+    m2 = record.record(specs2, str(tmp_path / "b"), jobs=1, show_progress=False)
+    with open(tmp_path / "b" / "manifest.json") as f:
+        assert json.load(f) == m2
+    assert [b["file"] for b in m2["bags"]] == ["planar_s1_000.mcap", "rocks_s2_000.mcap"]
+    assert m2["bags"][0] == m1["bags"][0]                        # spec and statistics kept
+    assert m2["bags"][1]["spec"] == json.loads(json.dumps(specs2[0].to_json()))
+    assert m2["bags"][1]["stats"]["duration_s"] == 6.0
+    assert m2["total_sim_s"] == 9.0 and m1["total_sim_s"] == 3.0
+    run = m2["last_run"]
+    assert (run["planned"], run["recorded"], run["recorded_sim_s"], run["already_present"], run["complete"]) == \
+        (1, ["rocks_s2_000.mcap"], 6.0, 0, True)
+    # Both runs again: nothing recorded, everything listed.
+    m3 = record.record(specs1 + specs2, str(tmp_path / "b"), jobs=1, show_progress=False)
+    assert m3["bags"] == m2["bags"] and m3["total_sim_s"] == 9.0
+    assert (m3["last_run"]["recorded"], m3["last_run"]["recorded_sim_s"], m3["last_run"]["already_present"]) == \
+        ([], 0, 2)
+
+
+def test_same_bag_name_with_another_spec_is_refused(three_seconds, tmp_path):
+    import shutil
+
+    specs, bags = three_seconds
+    shutil.copytree(bags, tmp_path / "b")
+    before = _files(tmp_path / "b")
+    path = tmp_path / "b" / "planar_s1_000.mcap"
+    longer = record.plan("planar", 0.1, seed=1)                  # same name, 6 s instead of 3
+    reseeded = [dataclasses.replace(specs[0], seed=specs[0].seed + 1)]
+    finer = [dataclasses.replace(specs[0], map=MapConfig(resolution=0.03))]
+    for other, was, now in [(longer, "duration_s 3.0", "duration_s 6.0"),
+                            (reseeded, f"seed {specs[0].seed}", f"seed {specs[0].seed + 1}"),
+                            (finer, "map.resolution 0.045", "map.resolution 0.03")]:
+        message = f"^{path} was recorded with {was}; this run's planar_s1_000 has {now}: record into another --out$"
+        with pytest.raises(ValueError, match=message):
+            record.record(other, str(tmp_path / "b"), jobs=1, show_progress=False)
+        assert _files(tmp_path / "b") == before
+    # Without the manifest (a run killed before writing it), the spec stored in the bag decides.
+    os.unlink(tmp_path / "b" / "manifest.json")
+    with pytest.raises(ValueError, match=f"^{path} was recorded with seed"):
+        record.record(reseeded, str(tmp_path / "b"), jobs=1, show_progress=False)
+    m = record.record(specs, str(tmp_path / "b"), jobs=1, show_progress=False)
+    assert m["last_run"]["recorded"] == [] and [b["file"] for b in m["bags"]] == ["planar_s1_000.mcap"]
+    assert _files(tmp_path / "b")["planar_s1_000.mcap"] == before["planar_s1_000.mcap"]
+
+
 @pytest.mark.parametrize("argv,message", [
-    (["simulate", "--minutes", "-1"], "must be positive"),
+    (["simulate", "--minutes", "-1"], "must be in (0, 6000.0]"),
     (["simulate", "--minutes", "abc"], "not a number"),
     (["simulate", "--terrain", "moon"], "invalid choice"),
-    (["simulate", "--seed", "-3"], "must be >= 0"),
-    (["simulate", "--jobs", "0", "--minutes", "0.1"], "argument --jobs: must be >= 1"),
+    (["simulate", "--seed", "-3"], "must be in [0, 4294967295]"),
+    (["simulate", "--jobs", "0", "--minutes", "0.1"], "argument --jobs: must be in [1, 1024]"),
     (["simulate", "--preset", "nope"], "invalid choice"),
 ])
 def test_cli_rejects_bad_arguments(argv, message, capsys):
@@ -260,7 +350,9 @@ def _default_sigint():
 
 
 def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
-    """SIGINT to a running `taljax simulate`: exit 130, every kept bag valid, no partial files."""
+    """Ctrl-C in a terminal (SIGINT to the whole process group) during `taljax simulate`:
+    the workers ignore it, the parent stops them: exit 130 with one message and no worker
+    traceback, every kept bag valid, no partial files."""
     import signal
     import time
 
@@ -268,15 +360,17 @@ def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
     # take minutes, so the interrupt always lands mid-run (30 bags once finished before it).
     proc = subprocess.Popen([sys.executable, "-m", "taljax", "simulate", "--terrain", "rocks", "--minutes", "30",
                              "--bag-minutes", "0.1", "--jobs", "2", "--out", str(tmp_path), "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint,
+                            start_new_session=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not [f for f in os.listdir(tmp_path) if f.endswith(".mcap")
                                                 and not f.startswith(".")]:
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)
     _out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert "interrupted" in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "interrupted" in lines[0], err   # no worker's traceback
     names = os.listdir(tmp_path)
     bags = sorted(f for f in names if f.endswith(".mcap"))
     assert bags and len(bags) < 300                     # some finished, not all
@@ -286,6 +380,23 @@ def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
     with open(tmp_path / "manifest.json") as f:
         m = json.load(f)
     assert [b["file"] for b in m["bags"]] == bags and m["last_run"]["complete"] is False
+
+
+def test_pool_workers_leave_ctrl_c_to_the_parent():
+    """The initializers of the recording's and the data-set build's worker pools make a
+    worker ignore SIGINT (a terminal sends it to the whole process group)."""
+    import signal
+
+    from taljax import dataset as D
+
+    for init in (lambda: record._init_worker(None), D._ignore_sigint):
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            init()
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        finally:
+            signal.signal(signal.SIGINT, previous)
+            record._queue = None
 
 
 def test_real_robot_map_resolution_through_a_bag(tmp_path):

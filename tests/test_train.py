@@ -116,14 +116,35 @@ def test_device_count_is_checked(data, tmp_path):
     assert not (tmp_path / "x").exists()                        # nothing written
 
 
-def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(data, stage1, tmp_path):
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(data, stage1, tmp_path, monkeypatch):
     out = str(tmp_path / "nan")
     train.train(str(data / "data"), out, "tal", cfg=dataclasses.replace(SMALL1, max_steps=2), show_progress=False)
-    before = open(os.path.join(out, "checkpoint.msgpack"), "rb").read()
-    explode = dataclasses.replace(SMALL1, lr=1e30, clip_norm=1e30, warmup_steps=0)
-    with pytest.raises(train.TrainError, match="loss became .* the last good checkpoint is kept"):
-        train.train(str(data / "data"), out, "tal", cfg=explode, show_progress=False)
-    assert open(os.path.join(out, "checkpoint.msgpack"), "rb").read() == before
+    before = {f: open(os.path.join(out, f), "rb").read() for f in ("checkpoint.msgpack", "metrics.json")}
+    # The loss of the step from optimiser count k becomes NaN (the loop's check, without
+    # compiling an exploding configuration).
+    real, nan_at = train.train_step, []
+
+    def step(state, *a):
+        new, m = real(state, *a)
+        return new, ({**m, "loss": jax.numpy.nan} if int(state.opt.count) in nan_at else m)
+
+    monkeypatch.setattr(train, "train_step", step)
+    # Overwriting it: NaN in step 1, before the new run's first checkpoint; the old run stays.
+    nan_at[:] = [0]
+    with pytest.raises(train.NonFiniteLoss, match=f"loss became nan at step 1; stopped before any checkpoint, "
+                                                  f"{out} still holds the old run"):
+        train.train(str(data / "data"), out, "tal", cfg=SMALL1, overwrite=True, show_progress=False)
+    assert {f: open(os.path.join(out, f), "rb").read() for f in before} == before
+    # Resuming it with a checkpoint every step: NaN in step 4 keeps the checkpoint of step 3.
+    nan_at[:] = [3]
+    with pytest.raises(train.NonFiniteLoss, match="loss became nan at step 4; stopped, the last good checkpoint is kept"):
+        train.train(str(data / "data"), out, "tal", cfg=dataclasses.replace(SMALL1, checkpoint_every=1), resume=True,
+                    show_progress=False)
+    assert ckpt.load(out).meta["steps"] == 3 and sorted(os.listdir(out)) == ["checkpoint.msgpack"]
+    # A fresh run: nothing to keep.
+    nan_at[:] = [0]
+    with pytest.raises(train.NonFiniteLoss, match="loss became nan at step 1; stopped before any checkpoint$"):
+        train.train(str(data / "data"), str(tmp_path / "fresh"), "tal", cfg=SMALL1, show_progress=False)
 
 
 def test_checkpoint_validation(stage1, tmp_path):
