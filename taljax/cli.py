@@ -628,11 +628,16 @@ def _main(argv) -> int:
 
 def entry() -> None:
     """The ``taljax`` program: :func:`main`, then exit with its code. After an interrupt the
-    process ends at once (outputs are already committed or cleaned up by then): the
-    interpreter's teardown can crash while XLA threads that the signal cut short are still
-    compiling (seen as a segmentation fault after the message)."""
+    process ends once the exit handlers ran (outputs are already committed or cleaned up by
+    then), without the interpreter's teardown, which can crash while XLA threads that the
+    signal cut short are still compiling (seen as a segmentation fault after the message)."""
     code = main()
     if code == 130:
+        import atexit
+
+        # The exit handlers (multiprocessing's: semaphores, the resource tracker) still run;
+        # what is skipped is the interpreter's own teardown.
+        atexit._run_exitfuncs()
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(130)
