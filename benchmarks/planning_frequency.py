@@ -14,7 +14,12 @@ TAL reference uses freshly initialised variables unless ``--reference`` names a
 checkpoint (the cost of a plan does not depend on the values); its scaling rows stop at
 800 samples and 40 steps (a 6400-sample plan takes about a minute on 2 cores).
 
-    python benchmarks/planning_frequency.py [--quick] [--json FILE] [--reference CKPT]
+    python benchmarks/planning_frequency.py [--quick] [--json FILE] [--reference CKPT] [--no-peers]
+        [--jax-mppi-src CHECKOUT/src]
+
+Also: :func:`taljax.mppi.plan_batch` for 1 to 64 observations at once, and, interleaved
+call by call, TAL fast's plan against jax_mppi and pytorch_mppi driving the same network
+(``benchmarks/_peers.py``; each where installed).
 
 Prints a table; writes one JSON row per measurement
 (``{"model", "samples", "horizon", "hz", "compile_s", ...}``) to ``--json``
@@ -114,12 +119,97 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
             ts.append(time.perf_counter() - t)
     med = statistics.median(ts)
     flops = plan_flops(model, variables, cfg, obs)
+    embed = jax.jit(model.embed_map)
+    embed_s = _median_time(lambda: embed(variables, obs.heights, obs.center))
     ma = compiled.memory_analysis()
     temp = getattr(ma, "temp_size_in_bytes", None) if ma is not None else None
     return {"model": name, "samples": samples, "horizon": horizon, "hz": 1.0 / med, "ms": med * 1e3,
-            "ms_p90": float(np.percentile(ts, 90)) * 1e3, "repeats": len(ts), "compile_s": compile_s,
+            "ms_p90": float(np.percentile(ts, 90)) * 1e3, "ms_p99": float(np.percentile(ts, 99)) * 1e3,
+            "embed_ms": embed_s * 1e3, "embed_share": embed_s / med, "repeats": len(ts), "compile_s": compile_s,
             "gflop_per_plan": flops / 1e9, "achieved_gflops": flops / med / 1e9,
             "xla_temp_mib": temp / 2**20 if temp is not None else None, "peak_rss_mib": mem.peak / 2**20}
+
+
+def _median_time(f, repeats: int = 30) -> float:
+    jax.block_until_ready(f())
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(f())
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def _percentiles(ts) -> dict:
+    return {"ms": statistics.median(ts) * 1e3, "ms_p90": float(np.percentile(ts, 90)) * 1e3,
+            "ms_p99": float(np.percentile(ts, 99)) * 1e3, "repeats": len(ts)}
+
+
+def batched(model, variables, sizes=(1, 4, 16, 64), rng=None, budget_s: float = 6.0) -> list[dict]:
+    """Plans per second of :func:`taljax.mppi.plan_batch` for ``N`` observations at once."""
+    cfg = mppi.MPPIConfig()
+    rng = rng or np.random.default_rng(0)
+    rows = []
+    for n in sizes:
+        obs = [_obs(rng) for _ in range(n)]
+        obs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *obs)
+        states = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[mppi.init_state(cfg, k) for k in
+                                                                    jax.random.split(jax.random.PRNGKey(0), n)])
+        t = time.perf_counter()
+        jax.block_until_ready(mppi.plan_batch(cfg, model, variables, states, obs))
+        compile_s = time.perf_counter() - t
+        ts, t_end = [], time.perf_counter() + budget_s
+        while len(ts) < 5 or (time.perf_counter() < t_end and len(ts) < 50):
+            t = time.perf_counter()
+            jax.block_until_ready(mppi.plan_batch(cfg, model, variables, states, obs))
+            ts.append(time.perf_counter() - t)
+        r = {"batch": n, **_percentiles(ts), "compile_s": compile_s}
+        r["plans_per_s"] = n / (r["ms"] / 1e3)
+        rows.append(r)
+        print(f"plan_batch N={n:<4}{r['ms']:>9.2f} ms{r['plans_per_s']:>10.1f} plans/s (compile {compile_s:.1f} s)",
+              flush=True)
+    return rows
+
+
+def peers(model, variables, jax_mppi_src: str | None, rounds: int = 100) -> list[dict]:
+    """taljax's plan (TAL fast, default cost, map embedded every plan) against the peers
+    driving the same network (no map, simple cost), interleaved call by call (see _peers)."""
+    import _peers
+
+    cfg = mppi.MPPIConfig()
+    rng = np.random.default_rng(0)
+    obs = _obs(rng)
+    ctx = jax.jit(model.embed_map)(variables, obs.heights, obs.center)
+    state = mppi.init_state(cfg, jax.random.PRNGKey(0))
+    calls = {"taljax plan": lambda: mppi.plan(cfg, model, variables, state, obs)}
+    try:
+        cmd, st = _peers.jax_mppi_command(model, variables, ctx, src=jax_mppi_src)
+        calls["jax_mppi command"] = lambda: cmd(st, obs.state)
+    except ImportError as e:
+        print(f"peers: jax_mppi not available ({e}); give --jax-mppi-src CHECKOUT/src")
+    try:
+        import torch
+
+        ctrl = _peers.pytorch_mppi_planner(variables, ctx)
+        x0 = torch.tensor(np.array(obs.state))
+        calls["pytorch_mppi command"] = lambda: ctrl.command(x0)
+    except ImportError as e:
+        print(f"peers: pytorch_mppi not available ({e}); pip install '.[peers]'")
+    for f in calls.values():
+        jax.block_until_ready(f())
+    ts = {n: [] for n in calls}
+    for _ in range(rounds):
+        for n, f in calls.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f())
+            ts[n].append(time.perf_counter() - t)
+    rows = [{"planner": n, **_percentiles(x)} for n, x in ts.items()]
+    ours = rows[0]["ms"]
+    for r in rows:
+        r["ratio_to_taljax"] = r["ms"] / ours
+        print(f"{r['planner']:<22}{r['ms']:>9.2f} ms  p90 {r['ms_p90']:>7.2f}  p99 {r['ms_p99']:>7.2f}  "
+              f"{r['ratio_to_taljax']:>5.2f}x taljax's time", flush=True)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -128,6 +218,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "planning_frequency.json"))
     ap.add_argument("--reference", help="TAL reference checkpoint (default: freshly initialised)")
     ap.add_argument("--models", help="comma-separated subset of the models")
+    ap.add_argument("--no-peers", action="store_true", help="skip the comparison with other MPPI libraries")
+    ap.add_argument("--jax-mppi-src", help="a jax_mppi source checkout's src folder (its PyPI release builds CUDA)")
     args = ap.parse_args(argv)
     try:
         model_set = load_models(args.reference)
@@ -148,8 +240,8 @@ def main(argv=None) -> int:
     if not args.quick:
         points += [(k, 20) for k in SAMPLES if k != 400] + [(400, h) for h in HORIZONS if h != 20]
     rows = []
-    print(f"{'model':<14}{'K':>6}{'H':>5}{'Hz':>9}{'ms':>9}{'compile s':>11}{'GFLOP/plan':>12}{'GFLOP/s':>9}"
-          f"{'XLA temp MiB':>14}")
+    print(f"{'model':<14}{'K':>6}{'H':>5}{'Hz':>9}{'ms':>9}{'p90':>8}{'p99':>8}{'embed':>7}{'compile s':>11}"
+          f"{'GFLOP/plan':>12}{'GFLOP/s':>9}{'XLA temp MiB':>14}")
     for name, (model, variables) in model_set.items():
         for k, h in points:
             if name == "tal_reference" and (k > REFERENCE_LIMIT[0] or h > REFERENCE_LIMIT[1]):
@@ -157,8 +249,16 @@ def main(argv=None) -> int:
             r = measure(name, model, variables, k, h, rng)
             rows.append(r)
             temp = f"{r['xla_temp_mib']:.1f}" if r["xla_temp_mib"] is not None else "-"
-            print(f"{name:<14}{k:>6}{h:>5}{r['hz']:>9.1f}{r['ms']:>9.2f}{r['compile_s']:>11.2f}"
+            print(f"{name:<14}{k:>6}{h:>5}{r['hz']:>9.1f}{r['ms']:>9.2f}{r['ms_p90']:>8.2f}{r['ms_p99']:>8.2f}"
+                  f"{r['embed_share']:>7.0%}{r['compile_s']:>11.2f}"
                   f"{r['gflop_per_plan']:>12.3f}{r['achieved_gflops']:>9.1f}{temp:>14}", flush=True)
+    batch_rows = peer_rows = []
+    if "tal_fast" in model_set:
+        print("\nBatched planning, TAL fast, 400 x 20 per observation:")
+        batch_rows = batched(*model_set["tal_fast"], sizes=(1, 4) if args.quick else (1, 4, 16, 64))
+        if not args.no_peers:
+            print("\nThe same network in other MPPI libraries (no map, simple cost), 400 x 20, interleaved:")
+            peer_rows = peers(*model_set["tal_fast"], args.jax_mppi_src)
     mm_after = matmul_gflops()
     base = {r["model"]: r for r in rows if r["samples"] == 400 and r["horizon"] == 20}
     summary = {"matmul_gflops": [mm_before, mm_after]}
@@ -172,7 +272,7 @@ def main(argv=None) -> int:
                                                                                            jax.devices()],
                        "jax": jax.__version__},
            "command": "python benchmarks/planning_frequency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "summary": summary, "rows": rows}
+           "summary": summary, "rows": rows, "batched": batch_rows, "peers": peer_rows}
     write_json(args.json, out)
     return 0
 

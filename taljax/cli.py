@@ -560,6 +560,10 @@ _INTERRUPTED = {
 
 
 def _run(args) -> int:
+    if args.command in ("demo", "navigate", "view"):   # the commands that compile planners
+        from taljax import _cache
+
+        _cache.enable()
     if args.command == "simulate":
         return _simulate(args)
     if args.command == "bag" and args.bag_command == "info":

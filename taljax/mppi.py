@@ -281,11 +281,13 @@ def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):
     rel = jnp.abs(x[:2] - obs.center)
     outside = jnp.any(rel > half)
     blocked = obstacle_rise(config, x, obs) > config.obstacle_rise
-    return (config.goal_weight * jnp.square(d / d0)
+    cost = (config.goal_weight * jnp.square(d / d0)
             + config.roll_weight * jnp.where(roll > config.tilt_threshold, roll, 0.0)
             + config.pitch_weight * jnp.where(pitch > config.tilt_threshold, pitch, 0.0)
-            + config.map_weight * outside + config.obstacle_weight * blocked
-            + config.belly_weight * (belly_rise(config, x, obs) > config.belly_clearance))
+            + config.map_weight * outside + config.obstacle_weight * blocked)
+    if config.belly_weight:   # seven map look-ups a sample and step: none when the term is off
+        cost = cost + config.belly_weight * (belly_rise(config, x, obs) > config.belly_clearance)
+    return cost
 
 
 def default_terminal_cost(config: MPPIConfig, x, obs: Observation, d0):
@@ -339,25 +341,33 @@ def _shape(x) -> tuple:
     return tuple(np.shape(x))      # a tracer's too: .shape, no value
 
 
-def _check_inputs(config: MPPIConfig, model, state: MPPIState, obs: Observation) -> None:
+def _check_inputs(config: MPPIConfig, model, state: MPPIState, obs: Observation, lead: tuple = ()) -> None:
     """Raise ``ValueError`` naming the argument if ``plan``'s inputs are bad (see the module
-    docstring). Shapes always; values only of concrete arrays (not of a caller's tracers)."""
+    docstring). Shapes always; values only of concrete arrays (not of a caller's tracers).
+    ``lead``: leading batch axes every input has (:func:`plan_batch`)."""
     _validated(config)
     hs = _shape(obs.heights)
     cells = getattr(getattr(model, "config", None), "map_cells", None)
-    if cells is not None and hs != (cells, cells):
-        raise ValueError(f"obs.heights must be [{cells}, {cells}] (the model's map_cells), got {hs}")
-    if len(hs) != 2 or hs[0] != hs[1]:
-        raise ValueError(f"obs.heights must be a square 2-D map [n, n], got {hs}")
+    shown = "[" + ", ".join(str(n) for n in lead) + ", " if lead else "["
+    if hs[:len(lead)] != lead:
+        raise ValueError(f"obs.heights must have the leading batch axes {list(lead)}, got {hs}")
+    ms = hs[len(lead):]
+    if cells is not None and ms != (cells, cells):
+        raise ValueError(f"obs.heights must be {shown}{cells}, {cells}] (the model's map_cells), got {hs}")
+    if len(ms) != 2 or ms[0] != ms[1]:
+        raise ValueError(f"obs.heights must be a square 2-D map {shown}n, n], got {hs}")
     for name, x, want, what in (
             ("obs.center", obs.center, (2,), "world x, y of the map centre"),
             ("obs.state", obs.state, (12,), "pose [6] and last increment [6]; mppi.observation builds it from a pose"),
             ("obs.goal", obs.goal, (2,), "world x, y"),
             ("state.nominal", state.nominal, (config.horizon, 2), "config.horizon x (throttle, steering)")):
-        if _shape(x) != want:
-            raise ValueError(f"{name} must be {list(want)} ({what}), got {_shape(x)}")
-    if not isinstance(obs.heights, jax.core.Tracer) and not np.isfinite(np.asarray(obs.heights)).any():
-        raise ValueError("obs.heights has no known (finite) cell: nothing to plan on")
+        if _shape(x) != lead + want:
+            raise ValueError(f"{name} must be {list(lead + want)} ({what}), got {_shape(x)}")
+    if not isinstance(obs.heights, jax.core.Tracer):
+        known = np.isfinite(np.asarray(obs.heights)).any(axis=(-2, -1))
+        if not known.all():
+            which = f" (map {np.argwhere(~known)[0].tolist()})" if lead else ""
+            raise ValueError(f"obs.heights has no known (finite) cell{which}: nothing to plan on")
     for name, x, what in (("obs.state", obs.state, "the robot's pose and last increment"),
                           ("obs.goal", obs.goal, "the goal"), ("obs.center", obs.center, "the map centre"),
                           ("state.nominal", state.nominal, "the warm start; mppi.init_state gives a zero one")):
@@ -379,9 +389,35 @@ def plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Obser
     return _plan(config, model, variables, state, obs)
 
 
+def plan_batch(config: MPPIConfig, model, variables: Any, states: MPPIState, obs: Observation):
+    """``N`` planning cycles in one XLA program: ``states`` and ``obs`` hold ``N`` of each
+    (a leading axis on every array: ``heights [N, n, n]``, ``state [N, 12]``, ``nominal
+    [N, H, 2]``, keys ``[N, 2]``), one per robot or trial, with one model and config.
+    Returns ``(controls [N, 2], new MPPIState batch, PlanInfo batch)``, each entry what
+    :func:`plan` gives for that observation and state (to float32 round-off: compiled
+    inside a loop, XLA may fuse and order the reductions differently). Checked as
+    :func:`plan`. One dispatch for all N; inside, the N plans run one after the other
+    (``lax.map``): ``vmap`` made every per-map product a batched one, which ran slower on
+    a 2-core CPU (142 plans/s at N = 4 against 197, and 200 for single plans)."""
+    n = _shape(states.key)[:1]
+    if len(_shape(states.key)) != 2:
+        raise ValueError(f"states.key must be [N, 2] (jax.random.split(key, N)), got {_shape(states.key)}")
+    _check_inputs(config, model, states, obs, lead=n)
+    return _plan_batch(config, model, variables, states, obs)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "model"))
+def _plan_batch(config: MPPIConfig, model, variables: Any, states: MPPIState, obs: Observation):
+    return jax.lax.map(lambda so: _plan_one(config, model, variables, *so), (states, obs))
+
+
 @functools.partial(jax.jit, static_argnames=("config", "model"))
 def _plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
     """:func:`plan` without the checks: the jit boundary."""
+    return _plan_one(config, model, variables, state, obs)
+
+
+def _plan_one(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
     obs = obs._replace(heights=_fill_if_unknown(jnp.asarray(obs.heights, jnp.float32)))
     k_, h = config.samples, config.horizon
     lo = jnp.asarray(config.u_min, jnp.float32)

@@ -284,6 +284,9 @@ def _pool_worker(threads: int):
     # (terminates the pool, reports), workers do not print a traceback each.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _init_worker(threads)
+    from taljax import _cache
+
+    _cache.enable_in_worker()   # the parent command's compilation cache: one compile, not one a worker
 
 
 def _trial_job(args):

@@ -295,3 +295,52 @@ def test_two_devices_give_the_same_plan():
         assert int(vals[0]) == n
         out.append(np.array(vals[1:], float))
     assert np.abs(out[0] - out[1]).max() < DEVICE_TOL
+
+
+# A batched plan sums the same numbers as N single plans, in an order XLA may choose
+# differently: round-off in the costs (~1e-5 relative), which the softmax at lambda = 0.1
+# passes on to the control at about this size.
+BATCH_TOL = 1e-4
+
+
+def _stack(items):
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *items)
+
+
+def test_plan_batch_is_each_plan_in_one_program():
+    model, v = _tal()
+    rng = np.random.default_rng(4)
+    obs, states = [], []
+    for i, key in enumerate(jax.random.split(jax.random.PRNGKey(3), 3)):
+        heights = rng.normal(0, 0.05, (64, 64))
+        if i == 1:
+            heights[:3] = np.nan          # one map with unknown cells: filled per map
+        obs.append(mppi.observation(heights, rng.uniform(-0.5, 0.5, 2), [0.2 * i, -0.1, 0.06, 0.0, 0.0, 0.5 * i],
+                                    [1.5 - 0.5 * i, 0.3 + 0.2 * i]))
+        states.append(mppi.init_state(SMALL_TAL, key)._replace(nominal=jnp.full((6, 2), 0.1 * i, jnp.float32)))
+    singles = [mppi.plan(SMALL_TAL, model, v, s, o) for s, o in zip(states, obs)]
+    u, new, info = mppi.plan_batch(SMALL_TAL, model, v, _stack(states), _stack(obs))
+    assert u.shape == (3, 2) and info.rollouts.shape == (3, 32, 6, 6) and new.nominal.shape == (3, 6, 2)
+    for i, (u1, s1, i1) in enumerate(singles):
+        assert np.abs(np.asarray(u[i]) - np.asarray(u1)).max() < BATCH_TOL
+        assert np.abs(np.asarray(new.nominal[i]) - np.asarray(s1.nominal)).max() < BATCH_TOL
+        assert np.array_equal(np.asarray(new.key[i]), np.asarray(s1.key))     # keys split alike, exactly
+        assert int(info.finite[i]) == int(i1.finite) == 32
+    before = mppi._plan_batch._cache_size()
+    obs2 = _stack([o._replace(goal=o.goal + 0.1) for o in obs])
+    mppi.plan_batch(SMALL_TAL, model, v, new, obs2)
+    assert mppi._plan_batch._cache_size() == before
+
+
+def test_plan_batch_names_the_bad_input():
+    model, v = _tal()
+    states = _stack([mppi.init_state(SMALL_TAL, k) for k in jax.random.split(jax.random.PRNGKey(0), 2)])
+    heights = np.zeros((2, 64, 64))
+    heights[1] = np.nan
+    obs = _stack([mppi.observation(np.zeros((64, 64)), [0, 0], [0, 0, 0.06, 0, 0, 0], [1, 0])] * 2)
+    with pytest.raises(ValueError, match=r"obs.heights has no known \(finite\) cell \(map \[1\]\)"):
+        mppi.plan_batch(SMALL_TAL, model, v, states, obs._replace(heights=jnp.asarray(heights, jnp.float32)))
+    with pytest.raises(ValueError, match=r"states.key must be \[N, 2\]"):
+        mppi.plan_batch(SMALL_TAL, model, v, states._replace(key=states.key[0]), obs)
+    with pytest.raises(ValueError, match=r"obs.goal must be \[2, 2\]"):
+        mppi.plan_batch(SMALL_TAL, model, v, states, obs._replace(goal=obs.goal[:1]))

@@ -359,7 +359,7 @@ class TAL:
         """Once per plan: ``heights`` ``[n, n]`` (metres), ``center`` ``[2]`` (world x, y) -> ctx.
 
         ``fast``: folds the attention -> fusion -> first dense chain into ``M [F, 128]``,
-        ``c [128]`` for this map. ``reference``: keeps ``z_m``.
+        ``c [128]`` for this map (:meth:`fold`). ``reference``: keeps ``z_m``.
         """
         z_m, _ = self.map_embedding(variables, heights[None])
         z_m = z_m[0]
@@ -367,6 +367,13 @@ class TAL:
         if not self.config.folded:
             ctx["z_m"] = z_m
             return ctx
+        ctx.update(self.fold(variables, z_m))
+        return ctx
+
+    def fold(self, variables, z_m):
+        """``fast``: the attention -> fusion -> first dense chain for the embedding ``z_m``
+        ``[6, 6, 160]`` as ``{"M": [F, 128], "c": [128]}``: ``pre = h @ M + c``."""
+        ctx = {}
         p = variables["params"]
         w2 = p["e_ta_out"]["dense"]["kernel"]            # [F, 5760]
         b2 = p["e_ta_out"]["dense"]["bias"]              # [5760]

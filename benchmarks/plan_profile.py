@@ -1,0 +1,175 @@
+"""Where a TAL-fast MPPI plan's time goes: each piece jitted on its own and timed.
+
+Pieces (400 samples x 20 steps unless ``--samples`` / ``--horizon``, default cost):
+
+* ``plan``: :func:`taljax.mppi.plan` as users call it (host checks + one XLA program);
+  ``plan (no checks)``: the jitted core alone; ``dispatch``: a jitted function taking the
+  same arguments and doing nothing (the per-call cost of passing them).
+* ``embed_map`` (map CNN and fold), and its two parts: the CNN alone and the fold alone.
+* ``noise``: drawing the ``[K, H, 2]`` normals.
+* ``rollout``: the ``vmap``-over-samples ``scan``-over-steps model rollout without costs;
+  ``rollout + cost``: with the running and terminal cost, as the planner runs it.
+* ``chosen``: the one-sample rollout of the updated sequence (what the view draws).
+* Per layer of the step, each in a ``scan`` of ``H`` steps whose input is carried from
+  step to step (so XLA cannot hoist it out of the loop): attention hidden layer (4 -> 64,
+  LayerNorm, sigmoid), the folded ``64 -> 128`` product, the map branch, the state and
+  control branches, the two heads, the pose update (SE(2) increment: sin / cos), and the
+  default running cost.
+
+Each is the median of repeated calls after compilation, with ``block_until_ready``;
+FLOPs from XLA's cost analysis where it counts them (loop-free pieces).
+
+    python benchmarks/plan_profile.py [--samples K] [--horizon H] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _util import write_json  # noqa: E402
+
+from taljax import checkpoint as ckpt  # noqa: E402
+from taljax import mppi  # noqa: E402
+from taljax.models import tal  # noqa: E402
+
+
+def timeit(f, *args, repeats: int = 30, budget_s: float = 3.0) -> float:
+    """Median seconds of ``f(*args)`` (compiled first)."""
+    jax.block_until_ready(f(*args))
+    ts = []
+    t_end = time.perf_counter() + budget_s
+    while len(ts) < 5 or (len(ts) < repeats and time.perf_counter() < t_end):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def flops_of(f, *args) -> float:
+    ca = jax.jit(f).lower(*args).compile().cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0]
+    return float(ca.get("flops", float("nan"))) if ca else float("nan")
+
+
+def carried(layer, x0, h):
+    """``h`` steps of ``x <- layer(x)``: the input carried, so nothing is hoisted."""
+    def run(x):
+        return jax.lax.scan(lambda c, _: (layer(c), None), x, None, length=h)[0]
+    return jax.jit(run)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--samples", type=int, default=400)
+    ap.add_argument("--horizon", type=int, default=20)
+    ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "plan_profile.json"))
+    args = ap.parse_args(argv)
+    k, h = args.samples, args.horizon
+
+    c = ckpt.load_default()
+    model, v = c.model, jax.tree_util.tree_map(jnp.asarray, c.variables)
+    cfg = mppi.MPPIConfig(samples=k, horizon=h)
+    rng = np.random.default_rng(0)
+    obs = mppi.observation(rng.normal(0, 0.05, (64, 64)), [0.0, 0.0], [0.0, 0.0, 0.06, 0.0, 0.0, 0.0], [1.5, 0.3])
+    state = mppi.init_state(cfg, jax.random.PRNGKey(0))
+    rows = []
+
+    def row(name, seconds, flops=float("nan"), note=""):
+        rows.append({"piece": name, "ms": seconds * 1e3, "gflops": flops / seconds / 1e9 if flops == flops else None,
+                     "note": note})
+        g = f"{flops / seconds / 1e9:8.1f}" if flops == flops else "       -"
+        print(f"{name:<34}{seconds * 1e3:9.3f} ms{g} GFLOP/s  {note}", flush=True)
+
+    print(f"TAL fast, {k} samples x {h} steps, default cost; median of repeats after compilation")
+    row("plan", timeit(lambda: mppi.plan(cfg, model, v, state, obs)))
+    row("plan (no checks)", timeit(lambda: mppi._plan(cfg, model, v, state, obs)))
+    nothing = jax.jit(lambda v, s, o: o.goal[0])
+    row("dispatch", timeit(nothing, v, state, obs), note="a jitted no-op on the same arguments")
+    row("host checks", timeit(lambda: mppi._check_inputs(cfg, model, state, obs)))
+
+    embed = jax.jit(model.embed_map)
+    row("embed_map", timeit(embed, v, obs.heights, obs.center), flops_of(model.embed_map, v, obs.heights, obs.center))
+    cnn = jax.jit(lambda v, hm: model.map_embedding(v, hm[None])[0])
+    row("  map CNN", timeit(cnn, v, obs.heights), flops_of(lambda v, hm: model.map_embedding(v, hm[None])[0],
+                                                             v, obs.heights))
+    z_m = cnn(v, obs.heights)[0]
+    fold = jax.jit(model.fold)
+    row("  fold", timeit(fold, v, z_m), flops_of(model.fold, v, z_m))
+
+    key = jax.random.PRNGKey(1)
+    noise = jax.jit(lambda key: jax.random.normal(key, (k, h, 2)))
+    row("noise", timeit(noise, key))
+
+    ctx = embed(v, obs.heights, obs.center)
+    controls = jnp.clip(noise(key) * jnp.asarray(cfg.noise_sigma), -1, 1)
+    d0 = jnp.float32(1.5)
+
+    def rollout(v, ctx, controls):
+        def one(seq):
+            return jax.lax.scan(lambda x, u: (model.step(v, ctx, x, u),) * 2, obs.state, seq)[1]
+        return jax.vmap(one)(controls)
+
+    row("rollout", timeit(jax.jit(rollout), v, ctx, controls))
+    rc = jax.jit(lambda v, ctx, controls: mppi._rollout_costs(cfg, model, v, ctx, obs, controls, d0))
+    row("rollout + cost", timeit(rc, v, ctx, controls))
+    chosen = jax.jit(lambda v, ctx, seq: jax.lax.scan(lambda x, u: (model.step(v, ctx, x, u),) * 2,
+                                                       obs.state, seq)[1])
+    row("chosen (1 sample)", timeit(chosen, v, ctx, controls[0]))
+
+    # Per layer, carried through h steps at [k, ...].
+    p = v["params"]
+    x64 = jnp.asarray(rng.normal(size=(k, 64)), jnp.float32)
+    x128 = jnp.asarray(rng.normal(size=(k, 128)), jnp.float32)
+    q4 = jnp.asarray(rng.normal(size=(k, 4)), jnp.float32)
+
+    def att_hidden(q):
+        return model._apply(v, "e_ta_hidden", q)[:, :4]
+    row("  attention 4->64 LN sigmoid", timeit(carried(att_hidden, q4, h), q4) / h, note="per step")
+
+    def folded(x):
+        return (x @ ctx["M"] + ctx["c"])[:, :64]
+    row("  folded 64->128", timeit(carried(folded, x64, h), x64) / h, 2 * k * 64 * 128, note="per step")
+
+    def branch(x):
+        z = model._apply(v, "map_branch", x)
+        return jnp.concatenate([z, z, z, z, z, z, z, z], axis=1)
+    row("  map branch 128->16", timeit(carried(branch, x128, h), x128) / h, note="per step")
+    s6 = jnp.asarray(rng.normal(size=(k, 6)), jnp.float32)
+    u2 = jnp.asarray(rng.normal(size=(k, 2)), jnp.float32)
+    z16 = jnp.asarray(rng.normal(size=(k, 16)), jnp.float32)
+
+    def heads(z):
+        out = model._apply(v, "heads", z, s6, u2)
+        return jnp.concatenate([out, out, out[:, :4]], axis=1)
+    row("  state, control branches + heads", timeit(carried(heads, z16, h), z16) / h, note="per step")
+    x12 = jnp.tile(obs.state, (k, 1))
+    dn = jnp.asarray(rng.normal(0, 0.1, size=(k, 6)), jnp.float32)
+
+    def update(x):
+        return jax.vmap(lambda xi, di: tal.advance(xi[:6], tal.to_increment(v, di, xi[:6], xi[6:])))(x, dn)
+    row("  pose update (SE(2), sin/cos)", timeit(carried(update, x12, h), x12) / h, note="per step")
+    u0 = jnp.zeros((k, 2))
+
+    def cost(x):
+        cs = jax.vmap(lambda xi, ui: mppi.default_running_cost(cfg, xi, ui, obs, d0))(x, u0)
+        return x + 1e-9 * cs[:, None]
+    row("  running cost", timeit(carried(cost, x12, h), x12) / h, note="per step")
+
+    write_json(args.json, {"samples": k, "horizon": h, "devices": [str(d) for d in jax.devices()],
+                           "command": "python benchmarks/plan_profile.py " + " ".join(argv or sys.argv[1:]),
+                           "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
