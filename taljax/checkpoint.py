@@ -19,6 +19,7 @@ import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
@@ -42,7 +43,7 @@ class CheckpointError(ValueError):
 @dataclasses.dataclass
 class Checkpoint:
     config: Any                      # TALConfig, WMVCTConfig or ExplicitConfig
-    variables: dict[str, Any]
+    variables: dict[str, Any]        # jax arrays, on the default device
     meta: dict[str, Any]
     train_state: dict[str, Any] | None = None
 
@@ -118,6 +119,8 @@ def load(path: str | os.PathLike, preset: str | None = None, model: str | None =
     """Read and validate a checkpoint; ``model`` (kind) and ``preset`` (TAL), if given, must match.
 
     ``path`` is a checkpoint file or a training run's directory (its ``checkpoint.msgpack``).
+    The variables come back as float32 jax arrays on the default device, ready to pass to
+    jitted functions (:func:`taljax.mppi.plan`) call after call.
     """
     path, blob = _read(path)
     kind = blob.get("model")
@@ -149,7 +152,9 @@ def load(path: str | os.PathLike, preset: str | None = None, model: str | None =
     if bad:
         raise CheckpointError(f"{path}: variable {bad[0]} has shape {got_flat[bad[0]]}, "
                               f"{_what(config)} needs {exp_flat[bad[0]]}")
-    variables = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), got)
+    # On the device once, here: numpy arrays would be copied to it again on every call of a
+    # jitted function (0.7-1.3 ms of a 6-15 ms plan on a 2-core CPU).
+    variables = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x, np.float32)), got)
     return Checkpoint(config, variables, json.loads(blob["meta"]), blob.get("train_state"))
 
 
