@@ -59,7 +59,7 @@ from taljax import _interrupt
 from taljax._fs import publish
 from taljax.bag import REAL_TOPICS, SIM_TOPICS, BagError, Topics, check_topics, iter_bag, read_metadata
 from taljax.patches import PatchGeometry, extract_patch_cv2
-from taljax.terrain import ElevationMap
+from taljax.terrain import ElevationMap, fill_nearest  # noqa: F401  (fill_nearest: part of the data-set API too)
 
 FORMAT_VERSION = 1
 TOPIC_PRESETS = {"sim": SIM_TOPICS, "real": REAL_TOPICS}
@@ -128,18 +128,6 @@ def load_topics(spec: str) -> Topics:
 
 # ---------------------------------------------------------------------------------------
 # Maps
-
-def fill_nearest(heights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unknown (NaN) cells take the value of the nearest known cell. Returns (filled, known)."""
-    known = np.isfinite(heights)
-    if known.all():
-        return heights.astype(np.float32), known
-    _, labels = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 5,
-                                                labelType=cv2.DIST_LABEL_PIXEL)
-    table = np.zeros(labels.max() + 1, np.float32)
-    table[labels[known]] = heights[known]
-    return table[labels], known
-
 
 def resample_map(emap: ElevationMap, cfg: DatasetConfig) -> tuple[np.ndarray, np.ndarray] | None:
     """A decoded map -> (filled heights ``[n, n]`` float32, known ``[n, n]`` bool) on the model grid.

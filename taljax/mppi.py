@@ -81,6 +81,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from taljax.models.base import initial_state
 from taljax.patches import map_height
+from taljax.robot import VehicleParams
+
+
+V4W = VehicleParams()   # the robot the default probes are sized for
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,8 +116,8 @@ class MPPIConfig:
     map_margin: float = 0.15                          # m
     belly_weight: float = 0.0                         # high-centring term (0: off)
     belly_clearance: float = 0.06                     # m: terrain under the chassis above its wheels' ground
-    wheelbase: float = 0.312                          # m: the belly probe's wheel contacts (the
-    track: float = 0.204                              # m: V4W's, sim.vehicle.VehicleParams; tested)
+    wheelbase: float = V4W.wheelbase                  # m: the belly probe's wheel contacts (the
+    track: float = V4W.track                          # m: robot's, taljax.robot.VehicleParams)
     map_tilt: bool = False                            # tilt terms on max(model, ground under wheels)
     terminal_weight: float = 5.0
     running_cost: Callable | None = None

@@ -34,9 +34,8 @@ import numpy as np
 
 from taljax import checkpoint as ckpt
 from taljax import geometry, models, mppi, patches
-from taljax.dataset import fill_nearest
 from taljax.models import wmvct
-from taljax.terrain import ElevationMap
+from taljax.terrain import ElevationMap, fill_nearest
 
 PLANNERS = ("ol", "rb", "bc", "wmvct", "tal", "tal_reference", "mppi_wmvct", "mppi_explicit", "mppi_kinematic")
 

@@ -359,3 +359,19 @@ class ElevationMap:
         nx, ny = self.heights.shape
         return (self.center[0] - (nx - 1) / 2 * self.resolution,
                 self.center[1] - (ny - 1) / 2 * self.resolution)
+
+
+def fill_nearest(heights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unknown (NaN) cells of an elevation grid take the value of the nearest known cell
+    (OpenCV's 5 x 5 distance transform: within 2% of Euclidean). Returns (filled, known).
+    The data sets and the navigation planners fill maps with it."""
+    import cv2  # only where maps are filled: not every importer of terrain needs OpenCV
+
+    known = np.isfinite(heights)
+    if known.all():
+        return heights.astype(np.float32), known
+    _, labels = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    table = np.zeros(labels.max() + 1, np.float32)
+    table[labels[known]] = heights[known]
+    return table[labels], known

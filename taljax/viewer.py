@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from taljax import _interrupt, geometry
-from taljax.sim.vehicle import VehicleParams
+from taljax.robot import VehicleParams
 from taljax.terrain import Terrain
 
 # Terrain colour ramp (height fraction -> RGB), like matplotlib's "terrain".
@@ -466,7 +466,8 @@ def replay_bag(path: str, port: int = 8080, horizon: int = 40, speed: float = 1.
     from taljax import checkpoint as ckpt
     from taljax import evaluation
     from taljax.bag import SIM_TOPICS, BagError, read_bag
-    from taljax.dataset import DatasetConfig, fill_nearest, process_bag
+    from taljax.dataset import DatasetConfig, process_bag
+    from taljax.terrain import fill_nearest
 
     data = read_bag(path)
     if len(data.map_t) == 0:

@@ -32,6 +32,7 @@ import numpy as np
 
 from taljax import geometry, patches
 from taljax.models.base import DT, advance
+from taljax.robot import VehicleParams
 
 GAIN_NAMES = ("v_fwd", "v_rev", "k_left", "k_right", "ride")
 
@@ -62,8 +63,7 @@ class WMVCTConfig:
 
 
 def nominal_gains(params=None) -> dict[str, jnp.ndarray]:
-    """Gains of the ideal vehicle (:class:`taljax.sim.vehicle.VehicleParams` defaults)."""
-    from taljax.sim.vehicle import VehicleParams  # the robot's nominal geometry, no simulation
+    """Gains of the ideal vehicle (:class:`taljax.robot.VehicleParams` defaults)."""
 
     p = params or VehicleParams()
     return {"v_fwd": jnp.float32(p.max_speed_forward), "v_rev": jnp.float32(p.max_speed_reverse),
