@@ -13,6 +13,8 @@ SCRIPT = textwrap.dedent("""
     events = []
     monitoring.register_event_listener(lambda name, **kw: events.append(name))
     print(_cache.enable(sys.argv[1]))
+    # Store whatever compiles, however fast this machine compiles it.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     m = models.kinematic()
     cfg = mppi.MPPIConfig(samples=64, horizon=8)
     obs = mppi.observation(np.zeros((64, 64)), [0, 0], [0, 0, 0.06, 0, 0, 0], [1.0, 0.2])
