@@ -160,8 +160,10 @@ def build_parser() -> argparse.ArgumentParser:
         t.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     nv = sub.add_parser("navigate", help="closed-loop navigation trials across rock courses")
-    nv.add_argument("--planner", required=True, help="ol, rb, bc, wmvct, tal, tal_reference, mppi_wmvct, "
-                    "mppi_explicit, mppi_kinematic")
+    # The names of taljax.planners.REGISTRY, written out: importing it here would load JAX
+    # for every command's --help (2 s); a test keeps the two equal.
+    nv.add_argument("--planner", required=True, help="tal, tal_reference, mppi_kinematic, mppi_explicit, "
+                    "mppi_wmvct, wmvct, rb, bc, ol")
     nv.add_argument("--trials", type=_number(int, 1, inclusive=True, high=MAX_TRIALS), default=10,
                     help=f"number of trials, at most {MAX_TRIALS} (default: 10)")
     nv.add_argument("--seed", type=_seed, default=1000, help="first course layout / noise seed (default: 1000)")
@@ -501,9 +503,8 @@ def _demo(args) -> int:
     from taljax import navigate, planners, viewer
     from taljax._fs import atomic_file, check_output_file
 
-    if args.planner not in planners.PLANNERS or args.planner == "tal_reference":
-        return _fail(f"unknown demo planner {args.planner!r}; choose from "
-                     f"{', '.join(p for p in planners.PLANNERS if p != 'tal_reference')}")
+    if args.planner not in planners.SHIPPED:
+        return _fail(f"unknown demo planner {args.planner!r}; choose from {', '.join(planners.SHIPPED)}")
     try:
         if args.json:
             check_output_file(args.json, args.overwrite, "--json")

@@ -323,7 +323,7 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
         start_and_goal(ter, goal)
     else:
         start_and_goal(T.course(seed, cfg.level), goal)
-    if planner == "tal_reference":
+    if not planners.REGISTRY[planner].shipped:
         planners.make(planner, checkpoint)  # fails here, not in a worker, without a checkpoint
     jobs = max(1, min(jobs or os.cpu_count() or 1, trials))
     # Realtime trials measure compute time: give each its own core.

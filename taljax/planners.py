@@ -26,7 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any
+from typing import Any, Callable, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +37,6 @@ from taljax import geometry, models, mppi, patches
 from taljax.models import wmvct
 from taljax.terrain import ElevationMap, fill_nearest
 
-PLANNERS = ("ol", "rb", "bc", "wmvct", "tal", "tal_reference", "mppi_wmvct", "mppi_explicit", "mppi_kinematic")
 
 
 @dataclasses.dataclass
@@ -294,29 +293,63 @@ NAV_MPPI = mppi.MPPIConfig(u_min=(0.4, -1.0), belly_weight=20.0, belly_clearance
                            smoothing=5)
 
 
-def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None) -> Any:
-    """A planner by name; ``checkpoint`` overrides the shipped model (required for
-    ``tal_reference``: its checkpoint is too large to ship)."""
-    cfg = mppi_config or NAV_MPPI
-    if name == "ol":
-        return OpenLoop()
-    if name == "rb":
-        return RuleBased()
-    if name == "bc":
-        return BehaviourCloning(*_load("bc", checkpoint, "bc"))
-    if name == "wmvct":
-        return WMVCTPlanner(*_load("wmvct", checkpoint, "wmvct"))
-    if name == "tal":
-        return MPPIPlanner(name, *_load("tal_fast", checkpoint, "tal", "fast"), cfg)
-    if name == "tal_reference":
-        if checkpoint is None:
-            raise ckpt.CheckpointError("tal_reference needs --checkpoint (a trained reference TAL; not shipped)")
-        return MPPIPlanner(name, *_load("tal_fast", checkpoint, "tal", "reference"), cfg)
-    if name == "mppi_wmvct":
-        return MPPIPlanner(name, *_load("wmvct", checkpoint, "wmvct"), cfg)
-    if name == "mppi_explicit":
-        return MPPIPlanner(name, *_load("explicit", checkpoint, "explicit"), cfg)
-    if name == "mppi_kinematic":
-        k = models.kinematic()
-        return MPPIPlanner(name, k, k.init(), cfg)
-    raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")
+class Planner(Protocol):
+    """What every planner is: trials and the view use nothing else."""
+
+    name: str
+    last_plan: Any          # what the view draws (MPPI's PlanInfo, WMVCT's arcs) or None
+
+    def reset(self, goal, seed: int = 0) -> None: ...
+
+    def act(self, obs: NavObservation) -> np.ndarray: ...   # control [2]: throttle, steering
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerSpec:
+    """One registered planner: its name, a line for help texts, how to build it from an
+    optional checkpoint and the MPPI config, and whether its model ships with the package."""
+
+    name: str
+    description: str
+    build: Callable[[str | None, mppi.MPPIConfig], Planner]
+    shipped: bool = True
+
+
+def _reference(checkpoint, cfg):
+    if checkpoint is None:
+        raise ckpt.CheckpointError("tal_reference needs --checkpoint (a trained reference TAL; not shipped)")
+    return MPPIPlanner("tal_reference", *_load("tal_fast", checkpoint, "tal", "reference"), cfg)
+
+
+def _kinematic(checkpoint, cfg):
+    k = models.kinematic()
+    return MPPIPlanner("mppi_kinematic", k, k.init(), cfg)
+
+
+# The planners by name, in the order help texts and the view list them: one place for names.
+REGISTRY: dict[str, PlannerSpec] = {s.name: s for s in (
+    PlannerSpec("tal", "MPPI with TAL fast (the shipped checkpoint)",
+                lambda ck, cfg: MPPIPlanner("tal", *_load("tal_fast", ck, "tal", "fast"), cfg)),
+    PlannerSpec("tal_reference", "MPPI with TAL reference (needs --checkpoint: not shipped)", _reference,
+                shipped=False),
+    PlannerSpec("mppi_kinematic", "MPPI with a kinematic Ackermann model, attitude from the map", _kinematic),
+    PlannerSpec("mppi_explicit", "MPPI with TAL's heads on the footprint patch",
+                lambda ck, cfg: MPPIPlanner("mppi_explicit", *_load("explicit", ck, "explicit"), cfg)),
+    PlannerSpec("mppi_wmvct", "MPPI with the WMVCT model",
+                lambda ck, cfg: MPPIPlanner("mppi_wmvct", *_load("wmvct", ck, "wmvct"), cfg)),
+    PlannerSpec("wmvct", "WMVCT's arc planner", lambda ck, cfg: WMVCTPlanner(*_load("wmvct", ck, "wmvct"))),
+    PlannerSpec("rb", "rule based: steer to the goal, away from tilt", lambda ck, cfg: RuleBased()),
+    PlannerSpec("bc", "behaviour cloning", lambda ck, cfg: BehaviourCloning(*_load("bc", ck, "bc"))),
+    PlannerSpec("ol", "open loop: the initial heading, constant throttle", lambda ck, cfg: OpenLoop()),
+)}
+PLANNERS = tuple(REGISTRY)                                        # every name
+SHIPPED = tuple(n for n, spec in REGISTRY.items() if spec.shipped)  # those that run without a checkpoint
+
+
+def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None) -> Planner:
+    """A planner by name (:data:`REGISTRY`); ``checkpoint`` overrides the shipped model
+    (required for ``tal_reference``: its checkpoint is too large to ship)."""
+    spec = REGISTRY.get(name)
+    if spec is None:
+        raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")
+    return spec.build(checkpoint, mppi_config or NAV_MPPI)

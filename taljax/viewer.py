@@ -167,8 +167,9 @@ class Viewer:
         self.gui["step"] = g.add_button("Step (when paused)")
         self.gui["seed"] = g.add_number("Rock layout (seed)", 1000, min=0, step=1)
         self.gui["new_layout"] = g.add_button("New layout")
-        self.gui["planner"] = g.add_dropdown("Planner", ("tal", "mppi_kinematic", "mppi_explicit", "mppi_wmvct",
-                                                         "wmvct", "rb", "bc", "ol"), initial_value="tal")
+        from taljax.planners import SHIPPED
+
+        self.gui["planner"] = g.add_dropdown("Planner", SHIPPED, initial_value="tal")
         self.gui["preset"] = g.add_dropdown("TAL preset", ("fast", "reference"), initial_value="fast")
         self.gui["samples"] = g.add_slider("MPPI samples", 50, 2000, 50, 400)
         self.gui["temperature"] = g.add_slider("MPPI temperature", 0.01, 1.0, 0.01, 0.1)

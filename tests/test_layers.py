@@ -22,3 +22,20 @@ def test_one_robot_everywhere():
     assert vehicle.VehicleParams is robot.VehicleParams and vehicle.ackermann is robot.ackermann
     cfg, v4w = mppi.MPPIConfig(), robot.VehicleParams()
     assert (cfg.wheelbase, cfg.track) == (v4w.wheelbase, v4w.track) == (0.312, v4w.width - v4w.wheel_width)
+
+
+def test_one_registry_of_planners():
+    """Every registered planner builds, is a Planner, and the CLI's help names them all."""
+    import typing
+
+    from taljax import cli, planners
+
+    assert planners.PLANNERS == tuple(planners.REGISTRY) and "tal_reference" not in planners.SHIPPED
+    for name in planners.SHIPPED:
+        p = planners.make(name)
+        assert p.name == name and all(callable(getattr(p, m)) for m in ("reset", "act")) and hasattr(p, "last_plan")
+    hints = typing.get_type_hints(planners.Planner)
+    assert set(hints) == {"name", "last_plan"}
+    nav = next(a for a in cli.build_parser()._subparsers._group_actions[0].choices["navigate"]._actions
+               if a.dest == "planner")
+    assert tuple(nav.help.split(", ")) == planners.PLANNERS
