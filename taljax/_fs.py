@@ -55,3 +55,10 @@ def check_output_file(path: str, overwrite: bool, flag: str) -> None:
         raise ValueError(f"{flag} {path}: {d} is not a directory")
     if not os.access(d, os.W_OK | os.X_OK):
         raise ValueError(f"{flag} {path}: {d} is not writable")
+
+
+def within(path, root) -> bool:
+    """Whether ``path`` is ``root`` or lies under it, on real paths (links and ``..``
+    resolved): the test of an output that would hold, or be, one of a command's inputs."""
+    p, r = os.path.realpath(os.fspath(path)), os.path.realpath(os.fspath(root))
+    return p == r or os.path.commonpath([p, r]) == r

@@ -56,7 +56,7 @@ import numpy as np
 
 from taljax import geometry
 from taljax import _interrupt
-from taljax._fs import publish
+from taljax._fs import publish, within
 from taljax.bag import REAL_TOPICS, SIM_TOPICS, BagError, Topics, check_topics, iter_bag, read_metadata
 from taljax.patches import PatchGeometry, extract_patch_cv2
 from taljax.terrain import ElevationMap, fill_nearest  # noqa: F401  (fill_nearest: part of the data-set API too)
@@ -457,13 +457,10 @@ def _check_out(out: str, paths: list[str], overwrite: bool) -> None:
     (a file, a link, a directory without a data-set manifest), so that nothing else is
     ever deleted.
     """
-    real_out = os.path.realpath(out)
     for p in paths:
-        rp = os.path.realpath(p)
-        if rp == real_out:
-            raise DatasetError(f"--out {out} is the input {p}; write the data set elsewhere")
-        if rp.startswith(real_out.rstrip(os.sep) + os.sep):
-            raise DatasetError(f"--out {out} contains the input {p}; write the data set elsewhere")
+        if within(p, out):
+            how = "is" if os.path.realpath(p) == os.path.realpath(out) else "contains"
+            raise DatasetError(f"--out {out} {how} the input {p}; write the data set elsewhere")
     if not os.path.lexists(out):
         return
     if not overwrite:

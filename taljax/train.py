@@ -37,7 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from taljax import checkpoint as ckpt
 from taljax import geometry, optim
-from taljax._fs import atomic_file
+from taljax._fs import atomic_file, within
 from taljax.dataset import Dataset, DatasetView, pad_rows
 from taljax.models import base, tal
 
@@ -417,12 +417,6 @@ def _real(path: str) -> str:
     return os.path.realpath(os.fspath(path))
 
 
-def _within(path: str, root: str) -> bool:
-    """Whether ``path`` is ``root`` or lies under it (real paths: links resolved)."""
-    p, r = _real(path), _real(root)
-    return p == r or os.path.commonpath([p, r]) == r
-
-
 def _checkpoint_file(run: str) -> str:
     """The checkpoint a run argument names: a run directory's ``checkpoint.msgpack``, or the file."""
     return os.path.join(run, CHECKPOINT) if os.path.isdir(run) else run
@@ -463,10 +457,10 @@ def check_output(out: str, inputs: tuple[tuple[str, str, str], ...] = (), data: 
         ck = _checkpoint_file(path)
         if os.path.isdir(path) and _real(path) == _real(out):
             raise TrainError(f"--out {out} is the {noun} {flag} {path}; {_elsewhere(flag)}")
-        if os.path.lexists(ck) and _within(ck, out):
+        if os.path.lexists(ck) and within(ck, out):
             how = "is" if _real(ck) == _real(out) else "contains"
             raise TrainError(f"--out {out} {how} the {noun} {flag} {path}; {_elsewhere(flag)}")
-    if data is not None and os.path.lexists(data) and _within(data, out):
+    if data is not None and os.path.lexists(data) and within(data, out):
         how = "is" if _real(data) == _real(out) else "contains"
         raise TrainError(f"--out {out} {how} the data set --data {data}; write the run elsewhere")
     if os.path.lexists(out) and not os.path.isdir(out):
