@@ -32,11 +32,12 @@ the exact sign test on them: the layouts are shared, so they are paired samples)
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import hashlib
+import json
 import math
-import multiprocessing as mp
 import os
-import signal
 import statistics
 import time
 from typing import Any, Callable
@@ -268,9 +269,10 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
 
 
 # ---------------------------------------------------------------------------------------
-# Many trials, on both cores
+# Many trials: on both cores, or as tasks on a Ray cluster (taljax.executor)
 
 _WORKER: dict[str, Any] = {}
+MEASURED = ("compute_ms_median", "planning_hz", "control_hz")   # record fields timed, not simulated
 
 
 def _init_worker(threads: int):
@@ -279,35 +281,90 @@ def _init_worker(threads: int):
                                        f"intra_op_parallelism_threads={threads}")
 
 
-def _pool_worker(threads: int):
-    # Ctrl-C at a terminal reaches the whole process group: the parent alone handles it
-    # (terminates the pool, reports), workers do not print a traceback each.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+def _unit_worker(threads: int, cache: str | None):
+    """A trial worker's set-up (a pool process or a Ray worker), before JAX is imported:
+    its share of the cores, and the driver's compilation cache (one compile, not one a
+    worker; on another machine a cache of the same path there)."""
     _init_worker(threads)
     from taljax import _cache
 
-    _cache.enable_in_worker()   # the parent command's compilation cache: one compile, not one a worker
+    if cache:
+        _cache.enable(cache)
 
 
-def _trial_job(args):
-    name, checkpoint, mppi_kw, terrain_path, seed, cfg, goal = args
-    from taljax import planners
+def _trial_job(name, checkpoint, mppi_kw, terrain, cfg, goal, seed):
+    """One trial (a unit of :mod:`taljax.executor`); ``checkpoint`` and ``terrain`` are
+    paths, or :class:`taljax.executor.FileBlob` s sent to a machine without the driver's disk."""
+    from taljax import executor, planners
 
-    key = (name, checkpoint, tuple(sorted(mppi_kw.items())))
+    ck_key = checkpoint.digest if isinstance(checkpoint, executor.FileBlob) else checkpoint
+    key = (name, ck_key, tuple(sorted(mppi_kw.items())))
     if _WORKER.get("key") != key:
-        _WORKER["planner"] = planners.make(name, checkpoint, dataclasses.replace(planners.NAV_MPPI, **mppi_kw))
+        ck = executor.land(checkpoint) if isinstance(checkpoint, executor.FileBlob) else checkpoint
+        _WORKER["planner"] = planners.make(name, ck, dataclasses.replace(planners.NAV_MPPI, **mppi_kw))
         _WORKER["key"] = key
-    ter = T.Terrain.load(terrain_path) if terrain_path else T.course(seed, cfg.level)
+    if isinstance(terrain, executor.FileBlob):
+        terrain = executor.land(terrain)
+    ter = T.Terrain.load(terrain) if terrain else T.course(seed, cfg.level)
     return run_trial(_WORKER["planner"], ter, seed, cfg, goal)
 
 
-def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
-               terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
-               jobs: int | None = None, goal=None, show_progress: bool = True) -> dict[str, Any]:
-    """``trials`` trials of one planner (layouts ``seed .. seed + trials - 1``) on ``jobs``
-    processes; returns ``{"planner", "successes", "trials": [...], ...}``."""
-    from tqdm import tqdm
+def _checkpoint_file(path: str | None) -> str | None:
+    return os.path.join(path, "checkpoint.msgpack") if path and os.path.isdir(path) else path
 
+
+def run_key(planner: str, cfg: TrialConfig, terrain_path=None, checkpoint=None, mppi_kw=None, goal=None) -> str:
+    """What makes a trial of a given seed what it is (the planner, its model's bytes, the
+    terrain file's bytes, the trial settings): trials of equal keys are interchangeable."""
+    def digest(path):
+        if not path:
+            return None
+        with open(path, "rb") as f:
+            return hashlib.sha256(f.read()).hexdigest()
+
+    what = {"planner": planner, "cfg": dataclasses.asdict(cfg), "mppi": dict(sorted((mppi_kw or {}).items())),
+            "goal": None if goal is None else [float(v) for v in goal], "terrain": digest(terrain_path),
+            "checkpoint": digest(_checkpoint_file(checkpoint))}
+    return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class TrialJournal:
+    """The finished trials of a run, one JSON line each (``{"key", "record"}``), appended
+    and flushed as each finishes, so that an interrupted run resumes where it stopped.
+    Lines of other keys (another run's) are ignored; so is a last line cut short."""
+
+    def __init__(self, path: str, key: str):
+        self.path, self.key = path, key
+
+    def load(self) -> dict[int, dict]:
+        """``{seed: record}`` of this key's finished trials."""
+        done = {}
+        try:
+            with open(self.path) as f:
+                for line in f:
+                    try:
+                        entry = json.loads(line)
+                    except ValueError:
+                        continue
+                    if isinstance(entry, dict) and entry.get("key") == self.key:
+                        done[int(entry["record"]["seed"])] = entry["record"]
+        except FileNotFoundError:
+            pass
+        return done
+
+    def add(self, rec: dict) -> None:
+        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"key": self.key, "record": rec}) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def remove(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)
+
+
+def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal):
     from taljax import planners
 
     cfg.validate()
@@ -325,32 +382,64 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
         start_and_goal(T.course(seed, cfg.level), goal)
     if not planners.REGISTRY[planner].shipped:
         planners.make(planner, checkpoint)  # fails here, not in a worker, without a checkpoint
-    jobs = max(1, min(jobs or os.cpu_count() or 1, trials))
-    # Realtime trials measure compute time: give each its own core.
-    args = [(planner, checkpoint, mppi_kw or {}, terrain_path, seed + i, cfg, goal) for i in range(trials)]
+
+
+def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
+               terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
+               jobs: int | None = None, goal=None, show_progress: bool = True, ray: str | None = None,
+               journal: str | None = None) -> dict[str, Any]:
+    """``trials`` trials of one planner (layouts ``seed .. seed + trials - 1``) on ``jobs``
+    processes, or as tasks on the Ray cluster at ``ray`` (``"auto"`` or ``HOST:PORT``);
+    returns ``{"planner", "successes", "trials": [...], ...}``, trials in seed order.
+
+    ``journal``: a file that receives every finished trial as it finishes; trials found
+    there from an earlier, interrupted run of the same settings (:func:`run_key`) are
+    kept, not run again. The caller removes it once the results are safe elsewhere.
+    Raises :class:`taljax.executor.ExecutorError` when Ray is missing or unreachable."""
+    from tqdm import tqdm
+
+    from taljax import _cache, executor
+
+    _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal)
+    log = TrialJournal(journal, run_key(planner, cfg, terrain_path, checkpoint, mppi_kw, goal)) if journal else None
+    done = log.load() if log else {}
+    seeds = [seed + i for i in range(trials) if seed + i not in done]
+    results = {s: r for s, r in done.items() if seed <= s < seed + trials}
+    cores = os.cpu_count() or 1
+    local = max(1, min(jobs or cores, len(seeds)))
+    # Realtime trials measure compute time: each worker gets its own share of the cores
+    # (a Ray task its one CPU).
+    ex = executor.make(ray, jobs, max(1, len(seeds)), _unit_worker,
+                       (1 if ray else max(1, cores // local), os.environ.get(_cache.ENV)))
     t0 = time.perf_counter()
-    results = []
-    bar = tqdm(total=trials, unit="trial", desc=f"navigate {planner}", disable=not show_progress)
-    if jobs == 1:
-        _init_worker(os.cpu_count() or 1)
-        for a in args:
-            results.append(_trial_job(a))
-            bar.update()
+    bar = tqdm(total=trials, initial=len(results), unit="trial", desc=f"navigate {planner}",
+               disable=not show_progress)
+    shared = (planner, checkpoint, mppi_kw or {}, terrain_path, cfg, goal)
+    if ex.remote:   # the files travel with the tasks, to machines without this disk
+        shared = (planner, checkpoint and executor.FileBlob.read(_checkpoint_file(checkpoint)), mppi_kw or {},
+                  terrain_path and executor.FileBlob.read(terrain_path), cfg, goal)
+    if not ex.remote and ex.workers == 1:   # in this process, no pool to start
+        _init_worker(cores)
+        units = ((i, _trial_job(*shared, s)) for i, s in enumerate(seeds))
     else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(jobs, initializer=_pool_worker, initargs=(max(1, (os.cpu_count() or 1) // jobs),)) as pool:
-            try:
-                for r in pool.imap(_trial_job, args):
-                    results.append(r)
-                    bar.update()
-            except KeyboardInterrupt:
-                pool.terminate()
-                raise
+        units = ex.run(_trial_job, [(s,) for s in seeds], shared=shared)
+    with contextlib.closing(units):
+        for i, rec in units:
+            results[seeds[i]] = rec
+            if log:
+                log.add(rec)
+            bar.update()
     bar.close()
+    return summarize(planner, cfg, terrain_path, seed, [results[seed + i] for i in range(trials)],
+                     time.perf_counter() - t0)
+
+
+def summarize(planner: str, cfg: TrialConfig, terrain_path, seed: int, results: list[dict], wall_s: float) -> dict:
+    """The result of :func:`run_trials` from its trial records."""
     ok = [r for r in results if r["outcome"] == "success"]
     times = [r["time_s"] for r in ok]
     return {"planner": planner, "mode": cfg.mode, "compute_scale": cfg.compute_scale, "level": cfg.level,
-            "terrain": terrain_path, "seed": seed, "successes": len(ok), "n_trials": trials,
+            "terrain": terrain_path, "seed": seed, "successes": len(ok), "n_trials": len(results),
             "outcomes": {o: sum(r["outcome"] == o for r in results) for o in OUTCOMES},
             "time_s_mean": float(np.mean(times)) if times else None,
             "time_s_std": float(np.std(times)) if times else None,
@@ -359,4 +448,4 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
             "roll_max": float(np.max([r["roll_max"] for r in results])),
             "pitch_max": float(np.max([r["pitch_max"] for r in results])),
             "planning_hz_median": float(np.median([r["planning_hz"] for r in results])),
-            "wall_s": time.perf_counter() - t0, "trials": results}
+            "wall_s": wall_s, "trials": results}

@@ -1,7 +1,7 @@
 """Recording simulated driving into ROS 2 bags: one bag per rock layout (or planar run).
 
 A recording is a list of :class:`BagSpec`; :func:`record` runs them in worker processes
-(one per core) and writes ``manifest.json`` beside the bags. Every bag is written under a
+(one per core) or as tasks on a Ray cluster (:mod:`taljax.executor`) and writes ``manifest.json`` beside the bags. Every bag is written under a
 hidden temporary name and renamed when complete, so an interrupted recording leaves only
 finished bags under ``*.mcap`` names; bags already present are kept, not redone (the same
 spec always gives the same bag). A folder receives only recordings: recording into one
@@ -11,19 +11,21 @@ but another spec is refused, never silently taken for this run's.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
-import multiprocessing as mp
 import os
-import signal
+import shutil
 import tempfile
 import time
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from taljax import executor
 from taljax import terrain as terrain_mod
+from taljax._fs import atomic_file
 from taljax.bag import SIM_TOPICS, BagError, BagWriter, bag_info, read_metadata
 from taljax.sim.driver import Driver, DriverConfig, Monitor, MonitorConfig
 from taljax.sim.perception import ElevationMapper, MapConfig
@@ -191,21 +193,26 @@ def record_bag(spec: BagSpec, path: str, progress: Callable[[float], None] | Non
 
 # -- parallel recording -------------------------------------------------------------------
 
-_queue = None
-
-
-def _init_worker(q):
-    global _queue
-    _queue = q
-    # A terminal's Ctrl-C reaches the whole process group; only the parent handles it
-    # (terminates the pool, removes the bags being written).
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _work(spec: BagSpec, path: str) -> tuple[str, dict, float]:
+def _work(spec: BagSpec, path: str) -> tuple[str, dict, float, None]:
+    """One bag, written to ``path`` by the worker (a local pool: the driver's disk)."""
     t0 = time.perf_counter()
-    stats = record_bag(spec, path, progress=_queue.put if _queue is not None else None)
-    return spec.name, stats, time.perf_counter() - t0
+    stats = record_bag(spec, path, progress=executor.report)
+    return spec.name, stats, time.perf_counter() - t0, None
+
+
+def _work_remote(spec: BagSpec) -> tuple[str, dict, float, bytes]:
+    """One bag recorded on whatever machine runs the unit; its bytes go back to the
+    driver, which writes the file (no shared disk needed)."""
+    t0 = time.perf_counter()
+    d = tempfile.mkdtemp(prefix="taljax-bag-")
+    try:
+        path = os.path.join(d, spec.name + ".mcap")
+        stats = record_bag(spec, path)
+        with open(path, "rb") as f:
+            data = f.read()
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+    return spec.name, stats, time.perf_counter() - t0, data
 
 
 def _is_partial(name: str) -> bool:
@@ -339,12 +346,17 @@ def _valid_bag(path: str) -> bool:
         return False
 
 
-def record(specs: list[BagSpec], out: str, jobs: int | None = None, show_progress: bool = True) -> dict:
-    """Record all ``specs`` into ``out`` with ``jobs`` processes; returns the manifest.
+def record(specs: list[BagSpec], out: str, jobs: int | None = None, show_progress: bool = True,
+           ray: str | None = None) -> dict:
+    """Record all ``specs`` into ``out`` with ``jobs`` processes, or as tasks on the Ray
+    cluster at ``ray`` (``"auto"`` or ``HOST:PORT``, :mod:`taljax.executor`; the driver
+    writes the bags, ``out`` is local to it); returns the manifest.
 
     ``out`` (checked first, :func:`check_out_dir`) is new, empty or holds a recording: its
     bags are kept, those of ``specs`` already there (same spec) are not recorded again, and
-    the manifest lists every bag in ``out``; its ``last_run`` describes this run only."""
+    the manifest lists every bag in ``out``; its ``last_run`` describes this run only.
+    Raises :class:`taljax.executor.ExecutorError` (before writing anything) when Ray is
+    missing or its cluster unreachable."""
     from tqdm import tqdm
 
     names = [s.name for s in specs]
@@ -352,66 +364,52 @@ def record(specs: list[BagSpec], out: str, jobs: int | None = None, show_progres
         raise ValueError("bag names must be unique")
     out = check_out_dir(out, specs)
     found = _existing_bags(out)
-    jobs = max(1, min(jobs or os.cpu_count() or 1, len(specs)))
     paths = {s.name: os.path.join(out, s.name + ".mcap") for s in specs}
     todo = [s for s in specs if not (os.path.exists(paths[s.name]) and _valid_bag(paths[s.name]))]
+    ex = executor.make(ray, jobs, max(1, len(todo)))
     results = {}
     t0 = time.perf_counter()
     total = sum(s.duration_s for s in todo)
-    bar = tqdm(total=total, unit="sim-s", desc=f"recording {len(todo)} bag(s) on {jobs} process(es)",
+    bar = tqdm(total=total, unit="sim-s", desc=f"recording {len(todo)} bag(s) on {ex.describe()}",
                disable=not show_progress or not todo, dynamic_ncols=True)
     try:
-        _run_pool(todo, paths, jobs, results, bar, show_progress)
+        _run_units(ex, todo, paths, results, bar, show_progress)
     finally:  # also on interruption: the finished bags keep their statistics
         bar.close()
-        manifest = _write_manifest(out, specs, found, todo, results, time.perf_counter() - t0, jobs)
+        manifest = _write_manifest(out, specs, found, todo, results, time.perf_counter() - t0, ex)
     return manifest
 
 
-def _run_pool(todo, paths, jobs, results, bar, show_progress):
-    """Record ``todo`` in ``jobs`` spawned processes, filling ``results`` as bags finish."""
+def _run_units(ex, todo, paths, results, bar, show_progress):
+    """Record ``todo`` on executor ``ex``, filling ``results`` as bags finish: a local
+    pool's workers write into ``out`` themselves, a remote unit's bag is written here."""
     if not todo:
         return
-    ctx = mp.get_context("spawn")
-    manager = ctx.Manager() if show_progress else None
-    q = manager.Queue() if manager is not None else None
-    pool = ctx.Pool(jobs, initializer=_init_worker, initargs=(q,))
+    by_name = {s.name: s for s in todo}
+    if ex.remote:
+        units = ex.run(_work_remote, [(s,) for s in todo])
+    else:
+        units = ex.run(_work, [(s, paths[s.name]) for s in todo], progress=bar.update if show_progress else None)
     try:
-        pending = [pool.apply_async(_work, (s, paths[s.name])) for s in todo]
-        while pending:
-            still = []
-            for r in pending:
-                if r.ready():
-                    name, stats, wall = r.get()  # re-raises a worker's exception
-                    results[name] = {**stats, "wall_s": round(wall, 3)}
-                else:
-                    still.append(r)
-            pending = still
-            while q is not None and not q.empty():
-                bar.update(q.get())
-            if pending:
-                pending[0].wait(0.25)
-        pool.close()
+        with contextlib.closing(units):   # an exception here stops the workers first
+            for _i, (name, stats, wall, data) in units:
+                if data is not None:
+                    with atomic_file(paths[name], "wb") as f:
+                        f.write(data)
+                    bar.update(by_name[name].duration_s)
+                results[name] = {**stats, "wall_s": round(wall, 3)}
     except BaseException:
-        # Interrupted or failed: stop the workers now (not after their current bag)
-        # and remove what they were writing, so nothing partial is left behind.
-        pool.terminate()
-        pool.join()
+        # Interrupted or failed: the executor has stopped the workers; remove what they
+        # were writing, so nothing partial is left behind.
         for s in todo:
             if s.name not in results:
                 tmp = BagWriter(paths[s.name]).tmp_path
                 if os.path.exists(tmp):
                     os.unlink(tmp)
         raise
-    finally:
-        pool.join()
-        if manager is not None:
-            while not q.empty():
-                bar.update(q.get())
-            manager.shutdown()
 
 
-def _write_manifest(out, specs, found, todo, results, wall, jobs) -> dict:
+def _write_manifest(out, specs, found, todo, results, wall, ex) -> dict:
     """``manifest.json`` (atomic write): every bag in ``out`` with its spec and statistics,
     those found before (``found``, in their order) and then this run's (``specs``).
 
@@ -434,7 +432,7 @@ def _write_manifest(out, specs, found, todo, results, wall, jobs) -> dict:
     sim_s = sum(s.duration_s for s in recorded)
     manifest = {"format": FORMAT, "bags": list(entries.values()),
                 "total_sim_s": round(sum(float(e["spec"].get("duration_s", 0.0)) for e in entries.values()), 6)}
-    manifest["last_run"] = {"jobs": jobs, "wall_s": round(wall, 3), "planned": len(specs),
+    manifest["last_run"] = {"jobs": ex.workers, "executor": ex.name, "wall_s": round(wall, 3), "planned": len(specs),
                             "recorded": [s.name + ".mcap" for s in recorded], "recorded_sim_s": sim_s,
                             "already_present": len(specs) - len(todo),
                             "real_time_factor": round(sim_s / wall, 2) if sim_s and wall > 0 else None,

@@ -389,14 +389,16 @@ def test_pool_workers_leave_ctrl_c_to_the_parent():
 
     from taljax import dataset as D
 
-    for init in (lambda: record._init_worker(None), D._ignore_sigint):
+    from taljax import executor
+
+    for init in (lambda: executor._init_local(None, None, ()), D._ignore_sigint):
         previous = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             init()
             assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
         finally:
             signal.signal(signal.SIGINT, previous)
-            record._queue = None
+            executor._progress = None
 
 
 def test_real_robot_map_resolution_through_a_bag(tmp_path):
