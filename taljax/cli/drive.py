@@ -1,0 +1,149 @@
+"""``taljax navigate``, ``taljax demo``, ``taljax view``: driving with a planner and watching it."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from taljax.cli import _common as c
+
+
+def add_parsers(sub) -> None:
+    from taljax.navigate import MAX_TRIALS
+
+    nv = sub.add_parser("navigate", help="closed-loop navigation trials across rock courses")
+    # The names of taljax.planners.REGISTRY, written out: importing it here would load JAX
+    # for every command's --help (2 s); a test keeps the two equal.
+    nv.add_argument("--planner", required=True, help="tal, tal_reference, mppi_kinematic, mppi_explicit, "
+                    "mppi_wmvct, wmvct, rb, bc, ol")
+    nv.add_argument("--trials", type=c.number(int, 1, inclusive=True, high=MAX_TRIALS), default=10,
+                    help=f"number of trials, at most {MAX_TRIALS} (default: 10)")
+    nv.add_argument("--seed", type=c.seed, default=1000, help="first course layout / noise seed (default: 1000)")
+    nv.add_argument("--course", choices=("tricky", "hard"), default="tricky",
+                    help="generated course when no --terrain is given (default: tricky)")
+    nv.add_argument("--terrain", help="a terrain file (.npz, as taljax.terrain.Terrain.save writes it) to drive on "
+                                      "instead")
+    nv.add_argument("--goal", type=float, nargs=2, metavar=("X", "Y"), help="goal (world x, y) instead of the course's")
+    nv.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                    help="lockstep: the simulation waits for the planner (default); realtime: it does not")
+    nv.add_argument("--compute-scale", type=c.positive, default=1.0,
+                    help="realtime: multiply measured planning time (emulate a slower computer)")
+    nv.add_argument("--time-limit", type=c.seconds, default=60.0, help="seconds per trial (default: 60)")
+    nv.add_argument("--goal-tolerance", type=c.positive, default=0.3, help="success radius, m (default: 0.3)")
+    nv.add_argument("--checkpoint", help="model checkpoint for the planner (default: the shipped one)")
+    nv.add_argument("--samples", type=c.number(int, 2, inclusive=True, high=1_000_000), default=400, help="MPPI samples (default: 400)")
+    nv.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=20, help="MPPI steps (default: 20)")
+    nv.add_argument("--jobs", type=c.jobs, default=None, help="processes (default: all cores)")
+    nv.add_argument("--json", help="write the trials to this JSON file (checked before the trials run)")
+    nv.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    nv.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    de = sub.add_parser("demo", help="one navigation episode with TAL-MPPI, live in the browser (the whole system)")
+    de.add_argument("--port", type=c.port, default=8080, help="viewer port (default: 8080; a busy one moves on)")
+    de.add_argument("--seed", type=c.seed, default=1000, help="rock layout (default: 1000)")
+    de.add_argument("--planner", default="tal", help="planner (default: tal, TAL-MPPI with the shipped checkpoint)")
+    de.add_argument("--course", choices=("tricky", "hard"), default="tricky", help="course (default: tricky)")
+    de.add_argument("--time-limit", type=c.seconds, default=40.0, help="seconds of driving at most (default: 40)")
+    de.add_argument("--wait-client", type=c.seconds, default=None,
+                    help="wait up to this many seconds for a browser before driving")
+    de.add_argument("--keep-open", action="store_true", help="keep serving the view after the episode")
+    de.add_argument("--headless", action="store_true", help="no viewer: drive and report only")
+    de.add_argument("--json", help="write the episode record to this file")
+    de.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+
+    vw = sub.add_parser("view", help="serve a terrain, or replay a bag with TAL and WMVCT predictions")
+    src = vw.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bag", help="a bag to replay (needs elevation maps)")
+    src.add_argument("--terrain", help="a terrain file (.npz) to show")
+    vw.add_argument("--port", type=c.port, default=8080, help="viewer port (default: 8080)")
+    vw.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=40, help="replay: prediction steps (default: 40)")
+    vw.add_argument("--speed", type=c.positive, default=1.0, help="replay speed (default: real time)")
+    vw.add_argument("--seconds", type=c.seconds, default=None, help="stop after this many seconds")
+    nv.set_defaults(func=_navigate, compiles_planners=True)
+    de.set_defaults(func=_demo, compiles_planners=True)
+    vw.set_defaults(func=_view, compiles_planners=True)
+
+
+INTERRUPTED = {
+    "navigate": "no trials written",
+    "demo": "episode stopped",
+    "view": "stopped",
+}
+
+
+def _navigate(args) -> int:
+    from taljax import checkpoint, navigate
+    from taljax._fs import atomic_file, check_output_file
+
+    if args.seed + args.trials - 1 > c.MAX_SEED:
+        return c.fail(f"--seed {args.seed} with --trials {args.trials} runs past the last seed {c.MAX_SEED}")
+    if args.json:
+        try:  # before the trials: minutes of driving must not be lost to a bad path at the end
+            check_output_file(args.json, args.overwrite, "--json")
+        except ValueError as e:
+            return c.fail(str(e))
+    cfg = navigate.TrialConfig(time_limit_s=args.time_limit, goal_tolerance=args.goal_tolerance, mode=args.mode,
+                               compute_scale=args.compute_scale, level=args.course)
+    try:
+        r = navigate.run_trials(args.planner, args.trials, args.seed, cfg, terrain_path=args.terrain,
+                                checkpoint=args.checkpoint, mppi_kw={"samples": args.samples, "horizon": args.horizon},
+                                jobs=args.jobs, goal=args.goal, show_progress=not args.no_progress)
+    except (navigate.NavigationError, checkpoint.CheckpointError, ValueError) as e:
+        return c.fail(str(e))
+    print(f"{'seed':>6} {'outcome':<9}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}{'|pitch| mean/max':>18}"
+          f"{'plan Hz':>9}")
+    for t in r["trials"]:
+        print(f"{t['seed']:>6} {t['outcome']:<9}{t['time_s']:>8.1f}{t['path_length_m']:>8.2f}"
+              f"{t['roll_mean']:>9.3f}/{t['roll_max']:.2f}{t['pitch_mean']:>10.3f}/{t['pitch_max']:.2f}"
+              f"{t['planning_hz']:>9.1f}")
+    ts = f", time {r['time_s_mean']:.1f} +- {r['time_s_std']:.1f} s" if r["time_s_mean"] is not None else ""
+    print(f"{args.planner}: {r['successes']}/{r['n_trials']} successes{ts} ({args.mode}"
+          f"{f', compute x{args.compute_scale:g}' if args.mode == 'realtime' else ''}; {r['wall_s']:.0f} s wall)")
+    if args.json:
+        with atomic_file(args.json, "w") as f:
+            json.dump(r, f, indent=1)
+    return 0
+
+
+def _demo(args) -> int:
+    from taljax import navigate, planners, viewer
+    from taljax._fs import atomic_file, check_output_file
+
+    if args.planner not in planners.SHIPPED:
+        return c.fail(f"unknown demo planner {args.planner!r}; choose from {', '.join(planners.SHIPPED)}")
+    try:
+        if args.json:
+            check_output_file(args.json, args.overwrite, "--json")
+        rec = viewer.run_demo(port=args.port, seed=args.seed, planner=args.planner, course=args.course,
+                              time_limit=args.time_limit, keep_open=args.keep_open, headless=args.headless,
+                              wait_client_s=args.wait_client or 0.0)
+    except (navigate.NavigationError, viewer.ViewerError, ValueError) as e:
+        return c.fail(str(e))
+    if args.json:
+        with atomic_file(args.json, "w") as f:
+            json.dump(rec, f)
+    return 0
+
+
+def _view(args) -> int:
+    from taljax import viewer
+    from taljax.bag import BagError
+    from taljax.terrain import Terrain, TerrainError
+
+    if args.terrain:
+        try:
+            ter = Terrain.load(args.terrain)
+        except (OSError, TerrainError, ValueError) as e:
+            return c.fail(f"{args.terrain}: cannot load the terrain ({e})")
+        try:
+            viewer.view_terrain(ter, port=args.port, seconds=args.seconds)
+        except viewer.ViewerError as e:
+            return c.fail(str(e))
+        return 0
+    if not os.path.isfile(args.bag):
+        return c.fail(f"{args.bag}: no such bag")
+    try:
+        viewer.replay_bag(args.bag, port=args.port, horizon=args.horizon, speed=args.speed, seconds=args.seconds)
+    except (BagError, viewer.ViewerError) as e:
+        return c.fail(str(e))
+    return 0

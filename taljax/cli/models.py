@@ -1,0 +1,221 @@
+"""``taljax train``, ``taljax model``: training TAL and the baselines, inspecting checkpoints."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from taljax.cli import _common as c
+
+
+def add_parsers(sub) -> None:
+    tr = sub.add_parser("train", help="train TAL (stage 1 tal, then stage 2 kd) or a baseline (wmvct, explicit)")
+    tsub = tr.add_subparsers(dest="train_command", required=True, parser_class=c.Parser)
+    for name, hlp in (("wmvct", "the WMVCT baseline: fitted Ackermann gains and ride height, attitude MLP"),
+                      ("explicit", "the explicit-patch model: TAL's heads on the real footprint patch"),
+                      ("bc", "the behaviour-cloning navigation policy (hindsight goals)")):
+        t = tsub.add_parser(name, help=hlp)
+        t.add_argument("--data", required=True, help="data set directory (taljax dataset build)")
+        t.add_argument("--out", required=True, help="run directory (checkpoint.msgpack, metrics.json)")
+        t.add_argument("--epochs", type=c.count, default={"wmvct": 30, "explicit": 60, "bc": 30}[name],
+                       help="epochs (default: 30 for wmvct and bc, 60 for explicit)")
+        t.add_argument("--lr", type=c.positive, default=1e-3, help="peak learning rate (default: 1e-3)")
+        t.add_argument("--batch", type=c.count, default=256, help="transitions per batch (default: 256)")
+        t.add_argument("--seed", type=c.seed, default=0, help="initialisation and batch order seed")
+        t.add_argument("--overwrite", action="store_true",
+                       help="replace a run in --out (kept until the new checkpoint is written)")
+        t.add_argument("--no-progress", action="store_true", help="no progress bar")
+        t.set_defaults(func=_train)
+    for name, hlp in (("tal", "stage 1: map and terrain-attentive encoders, fusion, patch decoder"),
+                      ("kd", "stage 2: kinodynamics heads on a frozen stage-1 model")):
+        t = tsub.add_parser(name, help=hlp)
+        t.add_argument("--data", required=True, help="data set directory (taljax dataset build)")
+        t.add_argument("--out", required=True, help="run directory (checkpoint.msgpack, metrics.json)")
+        if name == "tal":
+            t.add_argument("--preset", choices=("fast", "reference"), default=None, help="model preset (default: fast)")
+            t.add_argument("--init", default=None,
+                           help="start from this TAL run or checkpoint (its preset; fresh optimiser and schedule)")
+        else:
+            t.add_argument("--tal", required=True,
+                           help="stage-1 run directory or checkpoint (a stage-2 one: fine-tune its heads)")
+            t.add_argument("--rollout-steps", type=c.count, default=None,
+                           help="loss on K-step open-loop rollouts (default 1: the paper's one-step loss)")
+        # Settings default to None ("not given"): a new run fills in the defaults below, a
+        # --resume keeps the run's own and refuses one given that differs.
+        t.add_argument("--epochs", type=c.count, default=None, help="epochs (default: 4 for tal, 60 for kd)")
+        t.add_argument("--max-steps", type=c.count, default=None, help="stop after this many steps")
+        t.add_argument("--lr", type=c.positive, default=None, help="peak learning rate (default: 1e-3)")
+        t.add_argument("--batch", type=c.count, default=None,
+                       help="batch: maps per batch (tal, default 16) or transitions (kd, default 256)")
+        t.add_argument("--seed", type=c.seed, default=None, help="initialisation and batch order seed (default: 0)")
+        t.add_argument("--checkpoint-every", type=c.count, default=None,
+                       help="also checkpoint every N steps inside an epoch, so an interrupt loses at most N "
+                            "(default: 200)")
+        t.add_argument("--resume", action="store_true",
+                       help="continue the run in --out exactly (settings given must match the run's)")
+        t.add_argument("--overwrite", action="store_true",
+                       help="replace a run in --out (kept until the new run's first checkpoint)")
+        t.add_argument("--devices", type=c.jobs, default=None,
+                       help="train on the first N visible devices, batch split over them (default: all)")
+        t.add_argument("--no-progress", action="store_true", help="no progress bar")
+        t.set_defaults(func=_train)
+
+    mo = sub.add_parser("model", help="inspect models")
+    msub = mo.add_subparsers(dest="model_command", required=True, parser_class=c.Parser)
+    mi = msub.add_parser("info", help="parameter counts of a TAL preset or of any checkpoint (with its data and losses)")
+    mi.add_argument("preset", metavar="PRESET|CHECKPOINT", help="reference, fast, or a checkpoint file / run directory")
+    mi.add_argument("--map-cells", type=c.cells, default=64, help="map size in cells (default: 64)")
+    me = msub.add_parser("export", help="copy a run's checkpoint without its resume state (the file to ship)")
+    me.add_argument("run", help="run directory or checkpoint")
+    me.add_argument("out", help="output checkpoint file (must not exist, see --overwrite)")
+    me.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    mi.add_argument("--json", action="store_true", help="machine-readable output")
+    mi.set_defaults(func=_model_info)
+    me.set_defaults(func=_model_export)
+
+
+INTERRUPTED = {
+    "train": lambda a: (f"the last complete checkpoint in {a.out} is kept" +
+                        (" (an --overwrite keeps the old run's until the new one's first)" if a.overwrite else
+                         " (--resume continues from it)")
+                        if os.path.exists(os.path.join(a.out, "checkpoint.msgpack")) else
+                        f"no checkpoint written to {a.out}"),
+    "model": "nothing written",
+}
+
+
+def _model_info(args) -> int:
+    import jax
+
+    from taljax import checkpoint
+    from taljax.models import tal
+
+    meta = None
+    if args.preset in tal.PRESETS:
+        try:
+            cfg = tal.preset(args.preset, map_cells=args.map_cells)
+        except ValueError as e:
+            return c.fail(str(e))
+        # Shapes are all a count needs: trace the initialiser, never run it (seconds, not 30).
+        variables = jax.eval_shape(tal.TAL(cfg).init, jax.random.PRNGKey(0))
+    else:
+        path = os.path.join(args.preset, "checkpoint.msgpack") if os.path.isdir(args.preset) else args.preset
+        if not os.path.exists(path):
+            return c.fail(f"{args.preset}: not a preset ({', '.join(tal.PRESETS)}) nor a checkpoint")
+        try:
+            ck = checkpoint.load(path)
+        except checkpoint.CheckpointError as e:
+            return c.fail(str(e))
+        cfg, variables, meta = ck.config, ck.variables, ck.meta
+        if ck.kind != "tal":
+            return _baseline_info(ck, args.json)
+    counts = tal.param_counts(variables)
+    info = {"preset": cfg.preset, "map_cells": cfg.map_cells, "params": counts}
+    if meta is not None:
+        info.update({k: meta.get(k) for k in ("stage", "provenance", "stage1", "stage2", "steps")})
+    if args.json:
+        print(json.dumps(info, indent=1))
+        return 0
+    print(f"TAL preset {cfg.preset} ({cfg.map_cells} x {cfg.map_cells} maps)")
+    for k, v in counts.items():
+        print(f"  {k:<10} {v:>12,d}")
+    print(f"  float32    {counts['total'] * 4 / 2**20:>10.1f} MiB")
+    if meta is not None:
+        prov = meta.get("provenance", {})
+        print(f"  trained:   stage {meta.get('stage')}, {meta.get('steps')} steps on {prov.get('data')} "
+              f"({prov.get('transitions_train')} train transitions, {prov.get('patches_train')} patches)")
+        if meta.get("stage1"):
+            s1 = meta["stage1"]
+            print(f"  stage 1:   test patch RMSE {s1['patch_rmse_m'] * 100:.2f} cm "
+                  f"(mean patch {s1['mean_patch_rmse_m'] * 100:.2f} cm)")
+        if meta.get("stage2"):
+            s2 = meta["stage2"]
+            print("  stage 2:   test one-step MAE " + ", ".join(
+                f"{d} {s2['mae'][d]:.4f} (cv {s2['mae_constant_velocity'][d]:.4f})" for d in s2["mae"]))
+    return 0
+
+
+def _baseline_info(ck, as_json: bool) -> int:
+    import jax
+    import numpy as np
+
+    n = sum(int(np.prod(np.shape(x))) for x in jax.tree_util.tree_leaves(ck.variables.get("params", {})))
+    info = {"model": ck.kind, "map_cells": ck.config.map_cells, "params": {"total": n},
+            **{k: ck.meta.get(k) for k in ("stage", "provenance", "gains", "steps", "test")}}
+    if as_json:
+        print(json.dumps(info, indent=1))
+        return 0
+    print(f"{ck.kind} model ({ck.config.map_cells} x {ck.config.map_cells} maps), {n:,d} trained parameters")
+    if ck.meta.get("gains"):
+        print("  gains:     " + ", ".join(f"{k} {v:.4f}" for k, v in ck.meta["gains"].items()))
+    if ck.meta.get("test"):
+        print("  test one-step MAE " + ", ".join(f"{d} {v:.4f}" for d, v in ck.meta["test"]["mae"].items()))
+    return 0
+
+
+def _model_export(args) -> int:
+    from taljax import checkpoint
+    from taljax._fs import check_output_file
+
+    try:
+        check_output_file(args.out, args.overwrite, "output")
+        ck = checkpoint.export(args.run, args.out)
+    except (checkpoint.CheckpointError, ValueError) as e:
+        return c.fail(str(e))
+    what = f"preset {ck.config.preset}" if ck.kind == "tal" else f"model {ck.kind}"
+    print(f"{args.out}: {os.path.getsize(args.out) / 2**20:.2f} MiB, {what}, stage {ck.meta.get('stage')}")
+    return 0
+
+
+_TRAIN_DEFAULTS = {"tal": {"epochs": 4}, "kd": {"epochs": 60}}   # the rest: TrainConfig's own
+
+
+def _train(args) -> int:
+    import dataclasses
+
+    from taljax import train
+
+    if args.train_command in train.BASELINES:
+        cfg = train.BaselineConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed)
+        try:
+            r = train.train_baseline(args.train_command, args.data, args.out, cfg, show_progress=not args.no_progress,
+                                     overwrite=args.overwrite)
+        except (train.TrainError, ValueError) as e:
+            return c.fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
+        print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps)")
+        for d, v in r["test"]["mae"].items():
+            print(f"test one-step MAE {d:<6} {v:.5f}")
+        return 0
+
+    stage = args.train_command
+    given = {k: v for k, v in (("epochs", args.epochs), ("lr", args.lr), ("seed", args.seed),
+                               ("rollout_steps", getattr(args, "rollout_steps", None)),
+                               ("checkpoint_every", args.checkpoint_every),
+                               ("maps_per_batch" if stage == "tal" else "batch_size", args.batch)) if v is not None}
+    try:
+        if args.resume:   # the run's settings, with what this call gives (train refuses a differing one)
+            cfg = dataclasses.replace(train.recorded_config(args.out), max_steps=args.max_steps, **given)
+        else:
+            cfg = train.TrainConfig(stage=stage, max_steps=args.max_steps, **{**_TRAIN_DEFAULTS[stage], **given})
+        r = train.train(args.data, args.out, stage=stage, preset=getattr(args, "preset", None),
+                        tal_run=getattr(args, "tal", None), cfg=cfg, resume=args.resume,
+                        show_progress=not args.no_progress, devices=args.devices, init=getattr(args, "init", None),
+                        overwrite=args.overwrite)
+    except (train.TrainError, ValueError) as e:
+        return c.fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
+    if r.get("already_complete"):
+        print(f"{args.out}: already complete ({r['steps']} steps); nothing to do")
+        return 0
+    print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps on {r['devices']} device(s))")
+    t = r["test"]
+    if "stage1" in t:
+        print(f"test patch RMSE {t['stage1']['patch_rmse_m'] * 100:.2f} cm "
+              f"(predicting the mean patch: {t['stage1']['mean_patch_rmse_m'] * 100:.2f} cm)")
+    if "stage2" in t:
+        for d, v in t["stage2"]["mae"].items():
+            print(f"test one-step MAE {d:<6} {v:.5f}   constant velocity {t['stage2']['mae_constant_velocity'][d]:.5f}")
+        r_ev = t["stage2"].get("rollout")
+        if r_ev and r_ev["rollouts"]:
+            print(f"test {r_ev['steps']}-step open-loop MAE after the last step: "
+                  + ", ".join(f"{d} {v:.4f}" for d, v in r_ev["mae_last"].items()))
+    return 0
