@@ -3,6 +3,7 @@ planning-frequency-versus-fidelity sweep in realtime mode.
 
     python experiments/navigation.py [--trials 10] [--seed 1000] [--hard-trials 40]
         [--hard-seed 1000] [--reference runs/kd_ref] [--out experiments/results]
+        [--jobs N | --ray auto|HOST:PORT]
 
 1. Table 1 (lockstep): every planner on the same ``--trials`` unseen "tricky corner"
    layouts (:func:`taljax.terrain.course`, seeds ``seed ..``, walled in along their length
@@ -23,6 +24,11 @@ Writes ``navigation.json``, ``navigation.md`` and PNG plots (trajectories over t
 layout of each set, success against compute scale) to ``--out``. ``--report JSON`` runs no
 trials: it re-renders ``navigation.md`` from a ``navigation.json`` (after a change to the
 report's format, without the 20 minutes of trials).
+
+The trials run on ``--jobs`` local processes or, with ``--ray``, as tasks on a Ray cluster
+(:mod:`taljax.executor`). Each finished trial is kept in ``--out/.navigation.trials.jsonl``
+until the report is written: an interrupted run, started again with the same command,
+runs only the trials it had not finished.
 """
 
 from __future__ import annotations
@@ -221,6 +227,8 @@ def main(argv=None) -> int:
     ap.add_argument("--val-seed", type=int, default=1)
     ap.add_argument("--val-trials", type=int, default=20)
     ap.add_argument("--jobs", type=int, default=None)
+    ap.add_argument("--ray", metavar="auto|HOST:PORT", help="run the trials as tasks on a Ray cluster, one CPU each "
+                    "(pip install 'taljax[cluster]')")
     ap.add_argument("--out", default=DEFAULT_OUT)
     ap.add_argument("--report", metavar="JSON", help="no trials: re-render navigation.md in --out from a "
                                                      "navigation.json this script wrote")
@@ -256,6 +264,11 @@ def main(argv=None) -> int:
                       for s, n in ((args.seed, args.trials), (args.hard_seed, args.hard_trials))):
         print("navigation: error: validation seeds overlap the test seeds", file=sys.stderr)
         return 2
+    from taljax.executor import ExecutorError
+
+    # Every finished trial lands here as it finishes: a rerun of an interrupted experiment
+    # (the same command) keeps them and runs only the rest.
+    journal = os.path.join(args.out, ".navigation.trials.jsonl")
     t0 = time.perf_counter()
     chosen = args.planners.split(",") if args.planners else None
     res = {"command": _command(argv),
@@ -270,7 +283,8 @@ def main(argv=None) -> int:
             for name in names:
                 if chosen and name not in chosen:
                     continue
-                r = N.run_trials(name, n, seed, N.TrialConfig(level=level), jobs=args.jobs)
+                r = N.run_trials(name, n, seed, N.TrialConfig(level=level), jobs=args.jobs, ray=args.ray,
+                                 journal=journal)
                 full[key][name] = r
                 res[key][name] = _strip(r)
                 print(_row(name, r), flush=True)
@@ -281,7 +295,8 @@ def main(argv=None) -> int:
             res["floors"][f"{f:g}"] = {}
             for level in ("tricky", "hard"):
                 r = N.run_trials("tal", args.val_trials, args.val_seed, N.TrialConfig(level=level),
-                                 mppi_kw={"u_min": (f, planners.NAV_MPPI.u_min[1])}, jobs=args.jobs)
+                                 mppi_kw={"u_min": (f, planners.NAV_MPPI.u_min[1])}, jobs=args.jobs, ray=args.ray,
+                                 journal=journal)
                 res["floors"][f"{f:g}"][level] = _strip(r)
                 print(f"floor {f:g} {level}: {r['successes']}/{r['n_trials']}", flush=True)
         if not args.no_sweep:
@@ -291,11 +306,12 @@ def main(argv=None) -> int:
                 res["realtime"][name] = {}
                 for sc in scales:
                     r = N.run_trials(name, args.sweep_trials, args.seed, N.TrialConfig(mode="realtime", compute_scale=sc),
-                                     checkpoint=args.reference if name == "tal_reference" else None, jobs=args.jobs)
+                                     checkpoint=args.reference if name == "tal_reference" else None, jobs=args.jobs,
+                                     ray=args.ray, journal=journal)
                     res["realtime"][name][f"{sc:g}"] = _strip(r)
                     print(f"realtime {name} x{sc:g}: {r['successes']}/{r['n_trials']}, {r['planning_hz_median']:.2f} Hz",
                           flush=True)
-    except (N.NavigationError, ckpt.CheckpointError) as e:
+    except (N.NavigationError, ckpt.CheckpointError, ExecutorError) as e:
         print(f"navigation: error: {e}", file=sys.stderr)
         return 2
     res["wall_s"] = time.perf_counter() - t0
@@ -312,6 +328,7 @@ def main(argv=None) -> int:
         json.dump(res, f, indent=1)
     with atomic_file(os.path.join(args.out, "navigation.md"), "w") as f:
         f.write(markdown(res))
+    N.TrialJournal(journal, "").remove()   # the trials are in navigation.json now
     print(markdown(res))
     return 0
 

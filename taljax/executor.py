@@ -15,23 +15,27 @@ as each unit finishes, in any order:
   needed, and ``--out`` is a path on the machine that runs the command.
 
 Choosing: :func:`make` (``ray=None`` local, ``"auto"`` the cluster this machine belongs
-to, ``"HOST:PORT"`` a head node's address). Connecting fails within
-:data:`CONNECT_TIMEOUT_S` with a one-line :class:`ExecutorError`.
+to, ``"HOST:PORT"`` a head node's address). An address where no Ray answers fails within
+:data:`PROBE_TIMEOUT_S` plus :data:`JOIN_ATTEMPTS` seconds, with a one-line
+:class:`ExecutorError`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import multiprocessing as mp
 import os
 import signal
 import socket
+import sys
 import tempfile
 from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
-INSTALL = "pip install 'taljax[cluster]' (or: pip install 'ray[default]>=2.9')"
+INSTALL = "pip install 'taljax[cluster]' (or: pip install 'ray>=2.9')"
 MAX_RETRIES = 3             # runs of a task whose worker process or node died, after the first
-CONNECT_TIMEOUT_S = 20.0    # s: reaching the head node's port, then joining the cluster
+PROBE_TIMEOUT_S = 5.0       # s: reaching the head node's port at all
+JOIN_ATTEMPTS = 8           # Ray's attempts (about 1 s each) to join through a port that answers
 POLL_S = 0.25               # s between looks at the running units (an interrupt lands within it)
 
 
@@ -138,6 +142,19 @@ def _probe(address: str, timeout: float) -> None:
                             f"`ray start --head` and give its address") from None
 
 
+@contextlib.contextmanager
+def _quiet_stderr():
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def connect(address: str) -> None:
     """Join the Ray cluster at ``address`` (``auto``: the one this machine belongs to),
     unless this process is connected already (a caller's own ``ray.init``)."""
@@ -145,12 +162,15 @@ def connect(address: str) -> None:
     if ray.is_initialized():
         return
     if address != "auto":
-        _probe(address, CONNECT_TIMEOUT_S / 2)
+        _probe(address, PROBE_TIMEOUT_S)
     # ray.init installs signal handlers of its own; the command's (taljax._interrupt) stay.
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    os.environ.setdefault("RAY_gcs_rpc_server_reconnect_timeout_s", str(int(CONNECT_TIMEOUT_S)))
+    # Something may answer at the port and not be Ray (a proxy, another service): Ray's
+    # own attempts then go on for ~20 s, printing a warning each; bound and quiet them.
+    os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(JOIN_ATTEMPTS))
     try:
-        ray.init(address=address, log_to_driver=False, logging_level="ERROR", configure_logging=True)
+        with _quiet_stderr():   # Ray's C++ client logs every failed attempt on file descriptor 2
+            ray.init(address=address, log_to_driver=False, logging_level="ERROR", configure_logging=True)
     except (ConnectionError, RuntimeError, ValueError, TimeoutError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         hint = " (none is running here: start one with `ray start --head`)" if address == "auto" else ""
@@ -195,7 +215,9 @@ class RayExecutor:
         ray = self._ray
         remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)(_ray_unit)
         common = ray.put((self._init, fn, tuple(shared)))
-        refs = {remote.remote(common, tuple(it)): i for i, it in enumerate(items)}
+        # Named after the unit: Ray's process title, dashboard and error messages show it.
+        refs = {remote.options(name=f"{fn.__module__}.{fn.__name__}[{i}]").remote(common, tuple(it)): i
+                for i, it in enumerate(items)}
         try:
             while refs:
                 done, _ = ray.wait(list(refs), num_returns=1, timeout=POLL_S)

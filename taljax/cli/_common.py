@@ -49,3 +49,11 @@ minutes = number(float, 0, inclusive=False, high=6000.0)       # 100 h of drivin
 rate = number(float, 0, inclusive=False, high=1000.0)          # Hz: no robot logs odometry faster
 cells = number(int, 1, inclusive=True, high=4096)
 seconds = number(float, 0, inclusive=False, high=86400.0)
+
+
+def add_ray(p, units: str) -> None:
+    """``--ray auto|HOST:PORT``: run the command's ``units`` as tasks on a Ray cluster."""
+    p.add_argument("--ray", metavar="auto|HOST:PORT", default=None,
+                   help=f"run the {units} as tasks on a Ray cluster, one CPU each: 'auto' (the cluster this machine "
+                        f"is part of) or a head node's address; this process writes every file (needs "
+                        f"pip install 'taljax[cluster]'; --jobs is then ignored)")

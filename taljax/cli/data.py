@@ -27,6 +27,7 @@ def add_parsers(sub) -> None:
     s.add_argument("--seed", type=c.seed, default=0, help="seed of layouts, driving and noise (default: 0)")
     s.add_argument("--out", default="bags", help="output directory (default: ./bags)")
     s.add_argument("--jobs", type=c.jobs, default=None, help="worker processes (default: one per core)")
+    c.add_ray(s, "bags")
     s.add_argument("--bag-minutes", type=c.minutes, default=5.0, help="minutes per bag / rock layout (default: 5)")
     s.add_argument("--map-resolution", type=c.positive, default=None,
                    help="elevation-map cell size in metres (default 0.045; the real robot's is 0.008)")
@@ -88,13 +89,20 @@ def _simulate(args) -> int:
             mc.validate()
         except ValueError as e:
             return c.fail(str(e))
+    from taljax.executor import ExecutorError, connect
+
     try:
         specs = (record.preset(args.preset, args.seed, mc) if args.preset else
                  record.plan(args.terrain, args.minutes, args.seed, args.bag_minutes, mc, walls=args.walls))
+        if args.ray:
+            connect(args.ray)   # before --out is created: a cluster that is not there leaves nothing
         record.check_out_dir(args.out, specs)   # before anything is written: what --out holds must fit
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, ExecutorError) as e:
         return c.fail(str(e))
-    manifest = record.record(specs, args.out, args.jobs, show_progress=not args.no_progress)
+    try:
+        manifest = record.record(specs, args.out, args.jobs, show_progress=not args.no_progress, ray=args.ray)
+    except ExecutorError as e:
+        return c.fail(str(e))
     if args.json:
         print(json.dumps(manifest, indent=1, sort_keys=True))
     else:
@@ -105,7 +113,7 @@ def _simulate(args) -> int:
         rtf = f", real-time factor {run['real_time_factor']}" if run["real_time_factor"] else ""
         print(f"{len(now)} bag(s) recorded into {os.path.abspath(args.out)} "
               f"({run['recorded_sim_s'] / 60:.1f} min in {run['wall_s']:.1f} s on {run['jobs']} "
-              f"process(es){rtf}; {events['rollover']} rollovers, {events['stuck']} stuck); it holds "
+              f"{'Ray CPU(s)' if run['executor'] == 'ray' else 'process(es)'}{rtf}; {events['rollover']} rollovers, {events['stuck']} stuck); it holds "
               f"{len(manifest['bags'])} bag(s), {manifest['total_sim_s'] / 60:.1f} min")
     return 0
 

@@ -34,7 +34,9 @@ def add_parsers(sub) -> None:
     nv.add_argument("--samples", type=c.number(int, 2, inclusive=True, high=1_000_000), default=400, help="MPPI samples (default: 400)")
     nv.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=20, help="MPPI steps (default: 20)")
     nv.add_argument("--jobs", type=c.jobs, default=None, help="processes (default: all cores)")
-    nv.add_argument("--json", help="write the trials to this JSON file (checked before the trials run)")
+    c.add_ray(nv, "trials")
+    nv.add_argument("--json", help="write the trials to this JSON file (checked before the trials run); finished "
+                                   "trials are kept beside it as they come, so an interrupted run resumes")
     nv.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     nv.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -65,14 +67,22 @@ def add_parsers(sub) -> None:
 
 
 INTERRUPTED = {
-    "navigate": "no trials written",
+    "navigate": lambda a: (f"the finished trials are kept in {_journal(a.json)}: the same command resumes"
+                           if a.json else "no trials written (with --json the finished ones are kept to resume)"),
     "demo": "episode stopped",
     "view": "stopped",
 }
 
 
+def _journal(json_path: str) -> str:
+    """Where ``navigate --json FILE`` keeps the finished trials until FILE is written."""
+    d, name = os.path.split(os.path.abspath(json_path))
+    return os.path.join(d, f".{name}.trials.jsonl")
+
+
 def _navigate(args) -> int:
     from taljax import checkpoint, navigate
+    from taljax.executor import ExecutorError
     from taljax._fs import atomic_file, check_output_file
 
     if args.seed + args.trials - 1 > c.MAX_SEED:
@@ -87,8 +97,9 @@ def _navigate(args) -> int:
     try:
         r = navigate.run_trials(args.planner, args.trials, args.seed, cfg, terrain_path=args.terrain,
                                 checkpoint=args.checkpoint, mppi_kw={"samples": args.samples, "horizon": args.horizon},
-                                jobs=args.jobs, goal=args.goal, show_progress=not args.no_progress)
-    except (navigate.NavigationError, checkpoint.CheckpointError, ValueError) as e:
+                                jobs=args.jobs, goal=args.goal, show_progress=not args.no_progress, ray=args.ray,
+                                journal=_journal(args.json) if args.json else None)
+    except (navigate.NavigationError, checkpoint.CheckpointError, ValueError, ExecutorError) as e:
         return c.fail(str(e))
     print(f"{'seed':>6} {'outcome':<9}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}{'|pitch| mean/max':>18}"
           f"{'plan Hz':>9}")
@@ -102,6 +113,7 @@ def _navigate(args) -> int:
     if args.json:
         with atomic_file(args.json, "w") as f:
             json.dump(r, f, indent=1)
+        navigate.TrialJournal(_journal(args.json), "").remove()   # the trials are in --json now
     return 0
 
 
