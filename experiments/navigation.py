@@ -211,7 +211,7 @@ def _report(args, argv) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--seed", type=int, default=1000)
@@ -232,40 +232,45 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=DEFAULT_OUT)
     ap.add_argument("--report", metavar="JSON", help="no trials: re-render navigation.md in --out from a "
                                                      "navigation.json this script wrote")
-    args = ap.parse_args(argv)
-    from taljax import checkpoint as ckpt
-    from taljax import navigate as N
-    from taljax import planners
+    return ap
 
-    if args.report:
-        return _report(args, argv)
 
+def _check(args) -> tuple[list[float], list[float]] | str:
+    """The realtime scales and throttle floors the arguments ask for, or what is wrong with them."""
     if min(args.trials, args.hard_trials, args.sweep_trials, args.val_trials) < 1:
-        print("navigation: error: --trials, --hard-trials, --sweep-trials and --val-trials must be >= 1",
-              file=sys.stderr)
-        return 2
+        return "--trials, --hard-trials, --sweep-trials and --val-trials must be >= 1"
     if min(args.seed, args.hard_seed, args.val_seed) < 0:    # layout seeds seed numpy generators
-        print("navigation: error: --seed, --hard-seed and --val-seed must be >= 0", file=sys.stderr)
-        return 2
+        return "--seed, --hard-seed and --val-seed must be >= 0"
     try:
         scales = [float(s) for s in args.scales.split(",")]
     except ValueError:
-        print(f"navigation: error: bad --scales {args.scales!r}", file=sys.stderr)
-        return 2
+        return f"bad --scales {args.scales!r}"
     try:
         floors = [float(s) for s in args.floors.split(",") if s.strip()]
     except ValueError:
-        print(f"navigation: error: bad --floors {args.floors!r}", file=sys.stderr)
-        return 2
+        return f"bad --floors {args.floors!r}"
     if not all(-1.0 <= f < 1.0 for f in floors):    # below the throttle's upper bound, 1
-        print(f"navigation: error: --floors must lie in [-1, 1), got {args.floors!r}", file=sys.stderr)
-        return 2
+        return f"--floors must lie in [-1, 1), got {args.floors!r}"
     if floors and any(args.val_seed + args.val_trials > s and args.val_seed < s + n
                       for s, n in ((args.seed, args.trials), (args.hard_seed, args.hard_trials))):
-        print("navigation: error: validation seeds overlap the test seeds", file=sys.stderr)
-        return 2
+        return "validation seeds overlap the test seeds"
+    return scales, floors
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from taljax import checkpoint as ckpt
+    from taljax import navigate as N
+    from taljax import planners
     from taljax.executor import ExecutorError
 
+    if args.report:
+        return _report(args, argv)
+    checked = _check(args)
+    if isinstance(checked, str):
+        print(f"navigation: error: {checked}", file=sys.stderr)
+        return 2
+    scales, floors = checked
     # Every finished trial lands here as it finishes: a rerun of an interrupted experiment
     # (the same command) keeps them and runs only the rest.
     journal = os.path.join(args.out, ".navigation.trials.jsonl")
