@@ -57,6 +57,12 @@ def add_parsers(sub) -> None:
                        help="replace a run in --out (kept until the new run's first checkpoint)")
         t.add_argument("--devices", type=c.jobs, default=None,
                        help="train on the first N visible devices, batch split over them (default: all)")
+        t.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                       help="train over several processes / hosts (jax.distributed): process 0's address, the same "
+                            "for every process; each feeds its share of every batch, process 0 writes --out")
+        t.add_argument("--num-processes", type=c.jobs, default=None, help="with --coordinator: how many processes")
+        t.add_argument("--process-id", type=c.number(int, 0, inclusive=True, high=1023), default=None,
+                       help="with --coordinator: this process's number, 0 .. N-1 (0 serves the coordinator)")
         t.add_argument("--no-progress", action="store_true", help="no progress bar")
         t.set_defaults(func=_train)
 
@@ -170,9 +176,31 @@ def _model_export(args) -> int:
 _TRAIN_DEFAULTS = {"tal": {"epochs": 4}, "kd": {"epochs": 60}}   # the rest: TrainConfig's own
 
 
+def _join(args) -> int:
+    """``--coordinator``: join the other processes before JAX sees a device; non-zero on failure."""
+    from taljax import distributed
+
+    if args.coordinator is None:
+        if args.num_processes is not None or args.process_id is not None:
+            return c.fail("--num-processes and --process-id need --coordinator HOST:PORT (process 0's address)")
+        return 0
+    if args.num_processes is None or args.process_id is None:
+        return c.fail("--coordinator needs --num-processes and --process-id")
+    if args.devices is not None:
+        return c.fail("--devices with --coordinator: the mesh spans every device of every process")
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    except distributed.DistributedError as e:
+        return c.fail(str(e))
+    return 0
+
+
 def _train(args) -> int:
     import dataclasses
 
+    failed = _join(args) if args.train_command in ("tal", "kd") else 0
+    if failed:    # before JAX and the stages load: an absent coordinator is told in seconds
+        return failed
     from taljax import train
 
     if args.train_command in train.BASELINES:
@@ -203,6 +231,10 @@ def _train(args) -> int:
                         overwrite=args.overwrite)
     except (train.TrainError, ValueError) as e:
         return c.fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
+    from taljax import distributed
+
+    if not distributed.is_writer():   # process 0 reports, as it alone wrote
+        return 0
     if r.get("already_complete"):
         print(f"{args.out}: already complete ({r['steps']} steps); nothing to do")
         return 0

@@ -1,0 +1,117 @@
+"""Training over several processes (jax.distributed, JAX's CPU collectives): two local
+processes of one CPU device each train stage 2 to the same parameters as one process
+with two devices on the same data; process 0 alone writes; --resume continues the run;
+an unreachable coordinator is one line within 30 s."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from taljax import checkpoint as ckpt
+
+SHIPPED_TAL = os.path.join(os.path.dirname(ckpt.__file__), "checkpoints", "tal_fast.msgpack")
+# float32 gradients summed over two devices in another order (gloo between processes,
+# XLA within one): a few ulps of the 1e-3 updates, far below one step's change.
+PROCESS_TOL = 1e-5
+STEPS = ("--batch", "32", "--epochs", "1")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _train(data, out, *extra, devices: int = 1) -> subprocess.Popen:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_NUM_CPU_DEVICES=str(devices))
+    return subprocess.Popen([sys.executable, "-m", "taljax", "train", "kd", "--data", str(data), "--tal", SHIPPED_TAL,
+                             "--out", str(out), "--no-progress", *STEPS, *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _wait(*procs, timeout=600):
+    outs = [p.communicate(timeout=timeout) for p in procs]
+    for p, (_o, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+    return outs
+
+
+def _params(run):
+    return jax.tree_util.tree_leaves(ckpt.load(os.path.join(run, "checkpoint.msgpack")).variables["params"])
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """One minute of driving (rocks + planar), 10 s blocks: small enough that each of the
+    processes below spends its time on JAX, not on embedding and evaluating maps."""
+    from taljax import dataset as D
+    from taljax import record
+
+    d = tmp_path_factory.mktemp("tiny")
+    record.record(record.plan("rocks", 0.5, seed=5) + record.plan("planar", 0.5, seed=5), str(d / "bags"), jobs=2,
+                  show_progress=False)
+    D.build([str(d / "bags")], str(d / "data"), cfg=D.DatasetConfig(block_s=10.0), show_progress=False)
+    return d / "data"
+
+
+def test_two_processes_train_as_one_process_with_two_devices(tiny_data, tmp_path):
+    """Stage 2, 3 steps: one process with two devices straight through; two processes of
+    one device each, cut after 2 steps and resumed (--resume, both reading the run that
+    process 0 wrote: one disk here) to 3. The same parameters, to PROCESS_TOL."""
+    def coord(*more):
+        return ("--coordinator", f"127.0.0.1:{_free_port()}", "--num-processes", "2", *more)
+
+    one = _train(tiny_data, tmp_path / "one", "--max-steps", "3", devices=2)
+    c = coord("--max-steps", "2")
+    p0 = _train(tiny_data, tmp_path / "p0", *c, "--process-id", "0")
+    p1 = _train(tiny_data, tmp_path / "p1", *c, "--process-id", "1")
+    _wait(p0, p1)
+    assert not (tmp_path / "p1").exists()                       # process 0 alone writes
+    assert ckpt.read_meta(str(tmp_path / "p0"))["steps"] == 2
+    c = coord("--max-steps", "3", "--resume")
+    r0 = _train(tiny_data, tmp_path / "p0", *c, "--process-id", "0")
+    r1 = _train(tiny_data, tmp_path / "p0", *c, "--process-id", "1")
+    _wait(one, r0, r1)
+    meta = ckpt.read_meta(str(tmp_path / "p0"))
+    assert meta["devices"] == 2 and meta["steps"] == 3
+    with open(tmp_path / "p0" / "metrics.json") as f:
+        assert json.load(f)["steps"] == 3
+    for x, y in zip(_params(str(tmp_path / "one")), _params(str(tmp_path / "p0")), strict=True):
+        np.testing.assert_allclose(x, y, rtol=PROCESS_TOL, atol=PROCESS_TOL)
+    # Not a run that did nothing: the heads moved from the shipped checkpoint's.
+    shipped = jax.tree_util.tree_leaves(ckpt.load(SHIPPED_TAL).variables["params"])
+    assert any(not np.allclose(a, b) for a, b in zip(shipped, _params(str(tmp_path / "p0"))))
+
+
+def test_unreachable_coordinator_is_one_line_within_30s(tmp_path):
+    p = _train(tmp_path / "data", tmp_path / "x", "--coordinator", f"127.0.0.1:{_free_port()}",
+               "--num-processes", "2", "--process-id", "1")
+    _out, err = p.communicate(timeout=30)
+    assert p.returncode == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "cannot reach process 0" in lines[0], err
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--coordinator", "nowhere", "--num-processes", "2", "--process-id", "0"], "not HOST:PORT"),
+    (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"], "--process-id 2"),
+    (["--coordinator", "127.0.0.1:1"], "--coordinator needs --num-processes and --process-id"),
+    (["--num-processes", "2", "--process-id", "1"], "need --coordinator"),
+])
+def test_bad_process_arguments_are_refused(tmp_path, capsys, argv, message):
+    from taljax.cli import main
+
+    assert main(["train", "kd", "--data", str(tmp_path / "data"), "--tal", SHIPPED_TAL, "--out",
+                 str(tmp_path / "x"), *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "x").exists()
