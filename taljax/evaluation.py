@@ -6,14 +6,19 @@
 * :func:`pose_errors`, :func:`error_stats`, :func:`reduction`: absolute errors per DoF
   (x, y, z in metres; roll, pitch, yaw in radians, wrapped), their mean and standard
   deviation, and the paper's per-DoF reduction averaged over the six DoFs.
+* :func:`one_step_mae`, :func:`open_loop_mae`: the test metrics training reports (mean
+  absolute errors per DoF), and :func:`patch_reconstruction`: TAL stage 1's patch RMSE.
 
-The jit boundaries are :func:`step_batch` and :func:`rollout_batch`; batches are padded to
-a fixed size on the host, so an evaluation compiles once per model.
+The jit boundaries are :func:`step_batch`, :func:`rollout_batch` and
+:func:`reconstruct_batch`; batches are padded to a fixed size on the host, so an
+evaluation compiles once per model.
 """
 
 from __future__ import annotations
 
 import functools
+import math
+from typing import Iterable
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +26,7 @@ import numpy as np
 
 from taljax import geometry
 from taljax.dataset import DatasetView, pad_rows
-from taljax.models import base
+from taljax.models import base, tal
 
 DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -103,3 +108,60 @@ def reduction(stats: dict, baseline: dict) -> dict[str, float]:
     """The paper's reduction against a baseline: ``1 - model / baseline`` per DoF, averaged
     over the six DoFs, for the mean and for the standard deviation (fractions, not %)."""
     return {k: float(np.mean([1.0 - stats[d][k] / baseline[d][k] for d in DOFS])) for k in ("mean", "std")}
+
+
+def _mae(err: np.ndarray) -> dict[str, float]:
+    """``{dof: mean}`` of absolute errors ``[..., 6]`` over every axis but the last."""
+    return {d: float(err[..., i].mean()) for i, d in enumerate(DOFS)}
+
+
+def one_step_mae(model, variables, view: DatasetView, floor: bool = True) -> dict:
+    """One-step mean absolute error per DoF (m, rad) on ``view``: ``{"transitions", "mae"}``
+    and, with ``floor``, ``"mae_constant_velocity"`` (:class:`taljax.models.base.ConstantVelocity`)."""
+    pred, true = one_step(model, variables, view)
+    err = pose_errors(pred, true)
+    out = {"transitions": int(len(err)), "mae": _mae(err)}
+    if floor:
+        cv = base.ConstantVelocity()
+        out["mae_constant_velocity"] = _mae(pose_errors(*one_step(cv, cv.init(), view)))
+    return out
+
+
+def open_loop_mae(model, variables, view: DatasetView, k: int) -> dict:
+    """Open-loop K-step mean absolute error per DoF (m, rad) on ``view``, after the last
+    step (``"mae_last"``) and averaged over the K steps (``"mae_mean"``)."""
+    starts = view.sequence_starts(k)
+    if len(starts) == 0:
+        return {"rollouts": 0, "steps": k}
+    err = pose_errors(*open_loop(model, variables, view, starts, k))
+    return {"rollouts": int(len(err)), "steps": k, "mae_last": _mae(err[:, -1]), "mae_mean": _mae(err)}
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def reconstruct_batch(model: tal.TAL, variables, heights, poses):
+    """TAL stage-1 patches ``[Bm, J, n_l, n_w]`` (metres relative to the centre cell) for
+    maps ``heights [Bm, n, n]`` at map-frame poses ``poses [Bm, J, 3]``."""
+    bm, j = poses.shape[:2]
+    z_m = model.map_embedding(variables, heights)[0]
+    m_t = model.terrain(variables, jnp.repeat(z_m, j, axis=0), poses.reshape(bm * j, 3))
+    n_l, n_w = model.config.patch_shape
+    return (model._apply(variables, "d_tp", m_t) * variables["norm"]["map_scale"]).reshape(bm, j, n_l, n_w)
+
+
+def patch_reconstruction(model: tal.TAL, variables, batches: Iterable, mean_patch: np.ndarray,
+                         batch_maps: int) -> dict[str, float]:
+    """Patch RMSE (m) over ``batches`` of ``(heights, poses, target)`` (at most ``batch_maps``
+    maps each; :class:`taljax.train.batches.PatchBatch`), and that of predicting ``mean_patch``."""
+    se = se_mean = 0.0
+    count = patches = 0
+    for heights, poses, target in batches:
+        n = len(heights)
+        # Fixed shapes (the last batch padded): one compilation for the whole evaluation.
+        pred = np.asarray(reconstruct_batch(model, variables, jnp.asarray(pad_rows(heights, batch_maps)),
+                                            jnp.asarray(pad_rows(poses, batch_maps))))[:n]
+        se += float(np.sum(np.square(pred - target)))
+        se_mean += float(np.sum(np.square(mean_patch - target)))
+        count += target.size
+        patches += int(np.prod(target.shape[:2]))
+    return {"patch_rmse_m": math.sqrt(se / count), "mean_patch_rmse_m": math.sqrt(se_mean / count),
+            "patches": patches}

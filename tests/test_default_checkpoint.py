@@ -3,12 +3,11 @@ than the constant-velocity floor, on its own test split and on freshly recorded 
 
 import os
 
-import numpy as np
 import pytest
 
 from taljax import checkpoint as ckpt
 from taljax import dataset as D
-from taljax import record, train
+from taljax import evaluation, record, train
 from taljax.models import tal
 
 MAX_BYTES = 10 * 2**20  # the brief's limit for a shipped checkpoint
@@ -44,13 +43,7 @@ def fresh(tmp_path_factory):
 
 def test_beats_constant_velocity_on_unseen_data(fresh):
     c = ckpt.load_default()
-    model = c.model
-    import jax.numpy as jnp
-
-    heights = np.asarray(fresh.arrays["map_heights"])
-    z_all = jnp.concatenate([train.embed_maps(model, c.variables, jnp.asarray(heights[k:k + 256]))
-                             for k in range(0, len(heights), 256)])
-    ev = train.evaluate_stage2(model, c.variables, z_all, fresh, split="all")
+    ev = evaluation.one_step_mae(c.model, c.variables, fresh.view("all"))
     assert ev["transitions"] > 1000
     for dof in ("x", "y", "yaw"):
         assert ev["mae"][dof] < ev["mae_constant_velocity"][dof], (dof, ev)

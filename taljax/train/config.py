@@ -1,0 +1,127 @@
+"""Training settings and errors: frozen dataclasses (``jit`` static arguments), no JAX import,
+so the CLI reads its defaults from here without loading JAX for ``--help``.
+
+Defaults are the settings the shipped checkpoints and the documented commands were
+trained with (``taljax/checkpoints/*.json``): epochs per stage or model
+(:data:`DEFAULT_EPOCHS`), batch 256 transitions or 16 maps, peak learning rate 1e-3.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+STAGES = ("tal", "kd")
+BASELINES = ("wmvct", "explicit", "bc")
+DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
+# Epochs when none are given: TAL's stage 1 and stage 2, and each baseline.
+DEFAULT_EPOCHS = {"tal": 4, "kd": 60, "wmvct": 30, "explicit": 60, "bc": 30}
+# Settings a resume may change: where to stop and how often to save (neither changes a step).
+RESUME_MAY_CHANGE = ("max_steps", "checkpoint_every")
+# Steps between the checkpoints inside an epoch (the exact resume state, no test
+# evaluation; that stays at epoch ends), so an interrupt loses at most this many steps.
+# A save of the fast preset costs ~20 ms (stage 1, 9 MiB) / ~10 ms (stage 2, 6 MiB) on
+# a 2-core CPU; at 200 steps that is one save per ~66 s of stage 1 (330 ms steps) and
+# per ~3 s of stage 2 (15 ms steps): under 0.5 % of the training time either way.
+CHECKPOINT_EVERY = 200
+
+
+class TrainError(RuntimeError):
+    """Training cannot go on (bad input, or a non-finite loss); the message says why."""
+
+
+class NonFiniteLoss(TrainError):
+    """The loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+@dataclasses.dataclass(frozen=True)
+class _Schedule:
+    """The settings every trainer shares: epochs, batch, the optimiser's schedule, checkpoints."""
+
+    epochs: int | None = None        # None: the stage's or model's default (DEFAULT_EPOCHS)
+    max_steps: int | None = None
+    batch_size: int = 256            # transitions (or examples) per batch
+    lr: float = 1e-3
+    warmup_steps: int = 100
+    final_lr_fraction: float = 0.05
+    clip_norm: float = 1.0
+    weight_decay: float = 0.0
+    seed: int = 0
+    checkpoint_every: int = CHECKPOINT_EVERY
+
+    def _check(self, per: int, n_devices: int) -> None:
+        if self.epochs is None or self.epochs < 1 or (self.max_steps is not None and self.max_steps < 1):
+            raise TrainError("epochs and max steps must be >= 1")
+        if self.checkpoint_every < 1:
+            raise TrainError(f"checkpoint every must be >= 1 steps, got {self.checkpoint_every}")
+        if per % n_devices:
+            raise TrainError(f"batch of {per} does not split over {n_devices} devices")
+
+    @property
+    def per_batch(self) -> int:
+        """Items per batch."""
+        return self.batch_size
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig(_Schedule):
+    """Static training configuration of one TAL stage (``epochs=None``: the stage's default)."""
+
+    stage: str = "tal"
+    maps_per_batch: int = 16         # stage 1: maps per batch (each with all its patches)
+    # Stage 2 loss on the normalised residual: "huber" (delta 1) is robust to the heavy
+    # tails of rock driving (drops, rollovers) and tracks the mean absolute error the
+    # experiments report; "mse" is the plain alternative. Stage 1 is always MSE (the paper).
+    kd_loss: str = "huber"
+    # Stage 2 only: 1 = the paper's one-step loss; K > 1 = K-step open-loop rollouts.
+    rollout_steps: int = 1
+
+    def __post_init__(self):
+        if self.epochs is None and self.stage in DEFAULT_EPOCHS:
+            object.__setattr__(self, "epochs", DEFAULT_EPOCHS[self.stage])
+
+    def validate(self, n_devices: int) -> None:
+        if self.stage not in STAGES:
+            raise TrainError(f"unknown stage {self.stage!r}; choose from {', '.join(STAGES)}")
+        if self.rollout_steps < 1:
+            raise TrainError(f"rollout steps must be >= 1, got {self.rollout_steps}")
+        if self.stage == "tal" and self.rollout_steps != 1:
+            raise TrainError("rollout steps are a stage-2 (kd) setting; stage 1 reconstructs patches")
+        if self.kd_loss not in ("huber", "mse"):
+            raise TrainError(f"unknown stage-2 loss {self.kd_loss!r}; choose huber or mse")
+        self._check(self.per_batch, n_devices)
+
+    @property
+    def per_batch(self) -> int:
+        """Items per batch: maps (stage 1) or transitions / rollouts (stage 2)."""
+        return self.maps_per_batch if self.stage == "tal" else self.batch_size
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineConfig(_Schedule):
+    """Static training configuration of a baseline (one stage, on transitions or, for the
+    behaviour-cloning policy, on hindsight-goal examples). ``epochs=None``: the model's
+    default, filled in by :meth:`for_model`."""
+
+    def for_model(self, kind: str) -> BaselineConfig:
+        """This config with the default epochs of baseline ``kind`` where none are given."""
+        if kind not in BASELINES:
+            raise TrainError(f"unknown baseline {kind!r}; choose from {', '.join(BASELINES)}")
+        return self if self.epochs is not None else dataclasses.replace(self, epochs=DEFAULT_EPOCHS[kind])
+
+    def validate(self, n_devices: int = 1) -> None:
+        if self.batch_size < 1:
+            raise TrainError("epochs and batch size must be >= 1")
+        self._check(self.batch_size, n_devices)
+
+
+def step_config(cfg):
+    """``cfg`` as the jitted step sees it: where to stop and how often to save do not change
+    a step, so a cut run, its resume and an uninterrupted run share one compilation."""
+    return dataclasses.replace(cfg, max_steps=None, checkpoint_every=CHECKPOINT_EVERY)
+
+
+def config_of(cls, saved: dict):
+    """``cls`` from a recorded ``train_config``: fields a newer taljax recorded and this one
+    lacks are dropped; fields an older one did not record take their defaults."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in saved.items() if k in names})

@@ -1,0 +1,186 @@
+"""Two-stage TAL training on :func:`taljax.train.loop.fit`.
+
+* Stage 1 (``tal``): ``e_m``, ``e_ta``, fusion and ``d_tp`` end to end on the patch set.
+  Batches are grouped by map: ``maps_per_batch`` maps with all their patches, so the map
+  encoder runs once per map in the batch.
+* Stage 2 (``kd``): ``e_m``, ``e_ta`` and fusion frozen; the map branch, ``e_sa`` and
+  ``p_kd`` trained on transitions (:func:`taljax.geometry.heading_delta` increments).
+  ``e_m`` is frozen, so its embeddings are computed once per map before training and
+  gathered by index. With ``rollout_steps`` K > 1 the loss is on K-step open-loop
+  rollouts (the model fed its own predictions, the map fixed at the start, as in a
+  planner's rollout): a one-step loss never sees the errors a rollout compounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from taljax import checkpoint as ckpt
+from taljax import evaluation
+from taljax.dataset import Dataset
+from taljax.models import tal
+from taljax.train import batches as B
+from taljax.train import loop, runs
+from taljax.train.config import TrainConfig, TrainError
+from taljax.train.losses import embed_maps
+
+
+def _check_call(data, out, stage, tal_run, init, resume, overwrite) -> None:
+    if init is not None and (stage != "tal" or resume):
+        raise TrainError("init starts a new stage-1 run; stage kd starts from --tal, and --resume from --out")
+    if resume and overwrite:
+        raise TrainError("--resume continues the run in --out and --overwrite replaces it; choose one")
+    tal_noun = "stage-1 run"
+    if stage == "kd" and tal_run is not None:
+        try:
+            tal_noun = "stage-2 run" if ckpt.read_meta(tal_run).get("stage") == "kd" else tal_noun
+        except ckpt.CheckpointError:
+            pass                                     # reported when it is loaded
+    runs.check_output(out, (("--tal", tal_run if stage == "kd" else None, tal_noun), ("--init", init, "run")),
+                      data, resume=resume, overwrite=overwrite)
+
+
+def _resumed(out, stage, cfg, provenance, preset, tal_run):
+    start = ckpt.load(os.path.join(out, runs.CHECKPOINT), model="tal")
+    if start.meta.get("stage") != stage or start.train_state is None:
+        raise TrainError(f"{os.path.join(out, runs.CHECKPOINT)}: not a resumable stage-{stage} checkpoint")
+    diff = runs.resume_differences(start.meta, cfg, provenance, preset if stage == "tal" else None,
+                                   start.config.preset, tal_run if stage == "kd" else None)
+    if diff:
+        raise TrainError(f"--resume: {out} was trained with "
+                         + ", ".join(f"{k}={runs.short(k, a)}" for k, a, _ in diff) + "; this call asks "
+                         + ", ".join(f"{k}={runs.short(k, b)}" for k, _, b in diff))
+    return start.config, start.variables, start.meta, start.train_state
+
+
+def _start(ds: Dataset, out, stage, cfg, provenance, preset, tal_run, init, resume):
+    """``(model config, variables, meta, train_state or None)`` this call starts from."""
+    if resume:
+        return _resumed(out, stage, cfg, provenance, preset, tal_run)
+    if stage == "kd":
+        if tal_run is None:
+            raise TrainError("stage kd needs the stage-1 run (--tal RUN)")
+        start = ckpt.load(tal_run, model="tal")
+        if start.meta.get("stage") not in ("tal", "kd"):
+            raise TrainError(f"{tal_run}: not a trained TAL checkpoint")
+        meta = {"stage1": start.meta.get("stage1"), "tal_run": runs.real(runs.checkpoint_file(tal_run))}
+        # Stage 2's output normalisation comes from its own training data; the map scale
+        # stays the one the frozen encoder was trained with.
+        norm = {**tal.norm_from_stats(ds.stats), **B.residual_stats(ds.train),
+                "map_scale": jnp.asarray(start.variables["norm"]["map_scale"])}
+        return start.config, {**start.variables, "norm": norm}, meta, None
+    if init is not None:
+        start = ckpt.load(init, model="tal")
+        meta = {"init": {"checkpoint": os.path.abspath(init), "stage1": start.meta.get("stage1"),
+                         "steps": start.meta.get("steps")}}
+        return start.config, start.variables, meta, None
+    config = tal.preset(preset or "fast", map_cells=ds.config.map_cells, map_length=ds.config.map_length,
+                        patch_shape=tuple(ds.manifest["patch_geometry"]["shape"]))
+    variables = tal.TAL(config).init(jax.random.PRNGKey(cfg.seed))
+    variables["norm"] = tal.norm_from_stats(ds.stats)
+    return config, variables, {}, None
+
+
+def _join(frozen, state):
+    return {"params": {**frozen["params"], **state.params}, "batch_stats": state.batch_stats,
+            "norm": frozen["norm"]}
+
+
+def _stage1_eval(model, ds: Dataset, mean_patch, variables, batch_maps: int = 32):
+    groups = B.patch_groups(ds.test)
+    parts = (B.stage1_batch(ds, groups[k:k + batch_maps]) for k in range(0, len(groups), batch_maps))
+    return evaluation.patch_reconstruction(model, variables, parts, mean_patch(), batch_maps)
+
+
+def _stage2_eval(model, ds: Dataset, k: int, variables):
+    ev = evaluation.one_step_mae(model, variables, ds.test)
+    if k > 1:
+        ev["rollout"] = evaluation.open_loop_mae(model, variables, ds.test, k)
+    return ev
+
+
+def _all_embeddings(model, variables, ds: Dataset):
+    heights = ds.arrays["map_heights"]
+    return jnp.concatenate([embed_maps(model, variables, jnp.asarray(np.asarray(heights[k:k + 256])))
+                            for k in range(0, len(heights), 256)])
+
+
+def _task(model: tal.TAL, variables, ds: Dataset, cfg: TrainConfig) -> loop.Task:
+    """The stage's step, batches and evaluation."""
+    from taljax import train as api            # looked up per call: a test may wrap the step
+
+    trained = tal.STAGE1 if cfg.stage == "tal" else tal.STAGE2
+    frozen = {"params": {k: v for k, v in variables["params"].items() if k not in trained},
+              "batch_stats": variables["batch_stats"], "norm": variables["norm"]}
+    common = {"step": api.train_step, "model": model, "frozen": frozen, "join": _join}
+    if cfg.stage == "tal":
+        groups = B.patch_groups(ds.train)
+        mean_patch = functools.cache(lambda: B.mean_train_patch(ds))
+        return loop.Task(n_items=len(groups), batch=lambda sel: B.stage1_batch(ds, groups[sel]),
+                         evaluate=functools.partial(_stage1_eval, model, ds, mean_patch), **common)
+    evaluate = functools.partial(_stage2_eval, model, ds, cfg.rollout_steps)
+    aux = functools.partial(_all_embeddings, model, variables, ds)
+    if cfg.rollout_steps > 1:
+        starts = ds.train.sequence_starts(cfg.rollout_steps)
+        return loop.Task(n_items=len(starts), batch=lambda sel: B.rollout_batch(ds, starts[sel], cfg.rollout_steps),
+                         evaluate=evaluate, aux=aux, **common)
+    return loop.Task(n_items=len(ds.train),
+                     batch=lambda sel: B.stage2_batch(ds.train, ds.train.transitions[sel], frozen["norm"]),
+                     evaluate=evaluate, aux=aux, **common)
+
+
+def train(data: str, out: str, stage: str = "tal", preset: str | None = None, tal_run: str | None = None,
+          cfg: TrainConfig | None = None, resume: bool = False, show_progress: bool = True,
+          devices: int | None = None, init: str | None = None, overwrite: bool = False) -> dict:
+    """Train one stage; writes ``out/checkpoint.msgpack`` and ``out/metrics.json``; returns the metrics.
+
+    Stage ``kd`` starts from the stage-1 checkpoint in ``tal_run`` (from a stage-2 one, its
+    heads too: fine-tuning). Stage ``tal`` starts from fresh weights of ``preset`` (default
+    "fast"), or with ``init`` (a TAL run or checkpoint) from that model's weights, preset and
+    normalisation, with a fresh optimiser and schedule: more training of a finished run.
+    ``devices``: train on the first N of ``jax.devices()`` (default: all of them).
+
+    Outputs (:func:`taljax.train.runs.check_output`): ``out`` must not be or contain an
+    input (``tal_run``, ``init``, ``data``), and must not already hold a run, unless
+    ``resume`` (continue it) or ``overwrite`` (replace it; only a directory of a run's files
+    is replaced). With ``overwrite`` the old run's files stay as they were until this run
+    writes its first checkpoint (an interrupt or a NaN before then leaves the old run
+    intact); that first checkpoint replaces the old one and removes the old metrics.
+    Checkpoints and resume: :func:`taljax.train.loop.fit`.
+
+    ``resume`` continues the run in ``out`` with the settings it was trained with:
+    ``cfg=None`` takes them (to the end of the schedule), a given ``cfg`` must equal them in
+    every field but ``max_steps`` and ``checkpoint_every``, and ``data``, ``preset`` (stage
+    1, if given) and ``tal_run`` (stage 2, if given and recorded) must be the run's; else a
+    :class:`TrainError` lists what differs.
+    """
+    _check_call(data, out, stage, tal_run, init, resume, overwrite)
+    if cfg is None:
+        cfg = dataclasses.replace(runs.recorded_config(out), max_steps=None) if resume else TrainConfig(stage=stage)
+    cfg = dataclasses.replace(cfg, stage=stage)
+    mesh = loop.mesh(devices)
+    cfg.validate(mesh.devices.size)
+    ds = Dataset.load(data)
+    provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
+                  "transitions_train": len(ds.train), "patches_train": int(len(ds.train.patches))}
+    config, variables, meta, train_state = _start(ds, out, stage, cfg, provenance, preset, tal_run, init, resume)
+    try:
+        ckpt.check_dataset(config, ds.manifest)
+    except ckpt.CheckpointError as e:
+        raise TrainError(str(e)) from None
+    model = tal.TAL(config)
+    variables = jax.tree_util.tree_map(jnp.asarray, variables)
+    task = _task(model, variables, ds, cfg)
+    trained = tal.STAGE1 if stage == "tal" else tal.STAGE2
+    state, step0 = loop.start_state({k: variables["params"][k] for k in trained}, variables["batch_stats"],
+                                    train_state)
+    run = loop.Run(out, cfg, config, meta, provenance, key="stage1" if stage == "tal" else "stage2", stage=stage,
+                   label=f"stage {stage} ({config.preset})", resume=resume, overwrite=overwrite,
+                   preset=config.preset)
+    return loop.fit(run, task, state, mesh, step0, meta.get("history", []) if resume else [], show_progress)
