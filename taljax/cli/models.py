@@ -6,6 +6,9 @@ import json
 import os
 
 from taljax.cli import _common as c
+from taljax.train import config as tc      # the defaults shown are the configs' (no JAX import)
+
+_B, _T = tc.BaselineConfig, tc.TrainConfig
 
 
 def add_parsers(sub) -> None:
@@ -17,11 +20,13 @@ def add_parsers(sub) -> None:
         t = tsub.add_parser(name, help=hlp)
         t.add_argument("--data", required=True, help="data set directory (taljax dataset build)")
         t.add_argument("--out", required=True, help="run directory (checkpoint.msgpack, metrics.json)")
-        t.add_argument("--epochs", type=c.count, default={"wmvct": 30, "explicit": 60, "bc": 30}[name],
-                       help="epochs (default: 30 for wmvct and bc, 60 for explicit)")
-        t.add_argument("--lr", type=c.positive, default=1e-3, help="peak learning rate (default: 1e-3)")
-        t.add_argument("--batch", type=c.count, default=256, help="transitions per batch (default: 256)")
-        t.add_argument("--seed", type=c.seed, default=0, help="initialisation and batch order seed")
+        t.add_argument("--epochs", type=c.count, default=tc.DEFAULT_EPOCHS[name],
+                       help=f"epochs (default: {tc.DEFAULT_EPOCHS[name]})")
+        t.add_argument("--lr", type=c.positive, default=_B.lr, help=f"peak learning rate (default: {_B.lr:g})")
+        t.add_argument("--batch", type=c.count, default=_B.batch_size,
+                       help=f"transitions per batch (default: {_B.batch_size})")
+        t.add_argument("--seed", type=c.seed, default=_B.seed, help=f"initialisation and batch order seed "
+                                                                   f"(default: {_B.seed})")
         t.add_argument("--overwrite", action="store_true",
                        help="replace a run in --out (kept until the new checkpoint is written)")
         t.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -42,15 +47,18 @@ def add_parsers(sub) -> None:
                            help="loss on K-step open-loop rollouts (default 1: the paper's one-step loss)")
         # Settings default to None ("not given"): a new run fills in the defaults below, a
         # --resume keeps the run's own and refuses one given that differs.
-        t.add_argument("--epochs", type=c.count, default=None, help="epochs (default: 4 for tal, 60 for kd)")
+        t.add_argument("--epochs", type=c.count, default=None,
+                       help=f"epochs (default: {tc.DEFAULT_EPOCHS['tal']} for tal, {tc.DEFAULT_EPOCHS['kd']} for kd)")
         t.add_argument("--max-steps", type=c.count, default=None, help="stop after this many steps")
-        t.add_argument("--lr", type=c.positive, default=None, help="peak learning rate (default: 1e-3)")
+        t.add_argument("--lr", type=c.positive, default=None, help=f"peak learning rate (default: {_T.lr:g})")
         t.add_argument("--batch", type=c.count, default=None,
-                       help="batch: maps per batch (tal, default 16) or transitions (kd, default 256)")
-        t.add_argument("--seed", type=c.seed, default=None, help="initialisation and batch order seed (default: 0)")
+                       help=f"batch: maps per batch (tal, default {_T.maps_per_batch}) or transitions "
+                            f"(kd, default {_T.batch_size})")
+        t.add_argument("--seed", type=c.seed, default=None,
+                       help=f"initialisation and batch order seed (default: {_T.seed})")
         t.add_argument("--checkpoint-every", type=c.count, default=None,
                        help="also checkpoint every N steps inside an epoch, so an interrupt loses at most N "
-                            "(default: 200)")
+                            f"(default: {_T.checkpoint_every})")
         t.add_argument("--resume", action="store_true",
                        help="continue the run in --out exactly (settings given must match the run's)")
         t.add_argument("--overwrite", action="store_true",
@@ -167,9 +175,6 @@ def _model_export(args) -> int:
     return 0
 
 
-_TRAIN_DEFAULTS = {"tal": {"epochs": 4}, "kd": {"epochs": 60}}   # the rest: TrainConfig's own
-
-
 def _train(args) -> int:
     import dataclasses
 
@@ -196,7 +201,7 @@ def _train(args) -> int:
         if args.resume:   # the run's settings, with what this call gives (train refuses a differing one)
             cfg = dataclasses.replace(train.recorded_config(args.out), max_steps=args.max_steps, **given)
         else:
-            cfg = train.TrainConfig(stage=stage, max_steps=args.max_steps, **{**_TRAIN_DEFAULTS[stage], **given})
+            cfg = train.TrainConfig(stage=stage, max_steps=args.max_steps, **given)   # the rest: its defaults
         r = train.train(args.data, args.out, stage=stage, preset=getattr(args, "preset", None),
                         tal_run=getattr(args, "tal", None), cfg=cfg, resume=args.resume,
                         show_progress=not args.no_progress, devices=args.devices, init=getattr(args, "init", None),
