@@ -18,11 +18,9 @@ from __future__ import annotations
 
 import socket
 import time
-from typing import Any
-
 import numpy as np
 
-PROBE_TIMEOUT_S = 15.0      # s: a non-zero process waits this long for process 0's port
+PROBE_TIMEOUT_S = 20.0      # s: a non-zero process waits this long for process 0's port
 JOIN_TIMEOUT_S = 120        # s: then all processes have joined (hosts started by hand), or each exits
 
 
@@ -103,13 +101,14 @@ def local_rows(n: int, mesh) -> slice:
     return slice(mine[0] * per, (mine[-1] + 1) * per)
 
 
-def global_batch(host: dict[str, np.ndarray], sharding, n: int) -> dict[str, Any]:
-    """One global batch of ``n`` rows, sharded over the mesh: ``host`` holds this
-    process's rows only (:func:`local_rows`), in order."""
+def global_batch(host, sharding, n: int):
+    """One global batch of ``n`` rows, sharded over the mesh: ``host`` (a pytree of
+    arrays, a dict or a batch NamedTuple) holds this process's rows only
+    (:func:`local_rows`), in order."""
     import jax
 
-    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v), (n, *np.shape(v)[1:]))
-            for k, v in host.items()}
+    return jax.tree_util.tree_map(
+        lambda v: jax.make_array_from_process_local_data(sharding, np.asarray(v), (n, *np.shape(v)[1:])), host)
 
 
 def replicate(tree, sharding):
@@ -146,7 +145,7 @@ def put_replicated(tree, sharding):
     return jax.device_put(tree, sharding) if process_count() == 1 else replicate(tree, sharding)
 
 
-def put_batch(host: dict[str, np.ndarray], sharding, n: int):
+def put_batch(host, sharding, n: int):
     """A batch of ``n`` rows on the mesh: ``host`` holds all of them (one process, as
     ``jax.device_put``) or this process's :func:`local_rows` only."""
     import jax

@@ -37,6 +37,21 @@ def _train(data, out, *extra, devices: int = 1) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
+def _listening(port: int, proc: subprocess.Popen, timeout: float = 300.0) -> None:
+    """Until process 0 serves the coordinator (on a loaded machine its start can take
+    longer than the others' PROBE_TIMEOUT_S wait for it)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+                return
+        except OSError:
+            time.sleep(0.2)
+    raise AssertionError(f"process 0 never served 127.0.0.1:{port}: {proc.communicate()[1][-2000:]}")
+
+
 def _wait(*procs, timeout=600):
     outs = [p.communicate(timeout=timeout) for p in procs]
     for p, (_o, err) in zip(procs, outs):
@@ -66,20 +81,18 @@ def test_two_processes_train_as_one_process_with_two_devices(tiny_data, tmp_path
     """Stage 2, 3 steps: one process with two devices straight through; two processes of
     one device each, cut after 2 steps and resumed (--resume, both reading the run that
     process 0 wrote: one disk here) to 3. The same parameters, to PROCESS_TOL."""
-    def coord(*more):
-        return ("--coordinator", f"127.0.0.1:{_free_port()}", "--num-processes", "2", *more)
+    def pair(out0, out1, *more):
+        port = _free_port()
+        c = ("--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", *more)
+        p0 = _train(tiny_data, out0, *c, "--process-id", "0")
+        _listening(port, p0)
+        return p0, _train(tiny_data, out1, *c, "--process-id", "1")
 
     one = _train(tiny_data, tmp_path / "one", "--max-steps", "3", devices=2)
-    c = coord("--max-steps", "2")
-    p0 = _train(tiny_data, tmp_path / "p0", *c, "--process-id", "0")
-    p1 = _train(tiny_data, tmp_path / "p1", *c, "--process-id", "1")
-    _wait(p0, p1)
+    _wait(*pair(tmp_path / "p0", tmp_path / "p1", "--max-steps", "2"))
     assert not (tmp_path / "p1").exists()                       # process 0 alone writes
     assert ckpt.read_meta(str(tmp_path / "p0"))["steps"] == 2
-    c = coord("--max-steps", "3", "--resume")
-    r0 = _train(tiny_data, tmp_path / "p0", *c, "--process-id", "0")
-    r1 = _train(tiny_data, tmp_path / "p0", *c, "--process-id", "1")
-    _wait(one, r0, r1)
+    _wait(one, *pair(tmp_path / "p0", tmp_path / "p0", "--max-steps", "3", "--resume"))
     meta = ckpt.read_meta(str(tmp_path / "p0"))
     assert meta["devices"] == 2 and meta["steps"] == 3
     with open(tmp_path / "p0" / "metrics.json") as f:

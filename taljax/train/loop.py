@@ -24,7 +24,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from taljax import checkpoint as ckpt
-from taljax import optim
+from taljax import distributed, optim
 from taljax.train import runs
 from taljax.train.batches import epoch_order
 from taljax.train.config import NonFiniteLoss, TrainError, step_config
@@ -115,6 +115,8 @@ class _Writer:
         self.wrote = False
 
     def save(self, state: TrainState, frozen, step: int, history: list, metrics_now: dict) -> None:
+        if not distributed.is_writer():         # over several processes, process 0 alone writes
+            return
         r = self.run
         v = jax.device_get(self.task.join(frozen, state))
         m = {**r.meta, "stage": r.stage, "provenance": r.provenance, "train_config": dataclasses.asdict(r.cfg),
@@ -152,6 +154,8 @@ def fit(run: Run, task: Task, state: TrainState, mesh_: Mesh, step0: int = 0, hi
     per_epoch, total, schedule_len = _schedule(run.cfg, task.n_items)
     history = list(history or [])
     n_dev = mesh_.devices.size
+    if run.resume:
+        distributed.same_everywhere(step0, "the step to resume from")
     if step0 > total:
         raise TrainError(f"--resume: {run.out} is at step {step0}, past this call's last step {total} "
                          f"(--max-steps {run.cfg.max_steps})")
@@ -162,15 +166,20 @@ def fit(run: Run, task: Task, state: TrainState, mesh_: Mesh, step0: int = 0, hi
     run = dataclasses.replace(run, meta={k: v for k, v in run.meta.items() if k != run.key})
     repl = NamedSharding(mesh_, PartitionSpec())
     shard = NamedSharding(mesh_, PartitionSpec("data"))
-    state = jax.device_put(state, repl)
-    frozen = jax.device_put(task.frozen, repl)
-    aux = jax.device_put(task.aux(), repl)
-    runs.make_out(run.out)
+    # Over several processes (taljax.distributed) the mesh spans all their devices: each
+    # puts only its own rows of every batch, and process 0 alone writes.
+    state = distributed.put_replicated(state, repl)
+    frozen = distributed.put_replicated(task.frozen, repl)
+    aux = distributed.put_replicated(task.aux(), repl)
+    rows = distributed.local_rows(run.cfg.per_batch, mesh_)
+    writes = distributed.is_writer()
+    if writes:
+        runs.make_out(run.out)
     writer = _Writer(run, task, n_dev)
     step_cfg = step_config(run.cfg)
     from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=step0, unit="step", desc=run.label, disable=not show_progress,
+    bar = tqdm(total=total, initial=step0, unit="step", desc=run.label, disable=not show_progress or not writes,
                dynamic_ncols=True)
     step, t_last, seen, metrics_now = step0, time.perf_counter(), 0, {}
     try:
@@ -180,8 +189,8 @@ def fit(run: Run, task: Task, state: TrainState, mesh_: Mesh, step0: int = 0, hi
             for b in range(offset, per_epoch):
                 if step >= total:
                     break
-                sel = np.sort(order[b * run.cfg.per_batch:(b + 1) * run.cfg.per_batch])
-                batch = jax.device_put(task.batch(sel), shard)
+                sel = np.sort(order[b * run.cfg.per_batch:(b + 1) * run.cfg.per_batch])[rows]
+                batch = distributed.put_batch(task.batch(sel), shard, run.cfg.per_batch)
                 state, m = task.step(state, frozen, batch, aux, task.model, step_cfg, schedule_len)
                 loss = float(m["loss"])
                 if not math.isfinite(loss):
@@ -198,7 +207,7 @@ def fit(run: Run, task: Task, state: TrainState, mesh_: Mesh, step0: int = 0, hi
                 if step % run.cfg.checkpoint_every == 0 and b + 1 < per_epoch and step < total:
                     writer.save(state, frozen, step, history, {})
             # End of an epoch (or of the run): evaluate on the test split and checkpoint.
-            ev = task.evaluate(task.join(frozen, state))
+            ev = task.evaluate(distributed.local(task.join(frozen, state)))
             history.append({"step": step, "epoch": step / per_epoch, "train_loss": loss, "test": ev})
             metrics_now = {run.key: ev}
             writer.save(state, frozen, step, history, metrics_now)
@@ -206,5 +215,6 @@ def fit(run: Run, task: Task, state: TrainState, mesh_: Mesh, step0: int = 0, hi
         bar.close()
     result = {"checkpoint": run.checkpoint, "stage": run.stage, "preset": run.preset, "steps": step,
               "devices": n_dev, "test": runs.result_test(run.key, metrics_now.get(run.key, {})), "history": history}
-    runs.write_metrics(run.out, result)
+    if writes:
+        runs.write_metrics(run.out, result)
     return result
