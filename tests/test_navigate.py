@@ -271,3 +271,24 @@ def test_cli(tmp_path):
         r = subprocess.run(exe + ["--planner", "rb", "--trials", "1"] + args, capture_output=True, text=True,
                            timeout=60)
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_cli_navigate_resumes_from_the_trials_kept_beside_json(tmp_path, capsys):
+    """`navigate --json F` keeps each finished trial in .F.trials.jsonl: a rerun takes the
+    trials found there (their records as they were, timings included) and runs the rest;
+    once F is written the journal goes."""
+    from taljax.cli import main
+
+    out = tmp_path / "trials.json"
+    journal = tmp_path / ".trials.json.trials.jsonl"
+    argv = ["navigate", "--planner", "rb", "--time-limit", "3", "--jobs", "1", "--no-progress", "--json", str(out)]
+    cfg = navigate.TrialConfig(time_limit_s=3.0)
+    first = navigate.run_trials("rb", 1, 1000, cfg, mppi_kw={"samples": 400, "horizon": 20}, jobs=1,
+                                show_progress=False, journal=str(journal))   # as an interrupted run leaves it
+    assert main(argv + ["--trials", "2"]) == 0
+    capsys.readouterr()
+    with open(out) as f:
+        r = json.load(f)
+    assert [t["seed"] for t in r["trials"]] == [1000, 1001]
+    assert r["trials"][0] == first["trials"][0]          # taken from the journal, not run again
+    assert not journal.exists()

@@ -67,8 +67,9 @@ def add_parsers(sub) -> None:
 
 
 INTERRUPTED = {
-    "navigate": lambda a: (f"the finished trials are kept in {_journal(a.json)}: the same command resumes"
-                           if a.json else "no trials written (with --json the finished ones are kept to resume)"),
+    "navigate": lambda a: (f"no trials written to {a.json}; those finished are kept in {_journal(a.json)} "
+                           f"(the same command resumes)" if a.json else
+                           "no trials written (with --json the finished ones are kept to resume)"),
     "demo": "episode stopped",
     "view": "stopped",
 }
