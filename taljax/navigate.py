@@ -289,8 +289,13 @@ def _pool_worker(threads: int):
     _cache.enable_in_worker()   # the parent command's compilation cache: one compile, not one a worker
 
 
+def record_name(planner: str, seed: int) -> str:
+    """The file name of a trial's replay under ``--record DIR``."""
+    return f"{planner}_{seed}.html"
+
+
 def _trial_job(args):
-    name, checkpoint, mppi_kw, terrain_path, seed, cfg, goal = args
+    name, checkpoint, mppi_kw, terrain_path, seed, cfg, goal, record = args
     from taljax import planners
 
     key = (name, checkpoint, tuple(sorted(mppi_kw.items())))
@@ -298,14 +303,20 @@ def _trial_job(args):
         _WORKER["planner"] = planners.make(name, checkpoint, dataclasses.replace(planners.NAV_MPPI, **mppi_kw))
         _WORKER["key"] = key
     ter = T.Terrain.load(terrain_path) if terrain_path else T.course(seed, cfg.level)
+    if record is not None:
+        from taljax.viewer import record_trial   # the view only when a replay is asked for
+
+        return record_trial(_WORKER["planner"], ter, seed, cfg, record, goal)
     return run_trial(_WORKER["planner"], ter, seed, cfg, goal)
 
 
 def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
                terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
-               jobs: int | None = None, goal=None, show_progress: bool = True) -> dict[str, Any]:
+               jobs: int | None = None, goal=None, show_progress: bool = True,
+               record_dir: str | None = None) -> dict[str, Any]:
     """``trials`` trials of one planner (layouts ``seed .. seed + trials - 1``) on ``jobs``
-    processes; returns ``{"planner", "successes", "trials": [...], ...}``."""
+    processes; returns ``{"planner", "successes", "trials": [...], ...}``. ``record_dir``:
+    each trial's replay is written there as one HTML file (:func:`record_name`)."""
     from tqdm import tqdm
 
     from taljax import planners
@@ -327,7 +338,9 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
         planners.make(planner, checkpoint)  # fails here, not in a worker, without a checkpoint
     jobs = max(1, min(jobs or os.cpu_count() or 1, trials))
     # Realtime trials measure compute time: give each its own core.
-    args = [(planner, checkpoint, mppi_kw or {}, terrain_path, seed + i, cfg, goal) for i in range(trials)]
+    args = [(planner, checkpoint, mppi_kw or {}, terrain_path, seed + i, cfg, goal,
+             None if record_dir is None else os.path.join(record_dir, record_name(planner, seed + i)))
+            for i in range(trials)]
     t0 = time.perf_counter()
     results = []
     bar = tqdm(total=trials, unit="trial", desc=f"navigate {planner}", disable=not show_progress)

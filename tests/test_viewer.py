@@ -12,8 +12,11 @@ import time
 import numpy as np
 import pytest
 
+from taljax import geometry
 from taljax import terrain as T
 from taljax import viewer
+from taljax.viewer import scene
+from taljax.viewer.timeline import Timeline
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _browser import CHROMIUM, Browser, free_port  # noqa: E402
@@ -70,10 +73,10 @@ def test_step_lets_one_paused_tick_through_and_nothing_while_driving():
         v.close()
 
 
-def test_rollouts_redraw_in_place_best_first():
+def test_rollouts_redraw_in_place_best_first_and_thicker():
     from taljax import mppi
 
-    K, H = 50, 8
+    K, H, N = 50, 8, 30
     rng = np.random.default_rng(0)
 
     def info(shift):
@@ -82,22 +85,90 @@ def test_rollouts_redraw_in_place_best_first():
         costs[3] = np.nan                                   # a diverged sample is never drawn
         return mppi.PlanInfo(ro, np.zeros((K, H, 2)), costs, np.zeros(K), ro[0], ro[1], np.zeros((H, 2))), ro, costs
 
+    def segs(paths):
+        return np.stack([paths[:, :-1], paths[:, 1:]], 2).reshape(-1, 2, 3) + np.float32((0, 0, scene.PATH_LIFT))
+
     v = viewer.Viewer(port=free_port(), quiet=True, controls=False)
     try:
         i1, _, _ = info(0.0)
-        v.show_rollouts(i1, best_n=10)
-        h = v._lines["/rollouts"]
+        v.show_rollouts(i1, best_n=N)
+        best_h, rest_h = v._lines["/rollouts_best"], v._lines["/rollouts"]
         i2, ro, costs = info(5.0)
-        v.show_rollouts(i2, best_n=10)
-        assert v._lines["/rollouts"] is h                    # the same scene node, new arrays
-        best = np.argsort(np.where(np.isfinite(costs), costs, np.inf))[:10]
-        expect = np.stack([ro[best, :-1, :3], ro[best, 1:, :3]], 2).reshape(-1, 2, 3)
-        assert np.array_equal(np.asarray(h.points), expect)
-        assert np.asarray(h.colors).shape == expect.shape
-        v.show_rollouts(i2, best_n=K)                        # more segments: still one node
-        assert v._lines["/rollouts"] is h and len(h.points) == (K - 1) * (H - 1)
+        v.show_rollouts(i2, best_n=N)
+        assert v._lines["/rollouts_best"] is best_h and v._lines["/rollouts"] is rest_h   # same nodes, new arrays
+        order = np.argsort(np.where(np.isfinite(costs), costs, np.inf))[:N]
+        k = scene.BEST_THICK
+        assert np.array_equal(np.asarray(best_h.points), segs(ro[order[:k], :, :3]))
+        assert np.array_equal(np.asarray(rest_h.points), segs(ro[order[k:], :, :3]))
+        assert best_h.thickness > rest_h.thickness
+        # Cheapest green, costliest red, by rank; the chosen plan in blue, thickest of all.
+        col = np.asarray(best_h.colors)
+        assert tuple(col[0, 0]) == (40, 200, 60) and tuple(np.asarray(rest_h.colors)[-1, 0]) == (230, 40, 40)
+        plan = v._lines["/plan"]
+        assert np.array_equal(np.asarray(plan.points), segs(ro[1:2, :, :3])) and plan.thickness > best_h.thickness
+        assert tuple(np.asarray(plan.colors)[0, 0]) == scene.PLAN_BLUE
     finally:
         v.close()
+
+
+def test_timeline_records_ticks_speed_chase_and_plans():
+    tl = Timeline(0.1)
+    # Straight at 0.5 m/s heading 30 deg, the last tick turning to 60 deg.
+    yaw = np.radians([30, 30, 30, 30, 30, 60])
+    for i, y in enumerate(yaw):
+        d = 0.05 * i
+        tl.append(0.1 * i, [d * np.cos(np.radians(30)), d * np.sin(np.radians(30)), 0.1, 0.2, -0.1, y], 0.04)
+    s = tl.series()
+    assert np.allclose(s["speed"][1:], 0.5) and s["speed"][0] == 0.0
+    assert np.allclose(s["plan_hz"], 25.0) and np.allclose(s["roll"], np.degrees(0.2))
+    assert np.allclose(s["pitch"], np.degrees(0.1)) and np.all(np.isnan(s["best_cost"]))
+    centre, heading = tl.chase(5)
+    # The mean heading of the last CHASE_TICKS (5) ticks: four at 30 deg and one at 60 deg.
+    expect = np.arctan2(4 * np.sin(np.radians(30)) + np.sin(np.radians(60)),
+                        4 * np.cos(np.radians(30)) + np.cos(np.radians(60)))
+    assert np.isclose(heading, expect) and np.allclose(centre, tl[5].pose[:3])
+    assert tl.trail(5, 3).shape == (3, 3) and np.allclose(tl.trail(5, 3)[-1], tl[5].pose[:3])
+    # The chase transform takes the centre to the origin and the heading to +x.
+    pos, wxyz = viewer.chase_transform(centre, heading)
+    R = geometry.matrix_from_quat(np.asarray(wxyz))
+    assert np.allclose(R @ centre + pos, 0.0, atol=1e-12)
+    assert np.allclose(R @ [np.cos(heading), np.sin(heading), 0.0], [1.0, 0.0, 0.0])
+    # A WMVCT plan (arcs, costs, best): cheapest first, the non-finite one dropped.
+    arcs = np.arange(4 * 3 * 6, dtype=np.float32).reshape(4, 3, 6)
+    pf = viewer.plan_frame({"arcs": arcs, "costs": np.array([3.0, np.nan, 1.0, 2.0]), "best": 2})
+    assert np.array_equal(pf.costs, [1.0, 2.0, 3.0]) and np.array_equal(pf.paths, arcs[[2, 3, 0], :, :3])
+    assert np.array_equal(pf.chosen, arcs[2, :, :3])
+    assert viewer.plan_frame(None) is None and viewer.plan_frame({"arcs": arcs, "costs": np.full(4, np.inf),
+                                                                   "best": 0}) is None
+
+
+def test_record_path_bad_input_exits_before_the_episode(tmp_path, monkeypatch, capsys):
+    from taljax import cli, navigate
+
+    monkeypatch.setattr(viewer, "run_demo", lambda **k: pytest.fail("the episode ran before the path check"))
+    monkeypatch.setattr(navigate, "run_trials", lambda *a, **k: pytest.fail("the trials ran before the path check"))
+    (tmp_path / "file").write_text("")
+    (tmp_path / "old.html").write_text("precious")
+    cases = [(["demo", "--headless", "--record", str(tmp_path / "missing" / "x.html")], "does not exist"),
+             (["demo", "--headless", "--record", str(tmp_path / "file" / "x.html")], "is not a folder"),
+             (["demo", "--headless", "--record", str(tmp_path / "x.mp4")], "one .html file"),
+             (["demo", "--headless", "--record", str(tmp_path / "old.html")], "already exists"),
+             (["navigate", "--planner", "rb", "--record", str(tmp_path / "missing")], "does not exist"),
+             (["navigate", "--planner", "rb", "--record", str(tmp_path / "file")], "is not a folder")]
+    for argv, reason in cases:
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and reason in err, (argv, err)
+    assert (tmp_path / "old.html").read_text() == "precious"
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if not os.access(ro, os.W_OK):                  # root ignores permission bits ("is not a folder" above)
+            with pytest.raises(viewer.ViewerError, match="is not writable"):
+                viewer.check_record_path(str(ro / "x.html"))
+    finally:
+        ro.chmod(0o700)
 
 
 def test_view_bad_input(tmp_path):

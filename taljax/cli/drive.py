@@ -35,7 +35,9 @@ def add_parsers(sub) -> None:
     nv.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=20, help="MPPI steps (default: 20)")
     nv.add_argument("--jobs", type=c.jobs, default=None, help="processes (default: all cores)")
     nv.add_argument("--json", help="write the trials to this JSON file (checked before the trials run)")
-    nv.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    nv.add_argument("--record", metavar="DIR", help="write each trial's replay into this existing folder, one "
+                    "self-contained HTML file a trial (PLANNER_SEED.html; opens in any browser, offline)")
+    nv.add_argument("--overwrite", action="store_true", help="replace an existing --json file or recordings")
     nv.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     de = sub.add_parser("demo", help="one navigation episode with TAL-MPPI, live in the browser (the whole system)")
@@ -49,7 +51,9 @@ def add_parsers(sub) -> None:
     de.add_argument("--keep-open", action="store_true", help="keep serving the view after the episode")
     de.add_argument("--headless", action="store_true", help="no viewer: drive and report only")
     de.add_argument("--json", help="write the episode record to this file")
-    de.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    de.add_argument("--record", metavar="FILE.html", help="write the episode as one self-contained HTML file that "
+                    "replays it in any browser, offline, with a timeline (about 0.4 MiB a second driven)")
+    de.add_argument("--overwrite", action="store_true", help="replace an existing --json or --record file")
 
     vw = sub.add_parser("view", help="serve a terrain, or replay a bag with TAL and WMVCT predictions")
     src = vw.add_mutually_exclusive_group(required=True)
@@ -77,17 +81,20 @@ def _navigate(args) -> int:
 
     if args.seed + args.trials - 1 > c.MAX_SEED:
         return c.fail(f"--seed {args.seed} with --trials {args.trials} runs past the last seed {c.MAX_SEED}")
-    if args.json:
-        try:  # before the trials: minutes of driving must not be lost to a bad path at the end
+    try:  # before the trials: minutes of driving must not be lost to a bad path at the end
+        if args.json:
             check_output_file(args.json, args.overwrite, "--json")
-        except ValueError as e:
-            return c.fail(str(e))
+        if args.record:
+            _check_record_dir(args)
+    except ValueError as e:
+        return c.fail(str(e))
     cfg = navigate.TrialConfig(time_limit_s=args.time_limit, goal_tolerance=args.goal_tolerance, mode=args.mode,
                                compute_scale=args.compute_scale, level=args.course)
     try:
         r = navigate.run_trials(args.planner, args.trials, args.seed, cfg, terrain_path=args.terrain,
                                 checkpoint=args.checkpoint, mppi_kw={"samples": args.samples, "horizon": args.horizon},
-                                jobs=args.jobs, goal=args.goal, show_progress=not args.no_progress)
+                                jobs=args.jobs, goal=args.goal, show_progress=not args.no_progress,
+                                record_dir=args.record)
     except (navigate.NavigationError, checkpoint.CheckpointError, ValueError) as e:
         return c.fail(str(e))
     print(f"{'seed':>6} {'outcome':<9}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}{'|pitch| mean/max':>18}"
@@ -105,6 +112,20 @@ def _navigate(args) -> int:
     return 0
 
 
+def _check_record_dir(args) -> None:
+    """--record DIR must exist and be writable, and hold none of the trials' files (unless
+    --overwrite): checked before the first trial. Raises ValueError (ViewerError is one)."""
+    from taljax.navigate import record_name
+    from taljax.viewer.episode import ViewerError, check_record_path
+
+    try:
+        check_record_path(args.record, suffix=None)
+        for seed in range(args.seed, args.seed + args.trials):
+            check_record_path(os.path.join(args.record, record_name(args.planner, seed)), args.overwrite)
+    except ViewerError as e:
+        raise ValueError(str(e)) from None
+
+
 def _demo(args) -> int:
     from taljax import navigate, planners, viewer
     from taljax._fs import atomic_file, check_output_file
@@ -114,9 +135,11 @@ def _demo(args) -> int:
     try:
         if args.json:
             check_output_file(args.json, args.overwrite, "--json")
+        if args.record:
+            viewer.check_record_path(args.record, args.overwrite)
         rec = viewer.run_demo(port=args.port, seed=args.seed, planner=args.planner, course=args.course,
                               time_limit=args.time_limit, keep_open=args.keep_open, headless=args.headless,
-                              wait_client_s=args.wait_client or 0.0)
+                              wait_client_s=args.wait_client or 0.0, record=args.record, overwrite=args.overwrite)
     except (navigate.NavigationError, viewer.ViewerError, ValueError) as e:
         return c.fail(str(e))
     if args.json:

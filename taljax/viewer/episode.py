@@ -33,7 +33,8 @@ def check_record_path(path: str, overwrite: bool = False, suffix: str | None = "
     if suffix is not None and not p.endswith(suffix):
         raise ViewerError(f"--record {path}: a recording is one {suffix} file (name it *{suffix})")
     if not os.path.isdir(folder):
-        raise ViewerError(f"--record {path}: the folder {folder} does not exist")
+        what = "is not a folder" if os.path.exists(folder) else "does not exist"
+        raise ViewerError(f"--record {path}: {folder} {what}")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise ViewerError(f"--record {path}: the folder {folder} is not writable")
     if suffix is not None and os.path.isdir(p):
