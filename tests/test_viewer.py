@@ -3,6 +3,7 @@ real headless Chromium during a short TAL-MPPI episode (screenshots in test-arti
 
 import os
 import pathlib
+import shutil
 import socket
 import subprocess
 import sys
@@ -197,11 +198,26 @@ def _pixels(path):
     return cv2.imread(str(path))[:, :, ::-1].astype(int)   # RGB
 
 
-PIXEL_DIFF = 30         # of 255 per channel: well above JPEG-free PNG noise, below any drawn object
+PIXEL_DIFF = 30         # of 255 per channel: well above PNG noise, below any drawn object
 STILL_PX = 20           # pixels two screenshots of a paused, fully drawn frame may differ by (cursor, AA)
 SETTLE_S = 30.0         # the longest a frame may take to settle before the test gives up
 WAIT_S = 120.0          # the longest the episode may take to reach a paused tick (first compile included)
-STEPS = 10              # ticks stepped through before the screenshots: 1 s driven, still in view
+STEPS = 15              # ticks stepped through before the screenshots: 1.6 s driven, up to speed
+ROLLOUT_SHARE = 0.02    # the issue's bar: rollouts cover 2% of the frame in the default camera
+ROBOT_SHARE = 0.01      # ... and the robot 1%
+# A recording plays from wherever its clock is when the screenshot comes, and cannot hide
+# its rollouts: it is checked by colour. Their lit ramp (max(R, G) >= 190, 55 above blue)
+# is 1.7% of the live frame above and 0.2% of it with the rollouts hidden (the goal pole).
+RECORD_ROLLOUT_SHARE = 0.005
+SCRUB_PX = 5000         # a scrubbed-back tick moves the terrain, trail and rollouts: far more than this
+README_SHOT = ROOT / "docs" / "viewer.png"
+# The uPlot charts' first series colours (taljax.viewer.panel.PLOTS): a chart with data draws its line.
+PLOT_JS = """(() => [...document.querySelectorAll('.uplot')].map(u => {
+  const c = u.querySelector('canvas'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  const want = [[232, 89, 12], [47, 158, 68], [112, 72, 232], [201, 42, 42]]; let n = 0;
+  for (let i = 0; i < d.length; i += 4) for (const w of want)
+    if (d[i + 3] > 200 && Math.abs(d[i] - w[0]) + Math.abs(d[i + 1] - w[1]) + Math.abs(d[i + 2] - w[2]) < 60) n++;
+  return n; }))()"""
 
 
 def _changed_px(a, b) -> int:
@@ -212,19 +228,19 @@ def _changed(a, b) -> float:
     return _changed_px(a, b) / (a.shape[0] * a.shape[1])
 
 
-def _settle(browser, path, done) -> None:
+def _settle(browser, path, done):
     """Screenshot to ``path`` until ``done(pixels)`` holds for two screenshots in a row that
-    agree to ``STILL_PX`` (the frame is drawn and still), or ``SETTLE_S``; the last one stays."""
+    agree to ``STILL_PX`` (the frame is drawn and still), or ``SETTLE_S``; returns the last."""
     t_end = time.monotonic() + SETTLE_S
     prev = None
-    time.sleep(1.0)
+    time.sleep(0.5)
     while True:
         browser.screenshot(path)
         px = _pixels(path)
         if done(px) and prev is not None and _changed_px(px, prev) <= STILL_PX or time.monotonic() > t_end:
-            return
+            return px
         prev = px
-        time.sleep(1.0)
+        time.sleep(0.5)
 
 
 def _wait(cond, what: str) -> None:
@@ -236,51 +252,107 @@ def _wait(cond, what: str) -> None:
     assert cond(), f"never happened: {what}"
 
 
+def _share(mask) -> float:
+    return float(mask.sum()) / mask.size
+
+
+def _violet(px):
+    """The vehicle's colour (130, 70, 210), lit or shaded: blue over red over green."""
+    r, g, b = px[..., 0], px[..., 1], px[..., 2]
+    return (b > 90) & (b > r + 25) & (r > g + 25)
+
+
+def _cost_coloured(px):
+    """The rollouts' ramp (green - yellow - red) as lit lines render it: bright, warm."""
+    m = np.maximum(px[..., 0], px[..., 1])
+    return (m >= 190) & (m - px[..., 2] >= 55)
+
+
+def _step_to(v, th, steps):
+    _wait(lambda: v.held >= 1 or not th.is_alive(), "the first paused tick")
+    for k in range(steps):
+        v.request_step()                              # what the GUI's Step button does
+        _wait(lambda: v.held >= k + 2 or not th.is_alive(), f"paused tick {k + 2}")
+    assert th.is_alive()
+
+
 @pytest.mark.skipif(CHROMIUM is None and not REQUIRE_BROWSER, reason="no Chromium on this machine")
-def test_browser_sees_terrain_and_rollouts_during_an_episode():
+def test_browser_default_view_plots_timeline_and_recording(tmp_path):
+    """One paused TAL-MPPI episode in headless Chromium: at a fixed simulated time the
+    default (chase) camera shows the rollouts and the robot, the plots have data; after the
+    episode the status names the outcome and the slider moves the frame; the episode's
+    recording then renders from the file alone."""
     assert CHROMIUM is not None, "CI must install chromium (TALJAX_REQUIRE_BROWSER=1)"
     ARTIFACTS.mkdir(exist_ok=True)
+    a = {k: ARTIFACTS / f"viewer_{k}.png" for k in ("empty", "demo", "no_rollouts", "no_robot", "end", "scrub",
+                                                     "record")}
+    rec_path = tmp_path / "episode.html"
     v = viewer.Viewer(port=free_port(), quiet=True)
-    v.look(position=(-1.9, -1.0, 2.0), look_at=(-1.8, 0.1, 0.0))   # above the start, rocks ahead
     browser = Browser(v.url)
+    log, result = [], {}
     try:
         assert v.wait_for_client(30.0), "the page never connected"
-        time.sleep(2.0)                                   # first frame of the empty scene
-        browser.screenshot(ARTIFACTS / "viewer_empty.png")
-        log = []
+        empty = _settle(browser, a["empty"], lambda px: True)
         # Paused from the start, the episode is at the same simulated time whatever this
         # machine's speed: every tick draws, then waits for Step.
         v.gui["pause"].value = True
-        th = threading.Thread(target=viewer.run_demo, kwargs=dict(viewer=v, seed=1000, time_limit=5.0,
-                                                                    out=log.append), daemon=True)
+        th = threading.Thread(target=lambda: result.update(viewer.run_demo(
+            viewer=v, seed=1000, time_limit=3.0, out=log.append, record=str(rec_path))), daemon=True)
         th.start()
-        _wait(lambda: v.held >= 1 or not th.is_alive(), "the first paused tick")
-        for k in range(STEPS):
-            v.request_step()                              # what the GUI's Step button does
-            _wait(lambda: v.held >= k + 2 or not th.is_alive(), f"paused tick {k + 2}")
-        assert th.is_alive(), log
-        n_paused = v.updates
-        # A software renderer on a loaded machine can take seconds over a new mesh (shader
-        # compiles in SwiftShader): screenshot until the frame settles, with a deadline.
-        empty = _pixels(ARTIFACTS / "viewer_empty.png")
-        _settle(browser, ARTIFACTS / "viewer_demo.png", lambda px: _changed(px, empty) > 0.2)
-        scene = _pixels(ARTIFACTS / "viewer_demo.png")
-        v.gui["show_rollouts"].value = False              # the GUI hides the rollouts...
-        v._toggle_rollouts()                              # (server-side value changes do not fire on_update)
-        _settle(browser, ARTIFACTS / "viewer_no_rollouts.png", lambda px: _changed_px(px, scene) > 300)
-        assert v.updates == n_paused and v.held == STEPS + 1   # paused: nothing moved meanwhile
+        _step_to(v, th, STEPS)
+        scene_px = _settle(browser, a["demo"], lambda px: _changed(px, empty) > 0.2)
+        v.gui["show_rollouts"].value = False              # the GUI hides the rollouts
+        hidden = _settle(browser, a["no_rollouts"], lambda px: _changed(px, scene_px) > ROLLOUT_SHARE / 2)
         v.gui["show_rollouts"].value = True
+        v.vehicle.visible = False
+        no_robot = _settle(browser, a["no_robot"], lambda px: _changed(px, scene_px) > ROBOT_SHARE / 2)
+        v.vehicle.visible = True
+        plots = browser.call("Runtime.evaluate", expression=PLOT_JS, returnByValue=True)["result"]["value"]
         v.gui["pause"].value = False
         th.join(WAIT_S)
-        assert not th.is_alive()
+        assert not th.is_alive() and result, log
+        status = v.gui["status"].content
+        end = _settle(browser, a["end"], lambda px: True)
+        text = browser.call("Runtime.evaluate", expression="document.body.innerText", returnByValue=True)
+        v.gui["timeline"].value = 2                       # the slider, back to the third tick
+        scrub = _settle(browser, a["scrub"], lambda px: _changed_px(px, end) > SCRUB_PX)
+        browser.call("Page.navigate", url=rec_path.as_uri())
+        blank = np.full_like(empty, 255)
+        record = _settle(browser, a["record"], lambda px: _changed(px, blank) > 0.3 and _share(_violet(px)) > 0.005)
     finally:
         browser.close()
         v.close()
-    hidden = _pixels(ARTIFACTS / "viewer_no_rollouts.png")
-    changed = _changed(scene, empty)
-    assert changed > 0.2, f"only {changed:.1%} of the pixels changed: no terrain drawn"
-    # Pixels that only the rollouts and the chosen plan explain (the frame is paused).
-    rollout_px = _changed_px(scene, hidden)
-    assert rollout_px > 300, f"rollouts cover only {rollout_px} pixels"
-    assert v.clients_seen >= 1
-    assert any("success" in line or "after" in line for line in log), log
+    assert _changed(scene_px, empty) > 0.2, "no terrain drawn"
+    rollouts = _changed(scene_px, hidden)
+    assert rollouts >= ROLLOUT_SHARE, f"rollouts cover only {rollouts:.1%} of the frame"
+    robot = _changed(scene_px, no_robot)
+    assert robot >= ROBOT_SHARE, f"the robot covers only {robot:.1%} of the frame"
+    assert len(plots) == 4 and min(plots) > 20, f"chart pixels drawn: {plots}"
+    outcome = result["outcome"]
+    assert f"{outcome} after" in status and outcome in text["result"]["value"], (status, log)
+    assert _changed_px(scrub, end) > SCRUB_PX, "moving the timeline slider did not change the frame"
+    # The recording, from the file alone: the terrain, the chased robot and the rollouts' colours.
+    assert _changed(record, blank) > 0.3 and _share(_violet(record)) >= ROBOT_SHARE, "the recording shows no robot"
+    assert _share(_cost_coloured(record)) >= RECORD_ROLLOUT_SHARE, "the recording shows no rollouts"
+    assert result["record"]["ticks"] == len(v.timeline) and rec_path.stat().st_size == result["record"]["bytes"]
+    README_SHOT.parent.mkdir(exist_ok=True)
+    shutil.copyfile(a["demo"], README_SHOT)               # the README's screenshot: the default view
+
+
+def test_bag_replay_slider_scrubs_to_any_tick(small_data):
+    """``taljax view --bag``: every tick on the slider; moving it draws that tick's pose
+    and the predictions made from it (true path first point = that pose)."""
+    bag = sorted((small_data / "bags").rglob("*.mcap"))[0]
+    v = viewer.replay_bag(str(bag), port=free_port(), horizon=10, speed=100.0, seconds=0.5, out=lambda *_: None)
+    try:
+        n = len(v.timeline)
+        assert n > 50 and v.gui["timeline"].max == n - 1
+        for k in (n // 2, 3):
+            v.gui["timeline"].value = k                       # what dragging the slider does
+            pose = v.timeline[k].pose
+            assert np.allclose(v.vehicle.position, pose[:3])
+            true = np.asarray(v._lines["/predictions/true"].points)
+            assert np.allclose(true[0, 0], pose[:3], atol=1e-6) and len(true) == 10
+            assert len(np.asarray(v._lines["/predictions/tal"].points)) == 10
+    finally:
+        v.close()

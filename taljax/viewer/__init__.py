@@ -17,8 +17,8 @@ simulator, the planners or JAX at import; the functions that need them load them
 
 from taljax.viewer.app import replay_bag, run_demo, view_terrain
 from taljax.viewer.episode import EpisodeView, check_record_path, record_trial
-from taljax.viewer.scene import (PORT_TRIES, Viewer, ViewerError, chase_transform, cost_colors, free_port, height_colors,
-                                 path_segments, terrain_mesh)
+from taljax.viewer.scene import (PORT_TRIES, Viewer, ViewerError, chase_transform, cost_colors, free_port,
+                                 height_colors, path_segments, terrain_mesh)
 from taljax.viewer.timeline import Frame, PlanFrame, Timeline, plan_frame
 
 __all__ = ["PORT_TRIES", "EpisodeView", "Frame", "PlanFrame", "Timeline", "Viewer", "ViewerError", "chase_transform",

@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from taljax import _fs
-from taljax.viewer.scene import CHASE_CAMERA, Viewer, ViewerError
+from taljax.viewer.scene import CHASE_CAMERA, CHASE_FOV, Viewer, ViewerError
 from taljax.viewer.timeline import Timeline
 
 TICK_S = 0.1     # the navigation control tick (s): a recording advances this much per plan
@@ -44,12 +44,14 @@ def check_record_path(path: str, overwrite: bool = False, suffix: str | None = "
     return p
 
 
-def with_camera(html: str, position, look_at) -> str:
-    """viser's one-file client ``html`` opening at that camera (the view's frame, metres):
+def with_camera(html: str, position, look_at, fov: float = CHASE_FOV) -> str:
+    """viser's one-file client ``html`` opening at that camera (the view's frame, metres;
+    ``fov`` vertical, radians):
     the client reads its initial camera from the page's URL, so a small script sets it
     there before the client starts, unless the URL already names one."""
     vec = lambda v: ",".join(f"{float(x):.3f}" for x in v)  # noqa: E731
-    query = f"initialCameraPosition={vec(position)}&initialCameraLookAt={vec(look_at)}&initialCameraUp=0,0,1"
+    query = (f"initialCameraPosition={vec(position)}&initialCameraLookAt={vec(look_at)}&initialCameraUp=0,0,1"
+             f"&initialCameraFov={fov:.4f}")
     script = ("<script>try{if(!location.search.includes('initialCamera')){history.replaceState(null,'',"
               f"location.pathname+'?{query}'+location.hash);}}}}catch(e){{}}</script>")
     i = html.index("<head>") + len("<head>")

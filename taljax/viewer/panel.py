@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from taljax.viewer.timeline import Timeline
+from taljax.viewer.timeline import KEEP, Timeline
 
 PLOT_HZ = 2.0       # plots are resent at most this often (wall time): each resend is the whole series
 # (title, series keys, colours): one chart each, sharing the time axis (s).
@@ -54,7 +54,7 @@ class Panel:
         self.gui["pause"] = g.add_checkbox("Pause", False)
         self.gui["step"] = g.add_button("Step (when paused)")
         self.gui["show_rollouts"] = g.add_checkbox("Show rollouts", True)
-        self.gui["best_n"] = g.add_slider("Rollouts shown (best N)", 10, 200, 10, 100)
+        self.gui["best_n"] = g.add_slider("Rollouts shown (best N)", 10, KEEP, 10, min(KEEP, 400))
         with g.add_folder("Planner", expand_by_default=False):
             self.gui["seed"] = g.add_number("Rock layout (seed)", 1000, min=0, step=1)
             self.gui["new_layout"] = g.add_button("New layout")

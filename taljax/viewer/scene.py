@@ -31,8 +31,11 @@ from taljax.viewer.timeline import PlanFrame, Timeline, plan_frame
 WORLD = "/world"
 # The default camera, in the chase frame (robot at the origin heading +x; metres): behind
 # and above, the rollouts ahead filling the lower half of the frame.
-CHASE_CAMERA = ((-1.1, -0.35, 1.25), (1.1, 0.0, -0.1))
+CHASE_CAMERA = ((-0.5, -0.12, 1.25), (0.8, 0.0, -0.1))
+CHASE_FOV = math.radians(50.0)   # vertical; narrower than viser's 75 deg: the robot and its plan fill the frame
 BEST_THICK = 10     # the cheapest this many rollouts are drawn thicker
+SHOWN = 400         # rollouts drawn by default (the GUI's "best N"): all of MPPI's default samples
+RECORD_SHOWN = 100  # ... and by a viewer without a GUI (a headless recording: a quarter of the file)
 PATH_LIFT = 0.03    # m: paths are drawn this far above the poses they join, not hidden in the ground
 PLAN_BLUE = (30, 90, 255)
 GOAL_YELLOW = (250, 210, 0)
@@ -153,6 +156,7 @@ class Viewer(Panel):
         self._plan_handles: dict[str, Any] = {}
         self._lines: dict[str, Any] = {}
         self._chase = (np.zeros(3), 0.0)
+        self.shown = SHOWN if controls else RECORD_SHOWN   # rollouts drawn where no GUI says
         self.server.on_client_connect(self._on_connect)
         # Lights of the scene's own, no environment map: viser loads that from the server,
         # which a recording opened from a file does not have (it would render washed out).
@@ -178,6 +182,7 @@ class Viewer(Panel):
         cam.position = tuple(float(v) for v in position)
         cam.look_at = tuple(float(v) for v in look_at)
         cam.up = (0.0, 0.0, 1.0)
+        cam.fov = CHASE_FOV
 
     @property
     def clients(self) -> int:
@@ -304,18 +309,18 @@ class Viewer(Panel):
         if not self.rollouts_on():
             return
         if best_n is None:
-            best_n = int(self.gui["best_n"].value) if "best_n" in self.gui else 100
+            best_n = int(self.gui["best_n"].value) if "best_n" in self.gui else self.shown
         paths = plan.paths[:best_n] + np.float32((0.0, 0.0, PATH_LIFT))
         col = cost_colors(len(paths))
         k = min(BEST_THICK, len(paths))
-        self._plan_handles["best"] = self._segments("/rollouts_best", *path_segments(paths[:k], col[:k]), 0.03)
+        self._plan_handles["best"] = self._segments("/rollouts_best", *path_segments(paths[:k], col[:k]), 0.035)
         if len(paths) > k:
-            self._plan_handles["rollouts"] = self._segments("/rollouts", *path_segments(paths[k:], col[k:]), 0.012)
+            self._plan_handles["rollouts"] = self._segments("/rollouts", *path_segments(paths[k:], col[k:]), 0.02)
         else:
             self._hide("/rollouts")
         if plan.chosen is not None:
             ch = plan.chosen + np.float32((0.0, 0.0, PATH_LIFT))
-            self._plan_handles["plan"] = self._segments("/plan", np.stack([ch[:-1], ch[1:]], 1), PLAN_BLUE, 0.045)
+            self._plan_handles["plan"] = self._segments("/plan", np.stack([ch[:-1], ch[1:]], 1), PLAN_BLUE, 0.05)
             self._plan_handles["horizon"] = self.server.scene.add_icosphere(
                 f"{WORLD}/horizon", radius=0.045, color=PLAN_BLUE, position=tuple(float(v) for v in ch[-1]))
 

@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-KEEP = 200          # paths kept per tick: more than the view draws by default (100)
+KEEP = 1000         # paths kept per tick, the cheapest (MPPI's default draws 400: all kept)
 CHASE_TICKS = 5     # the chase camera follows the mean heading and height of this many ticks
 
 
