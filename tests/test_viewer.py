@@ -74,6 +74,9 @@ def test_step_lets_one_paused_tick_through_and_nothing_while_driving():
         v.close()
 
 
+FLOAT32_M = 1e-6    # m: two float32 additions of a lift at a few metres differ by an ulp or two
+
+
 def test_rollouts_redraw_in_place_best_first_and_thicker():
     from taljax import mppi
 
@@ -106,7 +109,8 @@ def test_rollouts_redraw_in_place_best_first_and_thicker():
         col = np.asarray(best_h.colors)
         assert tuple(col[0, 0]) == (40, 200, 60) and tuple(np.asarray(rest_h.colors)[-1, 0]) == (230, 40, 40)
         plan = v._lines["/plan"]
-        assert np.array_equal(np.asarray(plan.points), segs(ro[1:2, :, :3])) and plan.thickness > best_h.thickness
+        lift = np.float32((0, 0, scene.PLAN_LIFT - scene.PATH_LIFT))
+        assert np.allclose(np.asarray(plan.points), segs(ro[1:2, :, :3]) + lift, atol=FLOAT32_M)
         assert tuple(np.asarray(plan.colors)[0, 0]) == scene.PLAN_BLUE
     finally:
         v.close()

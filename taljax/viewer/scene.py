@@ -8,7 +8,8 @@ around it is kept. With the chase off the frame is the identity (the world as it
 
 Colours: terrain from low (blue-green) to high (brown-white); the vehicle violet; rollouts by cost rank from
 cheapest (green) through yellow to costliest (red), the best ones thicker; the chosen plan
-blue, its end (the planner's horizon) a blue ball; the goal a yellow pole and ring.
+blue, its end (the planner's horizon) a blue ball; the goal a yellow pole and ring, and a
+thin dark line from the robot to it.
 """
 
 from __future__ import annotations
@@ -31,14 +32,16 @@ from taljax.viewer.timeline import PlanFrame, Timeline, plan_frame
 WORLD = "/world"
 # The default camera, in the chase frame (robot at the origin heading +x; metres): behind
 # and above, the rollouts ahead filling the lower half of the frame.
-CHASE_CAMERA = ((-0.5, -0.12, 1.25), (0.8, 0.0, -0.1))
-CHASE_FOV = math.radians(50.0)   # vertical; narrower than viser's 75 deg: the robot and its plan fill the frame
+CHASE_CAMERA = ((-0.8, -0.1, 1.35), (0.6, 0.0, -0.1))
+CHASE_FOV = math.radians(45.0)   # vertical; narrower than viser's 75 deg: the robot and its plan fill the frame
 BEST_THICK = 10     # the cheapest this many rollouts are drawn thicker
 SHOWN = 400         # rollouts drawn by default (the GUI's "best N"): all of MPPI's default samples
 RECORD_SHOWN = 100  # ... and by a viewer without a GUI (a headless recording: a quarter of the file)
 PATH_LIFT = 0.03    # m: paths are drawn this far above the poses they join, not hidden in the ground
-PLAN_BLUE = (30, 90, 255)
+PLAN_LIFT = 0.08    # m: the chosen plan higher still, over the rollouts that surround it
+PLAN_BLUE = (20, 60, 235)
 GOAL_YELLOW = (250, 210, 0)
+GOAL_LINE = (60, 60, 60)  # dark: the warm colours are the rollouts'
 VEHICLE = (130, 70, 210)   # violet: no terrain band and no cost colour is near it
 
 # Terrain colour ramp (height fraction -> RGB), like matplotlib's "terrain".
@@ -157,6 +160,7 @@ class Viewer(Panel):
         self._lines: dict[str, Any] = {}
         self._chase = (np.zeros(3), 0.0)
         self.shown = SHOWN if controls else RECORD_SHOWN   # rollouts drawn where no GUI says
+        self._goal: np.ndarray | None = None
         self.server.on_client_connect(self._on_connect)
         # Lights of the scene's own, no environment map: viser loads that from the server,
         # which a recording opened from a file does not have (it would render washed out).
@@ -274,6 +278,7 @@ class Viewer(Panel):
         ring = np.linspace(0, 2 * np.pi, 33)
         pts = np.stack([gx + radius * np.cos(ring), gy + radius * np.sin(ring), np.full(33, z + 0.02)], -1)
         sc.add_line_segments(f"{WORLD}/goal_radius", np.stack([pts[:-1], pts[1:]], 1), GOAL_YELLOW, thickness=0.02)
+        self._goal = np.array([gx, gy, z + PATH_LIFT], np.float32)
 
     def show_vehicle(self, pose, trail: bool = True) -> None:
         """Move the vehicle to ``pose [6]`` (world, Z-Y-X Euler) and extend its trail."""
@@ -297,6 +302,9 @@ class Viewer(Panel):
         f = timeline[i]
         self.set_chase(*timeline.chase(i))
         self._place_vehicle(f.pose, timeline.trail(i, self.trail_len))
+        if self._goal is not None:   # the bearing to the goal, which the chase camera may not see
+            self._segments("/goal_line", np.stack([f.pose[:3].astype(np.float32), self._goal])[None], GOAL_LINE,
+                           thickness=0.012)
         if f.plan is not None:
             self.draw_plan(f.plan)
         else:
@@ -313,14 +321,14 @@ class Viewer(Panel):
         paths = plan.paths[:best_n] + np.float32((0.0, 0.0, PATH_LIFT))
         col = cost_colors(len(paths))
         k = min(BEST_THICK, len(paths))
-        self._plan_handles["best"] = self._segments("/rollouts_best", *path_segments(paths[:k], col[:k]), 0.035)
+        self._plan_handles["best"] = self._segments("/rollouts_best", *path_segments(paths[:k], col[:k]), 0.04)
         if len(paths) > k:
-            self._plan_handles["rollouts"] = self._segments("/rollouts", *path_segments(paths[k:], col[k:]), 0.02)
+            self._plan_handles["rollouts"] = self._segments("/rollouts", *path_segments(paths[k:], col[k:]), 0.024)
         else:
             self._hide("/rollouts")
         if plan.chosen is not None:
-            ch = plan.chosen + np.float32((0.0, 0.0, PATH_LIFT))
-            self._plan_handles["plan"] = self._segments("/plan", np.stack([ch[:-1], ch[1:]], 1), PLAN_BLUE, 0.05)
+            ch = plan.chosen + np.float32((0.0, 0.0, PLAN_LIFT))
+            self._plan_handles["plan"] = self._segments("/plan", np.stack([ch[:-1], ch[1:]], 1), PLAN_BLUE, 0.035)
             self._plan_handles["horizon"] = self.server.scene.add_icosphere(
                 f"{WORLD}/horizon", radius=0.045, color=PLAN_BLUE, position=tuple(float(v) for v in ch[-1]))
 
