@@ -214,7 +214,7 @@ ROBOT_SHARE = 0.01      # ... and the robot 1%
 # is 1.7% of the live frame above and 0.2% of it with the rollouts hidden (the goal pole).
 RECORD_ROLLOUT_SHARE = 0.005
 SCRUB_PX = 5000         # a scrubbed-back tick moves the terrain, trail and rollouts: far more than this
-README_SHOT = ROOT / "docs" / "viewer.png"
+README_SHOT = ROOT / "experiments" / "results" / "viewer_demo.png"
 # The uPlot charts' first series colours (taljax.viewer.panel.PLOTS): a chart with data draws its line.
 PLOT_JS = """(() => [...document.querySelectorAll('.uplot')].map(u => {
   const c = u.querySelector('canvas'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;

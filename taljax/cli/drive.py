@@ -52,7 +52,8 @@ def add_parsers(sub) -> None:
     de.add_argument("--headless", action="store_true", help="no viewer: drive and report only")
     de.add_argument("--json", help="write the episode record to this file")
     de.add_argument("--record", metavar="FILE.html", help="write the episode as one self-contained HTML file that "
-                    "replays it in any browser, offline, with a timeline (about 0.4 MiB a second driven)")
+                    "replays it in any browser, offline, with a timeline (checked before the episode; with "
+                    "--headless about 0.3 MiB a second driven)")
     de.add_argument("--overwrite", action="store_true", help="replace an existing --json or --record file")
 
     vw = sub.add_parser("view", help="serve a terrain, or replay a bag with TAL and WMVCT predictions")

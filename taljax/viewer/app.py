@@ -116,7 +116,8 @@ def _report_view(viewer: Viewer, rec: dict, out, keep_open: bool) -> None:
 def view_terrain(terrain: Terrain, port: int = 8080, seconds: float | None = None) -> Viewer:
     """Serve a terrain (until Ctrl-C, or for ``seconds``)."""
     v = Viewer(port=port, controls=False)
-    v.gui["chase"].value = False
+    v.gui["chase"].value = False            # no robot to follow: the whole terrain, from its side
+    v.look(position=(-1.2, -4.2, 3.6), look_at=(0.0, 0.0, 0.0))
     v.show_terrain(terrain)
     _serve(v, seconds)
     return v
