@@ -1,12 +1,16 @@
 """Decoding from a bag's own definitions (rosbags): both GridMap layouts, the refusal of others."""
 
+import os
+import sys
+
 import numpy as np
 import pytest
 
 from taljax import bag
 from taljax.bag import messages
 from taljax.terrain import ElevationMap
-import _rosmsgs
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+import _rosbag_drive as _rosmsgs  # noqa: E402
 
 T_NS = 1_600_000_123_456_789_012   # a 2020 stamp, as the Verti-Wheelers bags carry
 EPOCH = 1_600_000_000 * 10**9

@@ -12,8 +12,8 @@ from mcap.writer import CompressionType, Writer
 from taljax.bag.cdr import (decode_grid_map, decode_odometry, decode_string, decode_twist, encode_grid_map,
                             encode_odometry, encode_string, encode_twist, message_definition)
 from taljax.bag.common import (ELEVATION_LAYER, GRID_MAP, ODOMETRY, ROLES, SIM_TOPICS, STAMP_EPOCH_NS, STRING,
-                               TWIST, BagError,
-                               Topics)
+                               TWIST, BagError, Topics)
+from taljax.bag.messages import check_grid_map_definition, decode_cdr, grid_map_from_message
 from taljax.terrain import ElevationMap
 
 # ---------------------------------------------------------------------------------------
@@ -129,28 +129,51 @@ def iter_mcap(path: str | os.PathLike, topics: Topics = SIM_TOPICS, layer: str =
     ``events`` -> dict. Raises :class:`BagError` for a file that is not MCAP or is corrupt.
     """
     path = os.fspath(path)
-    epoch = STAMP_EPOCH_NS
     by_topic = {getattr(topics, r): r for r in ROLES}
+    decoders = {}
     with open(path, "rb") as f:
         reader = _open_reader(f, path)
         try:
-            for _schema, channel, msg in reader.iter_messages(topics=list(by_topic), log_time_order=True):
+            for schema, channel, msg in reader.iter_messages(topics=list(by_topic), log_time_order=True):
                 role = by_topic[channel.topic]
-                if role == "odometry":
-                    t, p, q, lin, ang, _frame, _child = decode_odometry(msg.data, epoch)
-                    yield role, t, (p, q, lin, ang)
-                elif role == "command":
-                    lin, ang = decode_twist(msg.data)
-                    yield role, (msg.log_time - epoch) * 1e-9, (float(lin[0]), float(ang[2]))
-                elif role in ("elevation_map", "terrain"):
-                    m = decode_grid_map(msg.data, layer, epoch)
-                    yield role, m.time, m
-                else:
-                    yield role, (msg.log_time - epoch) * 1e-9, json.loads(decode_string(msg.data))
+                if channel.id not in decoders:
+                    decoders[channel.id] = _decoder(role, schema, channel.topic, layer)
+                yield (role, *decoders[channel.id](msg))
         except BagError as e:
             raise BagError(f"{path}: {e}") from None
         except Exception as e:
             raise BagError(f"{path}: truncated or corrupt MCAP ({type(e).__name__}: {e})") from None
+
+
+def _decoder(role: str, schema, topic: str, layer: str, epoch: int = STAMP_EPOCH_NS):
+    """``msg -> (t, value)`` for one channel: our numpy CDR decoders, except for a GridMap schema
+    of ROS 1's layout (decoded by rosbags from the schema text); any other GridMap is refused."""
+    if role == "odometry":
+        def odometry(msg):
+            t, p, q, lin, ang, _frame, _child = decode_odometry(msg.data, epoch)
+            return t, (p, q, lin, ang)
+        return odometry
+    if role == "command":
+        def command(msg):
+            lin, ang = decode_twist(msg.data)
+            return (msg.log_time - epoch) * 1e-9, (float(lin[0]), float(ang[2]))
+        return command
+    if role in ("elevation_map", "terrain"):
+        name, text = (schema.name, schema.data.decode()) if schema is not None else (GRID_MAP, "")
+        layout = check_grid_map_definition(name, text, topic) if text else "ros2"
+        if layout == "ros2":
+            def grid_map(msg):
+                m = decode_grid_map(msg.data, layer, epoch)
+                return m.time, m
+        else:
+            def grid_map(msg):
+                m = grid_map_from_message(decode_cdr(msg.data, name, text), layer, epoch)
+                return m.time, m
+        return grid_map
+
+    def event(msg):
+        return (msg.log_time - epoch) * 1e-9, json.loads(decode_string(msg.data))
+    return event
 
 
 def mcap_metadata(path: str | os.PathLike) -> dict:

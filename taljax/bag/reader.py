@@ -1,4 +1,9 @@
-"""One reading interface over every bag format: :func:`iter_bag`, :func:`read_bag`, :func:`bag_info`."""
+"""One reading interface over every bag format: :func:`iter_bag`, :func:`read_bag`, :func:`bag_info`.
+
+A bare ``.mcap`` and the MCAP files of a ROS 2 folder are read by our numpy decoders
+(:mod:`taljax.bag.mcap`: the fast path); ROS 1 bags and sqlite3 folders by ``rosbags``
+(:mod:`taljax.bag.ros`). Paths are bags as :func:`taljax.bag.sources.open_source` takes them.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,9 @@ import numpy as np
 
 from taljax import geometry
 from taljax.bag.common import ELEVATION_LAYER, ROLE_TYPES, ROLES, SIM_TOPICS, BagError, Topics
-from taljax.bag.mcap import mcap_info as bag_info, iter_mcap as iter_bag, mcap_metadata as read_metadata
+from taljax.bag.mcap import iter_mcap, mcap_info, mcap_metadata
+from taljax.bag.ros import iter_ros, ros_info
+from taljax.bag.sources import open_source
 from taljax.terrain import ElevationMap
 
 # ---------------------------------------------------------------------------------------
@@ -49,6 +56,39 @@ class BagData:
 
 
 
+def iter_bag(path: str | os.PathLike, topics: Topics = SIM_TOPICS, layer: str = ELEVATION_LAYER):
+    """Stream a bag's messages in time order, decoded, one at a time.
+
+    Yields ``(role, t, value)`` with ``t`` in seconds since :data:`STAMP_EPOCH_NS` (header
+    stamps where the message has one, else log time) and ``value``:
+    ``odometry`` -> (position [3] m, quat wxyz [4], linear [3] m/s, angular [3] rad/s);
+    ``command`` -> (throttle, steering); ``elevation_map`` / ``terrain`` -> ElevationMap;
+    ``events`` -> dict. Raises :class:`BagError` for a path that is not a readable bag.
+    """
+    src = open_source(path)
+    if src.format in ("mcap", "ros2-mcap"):
+        for f in src.files:  # a split folder's files cover consecutive times, in metadata order
+            yield from iter_mcap(f, topics, layer)
+    else:
+        yield from iter_ros(src, topics, layer)
+
+
+def read_metadata(path: str | os.PathLike) -> dict:
+    """The recorder's ``taljax`` metadata of a bag ({} for bags from elsewhere)."""
+    src = open_source(path)
+    return mcap_metadata(src.files[0]) if src.format in ("mcap", "ros2-mcap") else {}
+
+
+def bag_info(path: str | os.PathLike) -> dict[str, Any]:
+    """Like ``ros2 bag info``: format, files, duration, start / end, per-topic type and message count."""
+    src = open_source(path)
+    if src.format == "mcap":
+        info = mcap_info(src.path)
+    else:
+        info = {"path": os.fspath(path), "size_bytes": src.size_bytes, **ros_info(src)}
+    return {**info, "format": src.format, "files": list(src.files)}
+
+
 def check_topics(path: str | os.PathLike, topics: Topics,
                  required: Iterable[str] = ("odometry", "elevation_map", "command")) -> dict[str, str]:
     """Check that ``path`` has the ``required`` roles of ``topics`` with the right message types.
@@ -78,7 +118,7 @@ def check_topics(path: str | os.PathLike, topics: Topics,
 def read_bag(path: str | os.PathLike, topics: Topics = SIM_TOPICS, layer: str = ELEVATION_LAYER) -> BagData:
     """Read odometry, commands, elevation maps, terrain and events of ``topics`` into arrays.
 
-    Raises :class:`BagError` for a file that is not MCAP or is truncated.
+    Raises :class:`BagError` for a path that is not a readable bag.
     """
     odom_t, odom, cmd, maps, events = [], [], [], [], []
     terrain = None
@@ -115,9 +155,10 @@ def read_bag(path: str | os.PathLike, topics: Topics = SIM_TOPICS, layer: str = 
 
 
 def format_info(info: dict[str, Any]) -> str:
-    lines = [f"Files:             {info['path']}",
+    lines = [f"Bag:               {info['path']}",
+             f"Files:             {', '.join(os.path.basename(f) for f in info.get('files', [info['path']]))}",
              f"Bag size:          {info['size_bytes'] / 2**20:.2f} MiB",
-             "Storage id:        mcap",
+             f"Storage id:        {info.get('format', 'mcap')}",
              f"Duration:          {info['duration_s']:.3f}s",
              f"Start:             {info['start_ns'] * 1e-9:.3f}",
              f"End:               {info['end_ns'] * 1e-9:.3f}",
