@@ -4,6 +4,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -505,8 +506,9 @@ def test_interrupt_leaves_the_old_data_set_as_it_was(tmp_path, monkeypatch):
         signal.raise_signal(signal.SIGINT)
         real_replace(src, dst)
 
-    for target, fake in [(D, ("_assemble", interrupt)), (D.os, ("replace", replace_interrupted)),
-                         (D.os, ("replace", replace_signalled))]:
+    builder = sys.modules["taljax.dataset.builder"]
+    for target, fake in [(builder, ("_assemble", interrupt)), (os, ("replace", replace_interrupted)),
+                         (os, ("replace", replace_signalled))]:
         with monkeypatch.context() as mp_:
             mp_.setattr(target, *fake)
             with pytest.raises(KeyboardInterrupt):

@@ -120,16 +120,17 @@ def open_source(path: str | os.PathLike) -> BagSource:
     raise BagError(f"{path}: not an MCAP file (no MCAP magic at the start), nor a ROS 1 bag or sqlite3 file")
 
 
-def find_bags(paths: list[str]) -> list[str]:
+def find_bags(paths: list[str], unique: bool = True) -> list[str]:
     """Bag paths from files and folders: a folder that is a ROS 2 bag is one bag; any other folder
     is searched at every depth (sorted; a bag folder is not searched further). A storage file
-    inside a bag folder stands for the folder; a bag named twice is listed once (first place).
+    inside a bag folder stands for the folder; a bag named twice is listed once (first place)
+    unless ``unique`` is False (the data-set builder reports such duplicates itself).
     Raises :class:`BagError` for a path that does not exist or a folder holding no bag."""
     out, seen = [], set()
 
     def add(p):
         key = os.path.realpath(p)
-        if key not in seen:
+        if key not in seen or not unique:
             seen.add(key)
             out.append(p)
 
