@@ -104,13 +104,18 @@ def grid_map(store, t_ns, heights, resolution, center, layer="elevation", row_ma
             else [Dim("column_index", cols, rows * cols), Dim("row_index", rows, rows)])
     arr = T["std_msgs/msg/Float32MultiArray"](layout=T["std_msgs/msg/MultiArrayLayout"](dim=dims, data_offset=0),
                                               data=m.ravel(order="C" if row_major else "F"))
-    ros1 = "header" in dict(store.fielddefs["grid_map_msgs/msg/GridMapInfo"][1])
-    info_kw = {"header": header(store, t_ns, "odom", seq)} if ros1 else {}
-    info = T["grid_map_msgs/msg/GridMapInfo"](resolution=float(resolution), length_x=rows * resolution,
-                                              length_y=cols * resolution, pose=pose(store, (*center, 0.0)), **info_kw)
-    top_kw = {} if ros1 else {"header": header(store, t_ns, "odom")}
-    return T["grid_map_msgs/msg/GridMap"](info=info, layers=[layer], basic_layers=[], data=[arr],
-                                          outer_start_index=0, inner_start_index=0, **top_kw)
+    hdr = header(store, t_ns, "odom", seq)
+    # Header where the store's definition has one: ROS 1 in info, ROS 2 at the top (a
+    # definition with neither gets none).
+    info = _make(store, "grid_map_msgs/msg/GridMapInfo", header=hdr, resolution=float(resolution),
+                 length_x=rows * resolution, length_y=cols * resolution, pose=pose(store, (*center, 0.0)))
+    return _make(store, GRID_MAP, header=hdr, info=info, layers=[layer], basic_layers=[], data=[arr],
+                 outer_start_index=0, inner_start_index=0)
+
+
+def _make(store, typ, **kw):
+    fields = [name for name, _ in store.fielddefs[typ][1]]
+    return store.types[typ](**{k: v for k, v in kw.items() if k in fields})
 
 
 def drive_messages(drive: Drive, store):
@@ -135,8 +140,9 @@ _TYPES = {"odometry": ODOMETRY, "elevation_map": GRID_MAP, "command": TWIST}
 # ---------------------------------------------------------------------------------------
 # Writers
 
-def write_ros1(path, drive: Drive, compression: str | None = None, topics=TOPICS, store=None):
-    """A ROS 1 bag with chunk ``compression`` None, "bz2" or "lz4" (rosbags' writer)."""
+def write_ros1(path, drive: Drive, compression: str | None = None, topics=TOPICS, store=None, roles=tuple(_TYPES)):
+    """A ROS 1 bag with chunk ``compression`` None, "bz2" or "lz4" (rosbags' writer), of ``roles``'
+    topics; ``store``: the types (and so the definitions) to write (ROS Noetic's by default)."""
     from rosbags.rosbag1 import Writer
 
     from taljax.bag.messages import ros1_typestore
@@ -145,9 +151,10 @@ def write_ros1(path, drive: Drive, compression: str | None = None, topics=TOPICS
     if compression:
         w.set_compression(Writer.CompressionFormat[compression.upper()])
     with w:
-        conns = {role: w.add_connection(topics[role], typ, typestore=store) for role, typ in _TYPES.items()}
+        conns = {role: w.add_connection(topics[role], _TYPES[role], typestore=store) for role in roles}
         for role, ns, msg in drive_messages(drive, store):
-            w.write(conns[role], ns, store.serialize_ros1(msg, _TYPES[role]))
+            if role in conns:
+                w.write(conns[role], ns, store.serialize_ros1(msg, _TYPES[role]))
     return path
 
 

@@ -39,7 +39,8 @@ def add_parsers(sub) -> None:
     db = dsub.add_parser("build", help="build a data set (transitions, maps, patches, split) from bags",
                          description="Align bags to the model rate, extract transitions and terrain patches, "
                                      "split 9:1 by blocks of time, and write a memory-mappable data set.")
-    db.add_argument("inputs", nargs="+", metavar="BAG_OR_DIR", help="MCAP bags, or directories of them")
+    db.add_argument("inputs", nargs="+", metavar="BAG_OR_DIR",
+                    help="bags (.mcap, ROS 1 .bag, ROS 2 bag folders) or folders holding them at any depth")
     db.add_argument("--out", required=True, help="output directory (must not exist, see --overwrite)")
     db.add_argument("--topics", default="sim", help="topic preset (sim, real) or a JSON file of topic names")
     db.add_argument("--kind", default=None, help="terrain kind for bags without taljax metadata (e.g. rocks)")
@@ -59,19 +60,28 @@ def add_parsers(sub) -> None:
     db.set_defaults(func=_dataset_build)
     di.set_defaults(func=_dataset_info)
 
-    b = sub.add_parser("bag", help="inspect bags")
+    b = sub.add_parser("bag", help="inspect and convert bags")
     bsub = b.add_subparsers(dest="bag_command", required=True, parser_class=c.Parser)
-    bi = bsub.add_parser("info", help="topics, types, counts and duration of a bag (like `ros2 bag info`)")
-    bi.add_argument("file")
+    bi = bsub.add_parser("info", help="format, topics, types, counts and duration of bags (like `ros2 bag info`)")
+    bi.add_argument("file", metavar="BAG_OR_DIR", help="a bag (.mcap, .bag, ROS 2 bag folder) or a folder of bags")
     bi.add_argument("--json", action="store_true", help="machine-readable output")
     bi.set_defaults(func=_bag_info)
+    bc = bsub.add_parser("convert", help="a ROS 1 or ROS 2 sqlite3 bag to ROS 2 MCAP (messages in ROS 2 types)",
+                         description="Convert a ROS 1 .bag or a ROS 2 sqlite3 bag to ROS 2 MCAP with the same "
+                                     "messages in ROS 2 (Humble) types: OUT ending in .mcap is one MCAP file, "
+                                     "anything else a ROS 2 bag folder.")
+    bc.add_argument("input", metavar="IN")
+    bc.add_argument("out", metavar="OUT")
+    bc.add_argument("--overwrite", action="store_true", help="replace an existing OUT (only a bag)")
+    bc.add_argument("--json", action="store_true", help="print what was written as JSON")
+    bc.set_defaults(func=_bag_convert)
 
 
 # What an interrupt leaves behind: the one line printed with exit 130.
 INTERRUPTED = {
     "simulate": "finished bags are complete, their manifest up to date; nothing partial kept",
     "dataset": "no data set written; an existing --out is unchanged",
-    "bag": "nothing written",
+    "bag": "nothing written (a conversion leaves no OUT)",
 }
 
 
@@ -112,12 +122,32 @@ def _simulate(args) -> int:
 
 def _bag_info(args) -> int:
     from taljax.bag import BagError, bag_info, format_info
+    from taljax.bag.sources import find_bags
 
     try:
-        info = bag_info(args.file)
+        # A folder that is no bag itself: every bag in it, at any depth.
+        paths = [args.file] if not os.path.isdir(args.file) else find_bags([args.file])
+        infos = [bag_info(p) for p in paths]
     except BagError as e:
         return c.fail(str(e))
-    print(json.dumps(info, indent=1) if args.json else format_info(info))
+    if args.json:
+        print(json.dumps(infos[0] if len(infos) == 1 and paths[0] == args.file else infos, indent=1))
+    else:
+        print("\n\n".join(format_info(i) for i in infos))
+    return 0
+
+
+def _bag_convert(args) -> int:
+    from taljax.bag import BagError
+    from taljax.bag.convert import convert
+
+    try:
+        r = convert(args.input, args.out, overwrite=args.overwrite)
+    except BagError as e:
+        return c.fail(str(e))
+    print(json.dumps(r, indent=1) if args.json else
+          f"{r['messages']} messages on {len(r['topics'])} topics: {r['in']} ({r['from_format']}) -> "
+          f"{r['out']} ({r['format']})")
     return 0
 
 
