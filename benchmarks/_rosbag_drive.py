@@ -169,14 +169,15 @@ def write_ros2(path, drive: Drive, storage: str = "sqlite3", split: int = 1, top
 
     from taljax.bag.messages import ros2_typestore
     store = store or ros2_typestore()
-    msgs = list(drive_messages(drive, store))
-    parts = np.array_split(np.arange(len(msgs)), split)
+    n = len(drive.events())
+    parts = np.array_split(np.arange(n), split)
     dirs = [path if split == 1 else f"{path}.part{i}" for i in range(split)]
+    msgs = drive_messages(drive, store)   # a generator: a 5-minute drive's maps need not fit in memory
     for d, idx in zip(dirs, parts):
         with Writer(d, version=9, storage_plugin=StoragePlugin[storage.upper()]) as w:
             conns = {role: w.add_connection(topics[role], typ, typestore=store) for role, typ in _TYPES.items()}
-            for i in idx:
-                role, ns, msg = msgs[i]
+            for _ in idx:
+                role, ns, msg = next(msgs)
                 w.write(conns[role], ns, store.serialize_cdr(msg, _TYPES[role]))
     if split > 1:
         _gather(path, dirs)

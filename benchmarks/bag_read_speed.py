@@ -1,6 +1,17 @@
-"""Bag reading speed: taljax's numpy reader against mcap_ros2's generic decoder, same bag.
+"""Bag reading speed: taljax's numpy reader against mcap_ros2's generic decoder, same bag;
+and with ``--formats``, what each bag format costs to read into numpy.
 
     python benchmarks/bag_read_speed.py [BAG] [--repeats 3]
+    python benchmarks/bag_read_speed.py --formats [--minutes 5] [--repeats 1]
+
+``--formats`` writes one drive (``--minutes`` of it: 360 x 360 maps at 0.008 m and 5 Hz,
+odometry at 50 Hz, commands at 20 Hz, the real robot's topics) with rosbags' writers as
+ROS 1 bags (chunks uncompressed, lz4, bz2), ROS 2 sqlite3 and MCAP folders, and a bare MCAP
+file (``taljax bag convert`` of the ROS 1 bag); then times ``taljax.bag.read_bag`` on each
+(the fast numpy path for MCAP, rosbags for the others) and writes
+benchmarks/results/bag_read_speed_formats.json with the real-time factor of each (drive
+seconds per wall second read, and per CPU second of the process: on a shared machine the
+wall figure carries the other processes' load).
 
 Without BAG, records a 5-minute rock bag first (64 x 64 maps at 5 Hz, odometry at 50 Hz).
 Reports the median of repeats for each reader and writes benchmarks/results/bag_read_speed.json.
@@ -12,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -39,12 +51,69 @@ def _mcap_ros2_read(path):
     return len(maps), len(odom)
 
 
+def _median_time(fn, repeats: int, cpu: bool = False):
+    """Median wall seconds of ``repeats`` calls (with ``cpu``: and median process CPU seconds)."""
+    times, cpus = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return (statistics.median(times), statistics.median(cpus)) if cpu else statistics.median(times)
+
+
+def formats(minutes: float, repeats: int, out: str, work: str | None = None) -> dict:
+    """Write the drive in every format, time reading each; the results table."""
+    import _rosbag_drive as RD
+
+    from taljax import bag
+    from taljax.bag.convert import convert
+
+    drive = RD.Drive(duration=minutes * 60.0)
+    work = work or tempfile.mkdtemp(prefix="taljax-formatbench-")
+    paths = {"ros1 (no compression)": RD.write_ros1(os.path.join(work, "none.bag"), drive),
+             "ros1 lz4": RD.write_ros1(os.path.join(work, "lz4.bag"), drive, "lz4"),
+             "ros1 bz2": RD.write_ros1(os.path.join(work, "bz2.bag"), drive, "bz2"),
+             "ros2 sqlite3": RD.write_ros2(os.path.join(work, "sqlite3"), drive, "sqlite3"),
+             "ros2 mcap folder": RD.write_ros2(os.path.join(work, "mcap"), drive, "mcap")}
+    convert(paths["ros1 (no compression)"], os.path.join(work, "bare.mcap"))
+    paths["mcap (bare, converted)"] = os.path.join(work, "bare.mcap")
+    topics = bag.Topics(**RD.TOPICS)
+    rows = {}
+    for name, p in paths.items():
+        info = bag.bag_info(p)
+        t, c = _median_time(lambda: bag.read_bag(p, topics), repeats, cpu=True)
+        maps = {x["topic"]: x["count"] for x in info["topics"]}[topics.elevation_map]
+        rows[name] = {"format": info["format"], "mib": round(info["size_bytes"] / 2**20, 1), "read_s": round(t, 3),
+                      "cpu_s": round(c, 3), "maps": maps, "messages": info["messages"],
+                      "realtime_factor": round(drive.duration / t, 1), "realtime_factor_cpu": round(drive.duration / c, 1)}
+        shutil.rmtree(p) if os.path.isdir(p) else os.unlink(p)
+    print(f"\n{minutes:g}-minute drive, 360 x 360 maps at 5 Hz, odometry 50 Hz, commands 20 Hz "
+          f"(median of {repeats})")
+    print(f"{'bag':<26}{'format':<14}{'MiB':>8}{'read s':>9}{'x real time':>13}{'CPU s':>8}{'x (CPU)':>9}")
+    for name, r in rows.items():
+        print(f"{name:<26}{r['format']:<14}{r['mib']:>8.1f}{r['read_s']:>9.2f}{r['realtime_factor']:>13.1f}"
+              f"{r['cpu_s']:>8.2f}{r['realtime_factor_cpu']:>9.1f}")
+    result = {"benchmark": "bag_read_speed_formats", "drive_s": drive.duration, "map_cells": drive.map_cells,
+              "map_resolution": drive.map_resolution, "repeats": repeats, "cpu_count": os.cpu_count(),
+              "rows": rows}
+    write_json(out, result)
+    return result
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bag", nargs="?")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bag_read_speed.json"))
+    ap.add_argument("--formats", action="store_true", help="time every bag format on one written drive")
+    ap.add_argument("--minutes", type=float, default=5.0, help="length of the --formats drive (default: 5)")
+    ap.add_argument("--out", default=None, help="result JSON (default: benchmarks/results/<name>.json)")
     args = ap.parse_args(argv)
+    results = os.path.join(os.path.dirname(__file__), "results")
+    if args.formats:
+        formats(args.minutes, args.repeats, args.out or os.path.join(results, "bag_read_speed_formats.json"))
+        return 0
+    args.out = args.out or os.path.join(results, "bag_read_speed.json")
 
     from taljax import bag, record
 
@@ -57,12 +126,7 @@ def main(argv=None) -> int:
     counts = {t["topic"]: t["count"] for t in info["topics"]}
     rows = {}
     for name, fn in (("taljax.bag.read_bag", lambda: bag.read_bag(path)), ("mcap_ros2 decoder", lambda: _mcap_ros2_read(path))):
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        rows[name] = statistics.median(times)
+        rows[name] = _median_time(fn, args.repeats)
     size = os.path.getsize(path) / 2**20
     print(f"\nbag: {path} ({size:.1f} MiB, {info['messages']} messages, {counts.get('/elevation_map', 0)} maps, "
           f"{info['duration_s']:.0f} s)")
