@@ -6,7 +6,7 @@ and with ``--formats``, what each bag format costs to read into numpy.
 
 ``--formats`` writes one drive (``--minutes`` of it: 360 x 360 maps at 0.008 m and 5 Hz,
 odometry at 50 Hz, commands at 20 Hz, the real robot's topics) with rosbags' writers as
-ROS 1 bags (chunks uncompressed, lz4, bz2), ROS 2 sqlite3 and MCAP folders, and a bare MCAP
+ROS 1 bags (chunks uncompressed, lz4, and bz2 on a ``--bz2-minutes`` drive), ROS 2 sqlite3 and MCAP folders, and a bare MCAP
 file (``taljax bag convert`` of the ROS 1 bag); then times ``taljax.bag.read_bag`` on each
 (the fast numpy path for MCAP, rosbags for the others) and writes
 benchmarks/results/bag_read_speed_formats.json with the real-time factor of each (drive
@@ -62,7 +62,7 @@ def _median_time(fn, repeats: int, cpu: bool = False):
     return (statistics.median(times), statistics.median(cpus)) if cpu else statistics.median(times)
 
 
-def formats(minutes: float, repeats: int, out: str, work: str | None = None) -> dict:
+def formats(minutes: float, repeats: int, out: str, bz2_minutes: float = 0.5, work: str | None = None) -> dict:
     """Write the drive in every format, time reading each; the results table."""
     import _rosbag_drive as RD
 
@@ -70,10 +70,12 @@ def formats(minutes: float, repeats: int, out: str, work: str | None = None) -> 
     from taljax.bag.convert import convert
 
     drive = RD.Drive(duration=minutes * 60.0)
+    # bz2 barely compresses float maps and both ways cost ~1 s per MB here: a shorter drive.
+    short = RD.Drive(duration=min(minutes, bz2_minutes) * 60.0)
     work = work or tempfile.mkdtemp(prefix="taljax-formatbench-")
     paths = {"ros1 (no compression)": RD.write_ros1(os.path.join(work, "none.bag"), drive),
              "ros1 lz4": RD.write_ros1(os.path.join(work, "lz4.bag"), drive, "lz4"),
-             "ros1 bz2": RD.write_ros1(os.path.join(work, "bz2.bag"), drive, "bz2"),
+             "ros1 bz2": RD.write_ros1(os.path.join(work, "bz2.bag"), short, "bz2"),
              "ros2 sqlite3": RD.write_ros2(os.path.join(work, "sqlite3"), drive, "sqlite3"),
              "ros2 mcap folder": RD.write_ros2(os.path.join(work, "mcap"), drive, "mcap")}
     convert(paths["ros1 (no compression)"], os.path.join(work, "bare.mcap"))
@@ -82,19 +84,24 @@ def formats(minutes: float, repeats: int, out: str, work: str | None = None) -> 
     rows = {}
     for name, p in paths.items():
         info = bag.bag_info(p)
+        seconds = info["duration_s"] + 1.0 / drive.odom_hz   # the drive's length: first to last message + one period
         t, c = _median_time(lambda: bag.read_bag(p, topics), repeats, cpu=True)
         maps = {x["topic"]: x["count"] for x in info["topics"]}[topics.elevation_map]
         rows[name] = {"format": info["format"], "mib": round(info["size_bytes"] / 2**20, 1), "read_s": round(t, 3),
                       "cpu_s": round(c, 3), "maps": maps, "messages": info["messages"],
-                      "realtime_factor": round(drive.duration / t, 1), "realtime_factor_cpu": round(drive.duration / c, 1)}
+                      "drive_s": round(seconds, 1), "realtime_factor": round(seconds / t, 1),
+                      "realtime_factor_cpu": round(seconds / c, 1)}
         shutil.rmtree(p) if os.path.isdir(p) else os.unlink(p)
     print(f"\n{minutes:g}-minute drive, 360 x 360 maps at 5 Hz, odometry 50 Hz, commands 20 Hz "
           f"(median of {repeats})")
-    print(f"{'bag':<26}{'format':<14}{'MiB':>8}{'read s':>9}{'x real time':>13}{'CPU s':>8}{'x (CPU)':>9}")
+    print(f"{'bag':<26}{'format':<14}{'drive s':>8}{'MiB':>8}{'read s':>9}{'x real time':>13}{'CPU s':>8}"
+          f"{'x (CPU)':>9}")
     for name, r in rows.items():
-        print(f"{name:<26}{r['format']:<14}{r['mib']:>8.1f}{r['read_s']:>9.2f}{r['realtime_factor']:>13.1f}"
-              f"{r['cpu_s']:>8.2f}{r['realtime_factor_cpu']:>9.1f}")
-    result = {"benchmark": "bag_read_speed_formats", "drive_s": drive.duration, "map_cells": drive.map_cells,
+        print(f"{name:<26}{r['format']:<14}{r['drive_s']:>8.0f}{r['mib']:>8.1f}{r['read_s']:>9.2f}"
+              f"{r['realtime_factor']:>13.1f}{r['cpu_s']:>8.2f}{r['realtime_factor_cpu']:>9.1f}")
+    result = {"benchmark": "bag_read_speed_formats",
+              "command": f"python benchmarks/bag_read_speed.py --formats --minutes {minutes:g} --repeats {repeats}",
+              "drive_s": drive.duration, "map_cells": drive.map_cells,
               "map_resolution": drive.map_resolution, "repeats": repeats, "cpu_count": os.cpu_count(),
               "rows": rows}
     write_json(out, result)
@@ -107,11 +114,13 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--formats", action="store_true", help="time every bag format on one written drive")
     ap.add_argument("--minutes", type=float, default=5.0, help="length of the --formats drive (default: 5)")
+    ap.add_argument("--bz2-minutes", type=float, default=0.5, help="length of the bz2 bag's drive (default: 0.5)")
     ap.add_argument("--out", default=None, help="result JSON (default: benchmarks/results/<name>.json)")
     args = ap.parse_args(argv)
     results = os.path.join(os.path.dirname(__file__), "results")
     if args.formats:
-        formats(args.minutes, args.repeats, args.out or os.path.join(results, "bag_read_speed_formats.json"))
+        formats(args.minutes, args.repeats, args.out or os.path.join(results, "bag_read_speed_formats.json"),
+                args.bz2_minutes)
         return 0
     args.out = args.out or os.path.join(results, "bag_read_speed.json")
 
