@@ -203,7 +203,8 @@ def grid_to_heights(data: np.ndarray, rows: int, cols: int, column_major: bool =
     if data.size != rows * cols:
         raise BagError(f"grid map layer has {data.size} cells, expected {rows} x {cols}")
     m = data.reshape((cols, rows)).T if column_major else data.reshape((rows, cols))
-    m = np.roll(m, shift=(-int(start_index[0]), -int(start_index[1])), axis=(0, 1))
+    if any(start_index):  # np.roll copies even a zero shift: a map's 0.5 MB once less per message
+        m = np.roll(m, shift=(-int(start_index[0]), -int(start_index[1])), axis=(0, 1))
     return np.ascontiguousarray(m[::-1, ::-1])
 
 

@@ -20,7 +20,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from taljax.bag import messages
 from taljax.bag.common import GRID_MAP, BagError
-from taljax.bag.ros import _opened, _store
+from taljax.bag.ros import connection_typestore, open_reader
 from taljax.bag.sources import open_source
 
 
@@ -30,7 +30,7 @@ def _target_store(conns, ros1: bool):
     dst.register({k: v for k, v in messages.ros2_typestore().fielddefs.items() if k.startswith("grid_map_msgs/")})
     extra = {}
     for conn in conns:
-        for name, fields in _store(conn, ros1).fielddefs.items():
+        for name, fields in connection_typestore(conn, ros1).fielddefs.items():
             if name not in dst.fielddefs:
                 extra[name] = fields
     dst.register(extra)
@@ -77,7 +77,7 @@ def convert(src_path: str, out: str, overwrite: bool = False, progress=None) -> 
     name = os.path.splitext(os.path.basename(out))[0] if bare else os.path.basename(out)
     tmp = tempfile.mkdtemp(prefix="." + os.path.basename(out) + ".partial-", dir=os.path.dirname(out))
     ros1 = src.format == "ros1"
-    reader = _opened(src)
+    reader = open_reader(src)
     n = 0
     try:
         conns = list(reader.connections)
@@ -86,7 +86,7 @@ def convert(src_path: str, out: str, overwrite: bool = False, progress=None) -> 
         with Writer(os.path.join(tmp, name), version=8, storage_plugin=StoragePlugin.MCAP) as w:
             plan = {}
             for conn in conns:
-                s = _store(conn, ros1)
+                s = connection_typestore(conn, ros1)
                 layout = messages.grid_map_layout(s, GRID_MAP, conn.topic) if conn.msgtype == GRID_MAP else None
                 plan[conn.id] = (s, layout, w.add_connection(conn.topic, conn.msgtype, typestore=dst))
             for conn, ts, raw in reader.messages():

@@ -25,7 +25,7 @@ def _reader(src: BagSource):
     return Reader(src.path)
 
 
-def _opened(src: BagSource):
+def open_reader(src: BagSource):
     """The open rosbags reader of ``src``; its errors as :class:`BagError` naming the bag."""
     reader = _reader(src)
     try:
@@ -37,7 +37,7 @@ def _opened(src: BagSource):
     return reader
 
 
-def _store(conn, ros1: bool):
+def connection_typestore(conn, ros1: bool):
     if conn.msgdef.format == MessageDefinitionFormat.MSG and conn.msgdef.data:
         return messages.typestore_for(conn.msgtype, conn.msgdef.data)
     return messages.ros1_typestore() if ros1 else messages.ros2_typestore()
@@ -45,7 +45,7 @@ def _store(conn, ros1: bool):
 
 def _decoder(conn, role: str, ros1: bool, layer: str, epoch: int):
     """``(log_time_ns, raw) -> (t, value)`` for one connection (values as :func:`taljax.bag.iter_bag`)."""
-    store = _store(conn, ros1)
+    store = connection_typestore(conn, ros1)
     if conn.msgtype not in store.fielddefs:
         raise BagError(f"{conn.topic}: no definition of {conn.msgtype} in the bag")
     deserialize = store.deserialize_ros1 if ros1 else store.deserialize_cdr
@@ -68,7 +68,7 @@ def iter_ros(src: BagSource, topics: Topics = SIM_TOPICS, layer: str = ELEVATION
     """``(role, t, value)`` of a ROS 1 bag or ROS 2 folder in time order (see :func:`taljax.bag.iter_bag`)."""
     by_topic = {getattr(topics, r): r for r in ROLES}
     ros1 = src.format == "ros1"
-    reader = _opened(src)
+    reader = open_reader(src)
     try:
         conns = [c for c in reader.connections if c.topic in by_topic]
         decoders = {c.id: (by_topic[c.topic], _decoder(c, by_topic[c.topic], ros1, layer, STAMP_EPOCH_NS))
@@ -87,7 +87,7 @@ def iter_ros(src: BagSource, topics: Topics = SIM_TOPICS, layer: str = ELEVATION
 
 def ros_info(src: BagSource) -> dict[str, Any]:
     """Duration, start / end and per-topic type and count of a ROS 1 bag or ROS 2 folder."""
-    reader = _opened(src)
+    reader = open_reader(src)
     try:
         encoding = "ros1" if src.format == "ros1" else "cdr"
         topics = [{"topic": name, "type": t.msgtype or "", "encoding": encoding, "count": int(t.msgcount)}
