@@ -92,6 +92,7 @@ def formats(minutes: float, repeats: int, out: str, bz2_minutes: float = 0.5, wo
                       "drive_s": round(seconds, 1), "realtime_factor": round(seconds / t, 1),
                       "realtime_factor_cpu": round(seconds / c, 1)}
         shutil.rmtree(p) if os.path.isdir(p) else os.unlink(p)
+    os.rmdir(work)
     print(f"\n{minutes:g}-minute drive, 360 x 360 maps at 5 Hz, odometry 50 Hz, commands 20 Hz "
           f"(median of {repeats})")
     print(f"{'bag':<26}{'format':<14}{'drive s':>8}{'MiB':>8}{'read s':>9}{'x real time':>13}{'CPU s':>8}"
