@@ -89,7 +89,7 @@ def test_same_drive_same_data_set_in_every_format(bags, tmp_path):
         assert np.abs(ref["map_heights"][i] - RD.terrain_height(x, y)).max() < TERRAIN_TOL
 
 
-def test_bags_at_two_depths_and_a_folder_with_its_file(bags, tmp_path):
+def test_bags_at_two_depths_and_a_folder_with_its_file(bags, tmp_path, capsys):
     root = tmp_path / "robot"
     (root / "day2").mkdir(parents=True)
     shutil.copy(bags["ros1-lz4"], root / "a.bag")
@@ -97,6 +97,8 @@ def test_bags_at_two_depths_and_a_folder_with_its_file(bags, tmp_path):
     (root / "notes.txt").write_text("not a bag")
     found = bag.sources.find_bags([str(root)])
     assert found == [str(root / "a.bag"), str(root / "day2" / "run1")]
+    assert cli.main(["bag", "info", str(root), "--json"]) == 0
+    assert [i["format"] for i in json.loads(capsys.readouterr().out)] == ["ros1", "ros2-mcap"]
     storage = str(root / "day2" / "run1" / "mcap-folder.mcap")
     m = _build([str(root), storage], str(tmp_path / "ds"))
     assert [s["format"] for s in m["sources"]] == ["ros1", "ros2-mcap"]
