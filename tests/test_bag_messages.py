@@ -71,3 +71,40 @@ def test_bad_bytes_and_bad_text():
         bag.decode_ros1(b"", "grid_map_msgs/GridMap", "grid_map_msgs/GridMapInfo info\n")
     with pytest.raises(bag.BagError, match="no layer"):
         bag.grid_map_from_message(_rosmsgs.grid_map(store, T_NS, _heights(), 0.1, (0, 0)), layer="traversability")
+
+
+def _mcap_with_grid_map_layout(tmp_path, layout):
+    """An MCAP bag with one GridMap whose schema has ROS 1's layout (header in info) or neither."""
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    info = ("std_msgs/Header header\n" if layout == "ros1" else "") + \
+        "float64 resolution\nfloat64 length_x\nfloat64 length_y\ngeometry_msgs/Pose pose\n"
+    store.register(get_types_from_msg(info, "grid_map_msgs/msg/GridMapInfo"))
+    store.register(get_types_from_msg(messages.ROS1_GRID_MAP_DEFINITIONS[bag.GRID_MAP], bag.GRID_MAP))
+    text, _ = store.generate_msgdef(bag.GRID_MAP, ros_version=2)
+    h = _heights()
+    raw = bytes(store.serialize_cdr(_rosmsgs.grid_map(store, T_NS, h, 0.1, (0.5, 0.0)), bag.GRID_MAP))
+    p = tmp_path / "m.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        sid = w.register_schema(bag.GRID_MAP, "ros2msg", text.encode())
+        ch = w.register_channel("/elevation_map", "cdr", sid)
+        w.add_message(ch, log_time=T_NS, publish_time=T_NS, data=raw)
+        w.finish()
+    return p, h
+
+
+def test_mcap_grid_map_schema_decides_the_decoder(tmp_path):
+    """ROS 1's layout in an MCAP schema decodes through its own definition; neither layout is
+    refused on reading, naming the topic."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    p, h = _mcap_with_grid_map_layout(tmp_path / "a", "ros1")
+    maps = [v for role, _t, v in bag.iter_bag(p) if role == "elevation_map"]
+    assert len(maps) == 1 and np.array_equal(maps[0].heights, h) and maps[0].center == (0.5, 0.0)
+    p, _ = _mcap_with_grid_map_layout(tmp_path / "b", "neither")
+    with pytest.raises(bag.BagError, match="/elevation_map: unknown grid_map_msgs/msg/GridMap definition"):
+        list(bag.iter_bag(p))

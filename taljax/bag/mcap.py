@@ -159,7 +159,9 @@ def _decoder(role: str, schema, topic: str, layer: str, epoch: int = STAMP_EPOCH
             return (msg.log_time - epoch) * 1e-9, (float(lin[0]), float(ang[2]))
         return command
     if role in ("elevation_map", "terrain"):
-        name, text = (schema.name, schema.data.decode()) if schema is not None else (GRID_MAP, "")
+        # A ros2msg schema says which layout; without one (or as IDL) it is ROS 2's, as the type name says.
+        msg_text = schema is not None and schema.encoding == "ros2msg" and schema.data
+        name, text = (schema.name, schema.data.decode()) if msg_text else (GRID_MAP, "")
         layout = check_grid_map_definition(name, text, topic) if text else "ros2"
         if layout == "ros2":
             def grid_map(msg):
