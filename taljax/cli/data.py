@@ -171,11 +171,21 @@ def _dataset_build(args) -> int:
     return 0
 
 
+def _formats(sources: list[dict]) -> str:
+    """``"2 ros1, 1 mcap"``: the sources' bag formats (data sets built before formats were
+    recorded read as mcap, the only format then)."""
+    counts: dict[str, int] = {}
+    for s in sources:
+        counts[s.get("format", "mcap")] = counts.get(s.get("format", "mcap"), 0) + 1
+    return ", ".join(f"{n} {f}" for f, n in sorted(counts.items()))
+
+
 def _dataset_summary(m: dict, path: str) -> str:
     sp = m["split"]
     g = m["map_geometry"]
     lines = [f"data set {path}",
-             f"  sources:     {len(m['sources'])} bag(s)" + (f", {len(m['skipped'])} skipped" if m["skipped"] else "")
+             f"  sources:     {len(m['sources'])} bag(s) ({_formats(m['sources'])})"
+             + (f", {len(m['skipped'])} skipped" if m["skipped"] else "")
              + (f", {len(m['duplicates'])} duplicate(s) read once" if m.get("duplicates") else ""),
              f"  kinds:       {', '.join(m['kinds'])}",
              f"  rate:        {m['config']['rate_hz']:g} Hz",
