@@ -196,19 +196,7 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
             clock["next_map"] += map_period
         poses.append(p.copy())
         times.append(t)
-        ev = monitor.update(t, p)
-        if not sim.is_finite():
-            clock["outcome"], clock["reason"] = "rollover", "simulation diverged"
-        elif ev is not None:
-            clock["outcome"] = ev
-        elif math.hypot(p[0] - goal[0], p[1] - goal[1]) <= cfg.goal_tolerance:
-            clock["outcome"] = "success"
-        elif not sim.in_bounds(0.3):
-            tumbling = max(abs(p[3]), abs(p[4])) > cfg.monitor.rollover_angle
-            clock["outcome"] = "rollover" if tumbling else "timeout"
-            clock["reason"] = "left the terrain" + (" tumbling" if tumbling else "")
-        elif t >= cfg.time_limit_s - eps:
-            clock["outcome"], clock["reason"] = "timeout", "time limit"
+        clock["outcome"], clock["reason"] = judge(sim, monitor, t, p, goal, cfg)
 
     def advance(seconds):
         """Run the simulation ``seconds`` on, handling every tick boundary crossed."""
@@ -249,22 +237,51 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         wait = clock["next_tick"] - (sim.time - t0)
         if delay < TICK and wait > eps:
             advance(wait)
-    outcome, reason = clock["outcome"], clock["reason"]
-    P = np.asarray(poses)
-    seg = np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1)
-    roll, pitch = np.abs(P[:, 3]), np.abs(P[:, 4])
     med = statistics.median(compute) if compute else float("nan")
     eff = cfg.compute_scale * med if cfg.mode == "realtime" else med
-    rec = {"seed": int(seed), "outcome": outcome, "reason": reason, "time_s": float(times[-1]),
-           "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, :2] - goal))),
-           "roll_mean": float(roll.mean()), "roll_max": float(roll.max()), "pitch_mean": float(pitch.mean()),
-           "pitch_max": float(pitch.max()), "plans": len(compute), "compute_ms_median": med * 1e3,
-           "planning_hz": float(1.0 / max(eff, 1e-9)),
-           "control_hz": float(min(1.0 / TICK, 1.0 / max(eff, 1e-9))) if cfg.mode == "realtime" else 1.0 / TICK,
-           "start": start.tolist(), "goal": goal.tolist(), "path": P[:, :3].round(4).tolist()}
+    rec = trial_record(seed, clock["outcome"], clock["reason"], times, poses, start, goal,
+                       plans=len(compute), compute_ms_median=med * 1e3, planning_hz=float(1.0 / max(eff, 1e-9)),
+                       control_hz=(float(min(1.0 / TICK, 1.0 / max(eff, 1e-9))) if cfg.mode == "realtime"
+                                   else 1.0 / TICK))
     if cfg.record_plans:
         rec["plans_xyz"] = [p.round(4).tolist() for p in plans]
     return rec
+
+
+def judge(sim: Simulator, monitor: Monitor, t: float, p: np.ndarray, goal: np.ndarray,
+          cfg: TrialConfig) -> tuple[str | None, str]:
+    """The trial's state at a control tick (``t`` s since its start, pose ``p`` [6]):
+    ``(outcome, reason)``, outcome None while it goes on. Feeds ``monitor`` the pose, so
+    call it once a tick (10 Hz), as :func:`run_trial` and ``taljax ros1 sim`` do."""
+    ev = monitor.update(t, p)
+    if not sim.is_finite():
+        return "rollover", "simulation diverged"
+    if ev is not None:
+        return ev, ""
+    if math.hypot(p[0] - goal[0], p[1] - goal[1]) <= cfg.goal_tolerance:
+        return "success", ""
+    if not sim.in_bounds(0.3):
+        tumbling = max(abs(p[3]), abs(p[4])) > cfg.monitor.rollover_angle
+        return ("rollover" if tumbling else "timeout"), "left the terrain" + (" tumbling" if tumbling else "")
+    if t >= cfg.time_limit_s - 0.5 * sim.timestep:
+        return "timeout", "time limit"
+    return None, ""
+
+
+def trial_record(seed: int, outcome: str, reason: str, times, poses, start, goal, *, plans: int,
+                 compute_ms_median: float, planning_hz: float, control_hz: float) -> dict[str, Any]:
+    """One trial's record (the format of ``taljax navigate --json``'s ``trials``): ``times``
+    [T] s and ``poses`` [T, 6] at the control ticks, start (x, y, yaw), goal (x, y)."""
+    P = np.asarray(poses)
+    goal = np.asarray(goal, float)
+    seg = np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1)
+    roll, pitch = np.abs(P[:, 3]), np.abs(P[:, 4])
+    return {"seed": int(seed), "outcome": outcome, "reason": reason, "time_s": float(times[-1]),
+            "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, :2] - goal))),
+            "roll_mean": float(roll.mean()), "roll_max": float(roll.max()), "pitch_mean": float(pitch.mean()),
+            "pitch_max": float(pitch.max()), "plans": int(plans), "compute_ms_median": float(compute_ms_median),
+            "planning_hz": float(planning_hz), "control_hz": float(control_hz),
+            "start": np.asarray(start, float).tolist(), "goal": goal.tolist(), "path": P[:, :3].round(4).tolist()}
 
 
 # ---------------------------------------------------------------------------------------

@@ -1,0 +1,338 @@
+"""``taljax ros1 drive``: TAL-MPPI (or any registered planner) as a ROS 1 node.
+
+Subscribes to the elevation map (``grid_map_msgs/GridMap``, any layout, decoded from the
+connection's own definition: ``rospy.AnyMsg``), odometry (``nav_msgs/Odometry``) and a goal
+(``geometry_msgs/PoseStamped``, RViz's "2D Nav Goal"); the callbacks only store the latest
+of each (:class:`taljax.ros1.state.Inputs`). The main thread plans at a fixed rate (10 Hz,
+the models' step) on the latest snapshot and publishes ``geometry_msgs/Twist`` on
+``/cmd_vel``: ``linear.x`` throttle, ``angular.z`` steering, in [-1, 1]. Unknown map cells
+are filled as the planners do (:func:`taljax.planners.filled_map`).
+
+Safety: whenever the inputs are not fit to plan on (:func:`taljax.ros1.state.check`: stale
+or missing odometry or map, a non-finite pose, an undecodable map, no goal, a map of
+another resolution than the model's) or the planner fails, the command is zero and
+``rospy.logwarn`` says why (a new reason at once, the same one every
+``SafetyConfig.warn_period_s``); planning resumes, with a log line, when data returns. A
+shutdown (Ctrl-C, SIGTERM, ``rosnode kill``) publishes a final zero command. A plan is
+never repeated: each tick publishes the plan made on that tick's data, or zero.
+
+Topic names: the real robot's by default (:data:`taljax.bag.REAL_TOPICS`), the
+simulator's with ``topics="sim"``; private parameters (``~odom_topic``, ``~map_topic``,
+``~cmd_topic``, ``~goal_topic``, ``~goal``, ``~rate``) override the defaults and command-line
+values override both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from taljax.ros1 import state
+from taljax.ros1._node import RosError, init_node, publisher
+
+TOPIC_SETS = ("real", "sim")
+GOAL_TOPIC = "/move_base_simple/goal"        # RViz's "2D Nav Goal"
+RESOLUTION_TOLERANCE = 0.01                  # relative: maps within 1% of the model's cell size are planned on
+
+
+@dataclasses.dataclass(frozen=True)
+class DriveConfig:
+    """What the node runs. Topic fields None: the parameter server's ``~..._topic``, else the
+    chosen topic set's."""
+
+    planner: str = "tal"
+    checkpoint: str | None = None
+    samples: int = 400
+    horizon: int = 20
+    rate_hz: float | None = None            # None: ~rate, else 10 Hz
+    topics: str = "real"
+    odometry_topic: str | None = None
+    map_topic: str | None = None
+    command_topic: str | None = None
+    goal_topic: str | None = None
+    goal: tuple[float, float] | None = None  # world (odometry frame) x, y; None: ~goal, else the topic
+    goal_tolerance: float = 0.3             # m: within it the node stops (zero commands)
+    layer: str = "elevation"
+    seed: int = 0
+    publish_plan: bool = False              # nav_msgs/Path of the chosen plan on ~plan
+    safety: state.SafetyConfig = state.SafetyConfig()
+    node_name: str = "taljax_drive"
+
+    def validate(self) -> None:
+        if self.topics not in TOPIC_SETS:
+            raise ValueError(f"unknown topic set {self.topics!r}; choose from {', '.join(TOPIC_SETS)}")
+        if self.rate_hz is not None and not 0 < self.rate_hz <= 1000:
+            raise ValueError(f"rate must be in (0, 1000] Hz, got {self.rate_hz}")
+        if self.goal is not None and not all(math.isfinite(v) for v in self.goal):
+            raise ValueError(f"goal must be finite, got {self.goal}")
+        self.safety.validate()
+
+
+def _resolved(cfg: DriveConfig, rospy) -> dict[str, Any]:
+    """Topic names, rate and goal: command line, else ~parameters, else the defaults."""
+    from taljax.bag import REAL_TOPICS, SIM_TOPICS
+
+    t = REAL_TOPICS if cfg.topics == "real" else SIM_TOPICS
+
+    def pick(value, param, default):
+        return value if value is not None else rospy.get_param(f"~{param}", default)
+
+    goal = cfg.goal if cfg.goal is not None else rospy.get_param("~goal", None)
+    if goal is not None:
+        try:
+            goal = tuple(float(v) for v in goal)
+            assert len(goal) == 2 and all(math.isfinite(v) for v in goal)
+        except (TypeError, ValueError, AssertionError):
+            raise RosError(f"~goal must be [x, y] (finite metres), got {goal!r}") from None
+    rate = float(pick(cfg.rate_hz, "rate", 10.0))
+    if not 0 < rate <= 1000:
+        raise RosError(f"~rate must be in (0, 1000] Hz, got {rate}")
+    return {"odometry": pick(cfg.odometry_topic, "odom_topic", t.odometry),
+            "elevation_map": pick(cfg.map_topic, "map_topic", t.elevation_map),
+            "command": pick(cfg.command_topic, "cmd_topic", t.command),
+            "goal": pick(cfg.goal_topic, "goal_topic", GOAL_TOPIC), "rate_hz": rate, "goal_xy": goal}
+
+
+def build_planner(cfg: DriveConfig):
+    """The planner, compiled: one plan on a flat map of the model's size before any data
+    arrives, so the first real tick is not a multi-second compile."""
+    import dataclasses as dc
+
+    from taljax import planners
+    from taljax.sim.perception import MapConfig
+    from taljax.terrain import ElevationMap
+
+    p = planners.make(cfg.planner, cfg.checkpoint,
+                      dc.replace(planners.NAV_MPPI, samples=cfg.samples, horizon=cfg.horizon))
+    mc = getattr(getattr(p, "model", None), "config", None)
+    cells = getattr(mc, "map_cells", MapConfig().cells)
+    res = getattr(mc, "map_length", MapConfig().length) / cells
+    pose = np.zeros(6)
+    emap = ElevationMap(np.zeros((cells, cells), np.float32), res, (0.0, 0.0))
+    p.reset(np.array([1.0, 0.0]), cfg.seed)
+    p.act(planners.NavObservation(0.0, pose, np.zeros(6), emap, np.array([1.0, 0.0])))
+    return p, res
+
+
+class DriveNode:
+    """The subscribers, the command publisher and one planning tick (:meth:`tick`)."""
+
+    def __init__(self, rospy, cfg: DriveConfig, planner, resolution: float, names: dict[str, Any]):
+        from geometry_msgs.msg import PoseStamped, Twist
+        from nav_msgs.msg import Odometry
+
+        self.rospy, self.cfg, self.planner, self.resolution, self.names = rospy, cfg, planner, resolution, names
+        self.inputs = state.Inputs(names["goal_xy"])
+        self.reasons = state.Reasons(cfg.safety.warn_period_s)
+        self._planned_goal = None
+        self._at_goal = False
+        self._stopped = False
+        self._last_map_stamp = None
+        self.stats = {"ticks": 0, "plans": 0, "commands": 0, "zero_commands": 0, "overruns": 0,
+                      "plan_s": [], "map_to_command_s": [], "receipt_to_command_s": [], "first_command": None,
+                      "last_command": None, "first_plan": None, "last_plan": None, "maps": 0, "odometry": 0}
+        import threading
+
+        self._lock = threading.Lock()
+        self.pub = publisher(rospy, names["command"], Twist, queue_size=None)
+        self.path_pub = None
+        if cfg.publish_plan:
+            from nav_msgs.msg import Path
+
+            self.path_pub = publisher(rospy, "~plan", Path, queue_size=1)
+        rospy.on_shutdown(lambda: self.stop("shutdown"))
+        self._subs = [rospy.Subscriber(names["odometry"], Odometry, self._on_odometry, queue_size=10),
+                      rospy.Subscriber(names["elevation_map"], rospy.AnyMsg, self._on_map, queue_size=1,
+                                       buff_size=2**24),
+                      rospy.Subscriber(names["goal"], PoseStamped, self._on_goal, queue_size=1)]
+
+    # -- callbacks: store only -----------------------------------------------------------
+    def _on_odometry(self, msg):
+        from taljax.ros1.messages import pose_from_odometry
+
+        self.stats["odometry"] += 1
+        self.inputs.odometry(time.monotonic(), msg.header.stamp.to_sec(), pose_from_odometry(msg))
+
+    def _on_map(self, msg):
+        from taljax.ros1.messages import MessageError, decode_grid_map
+
+        t = time.monotonic()
+        self.stats["maps"] += 1
+        header = getattr(msg, "_connection_header", None) or {}
+        try:
+            emap = decode_grid_map(msg._buff, header.get("type", "?"), header.get("message_definition", ""),
+                                   self.cfg.layer, self.names["elevation_map"])
+        except MessageError as e:
+            self.inputs.elevation_map(t, None, str(e))
+            return
+        self.inputs.elevation_map(t, emap)
+
+    def _on_goal(self, msg):
+        p = msg.pose.position
+        self.rospy.loginfo(f"new goal ({p.x:.2f}, {p.y:.2f}) in {msg.header.frame_id or 'the odometry frame'}")
+        self.inputs.goal((p.x, p.y))
+
+    # -- the loop's side ---------------------------------------------------------------------
+    def _publish(self, u) -> bool:
+        with self._lock:
+            if self._stopped:
+                return False
+            self.pub.publish(_twist(u))
+        now = time.monotonic()
+        s = self.stats
+        s["commands"] += 1
+        s["zero_commands"] += int(u[0] == 0.0 and u[1] == 0.0)
+        s["first_command"] = s["first_command"] or now
+        s["last_command"] = now
+        return True
+
+    def stop(self, why: str) -> None:
+        """Publish the final zero command (once) and publish nothing after it."""
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+            try:
+                self.pub.publish(_twist((0.0, 0.0)))
+            except Exception:   # connections already gone: nothing more to do
+                return
+        self.rospy.loginfo(f"stopped ({why}): zero command published")
+
+    def _plan(self, snap) -> tuple[np.ndarray | None, str | None]:
+        """One plan on ``snap`` -> (control [2], None) or (None, why not)."""
+        from taljax.planners import NavObservation
+
+        emap = snap.emap
+        if abs(emap.resolution - self.resolution) > RESOLUTION_TOLERANCE * self.resolution:
+            return None, (f"map resolution {emap.resolution:g} m is not the model's {self.resolution:g} m "
+                          "(resample the map upstream)")
+        goal = snap.goal
+        if self._planned_goal is None or not np.array_equal(goal, self._planned_goal):
+            self.planner.reset(goal, self.cfg.seed)
+            self._planned_goal, self._at_goal = goal, False
+        if math.hypot(snap.pose[0] - goal[0], snap.pose[1] - goal[1]) <= self.cfg.goal_tolerance:
+            if not self._at_goal:
+                self.rospy.loginfo(f"goal ({goal[0]:.2f}, {goal[1]:.2f}) reached: holding a zero command")
+            self._at_goal = True
+        if self._at_goal:
+            return np.zeros(2), None
+        try:
+            c0 = time.perf_counter()
+            u = np.asarray(self.planner.act(NavObservation(emap.time, snap.pose, snap.prev_delta, emap, goal)), float)
+            self.stats["plan_s"].append(time.perf_counter() - c0)
+        except Exception as e:  # any planner failure stops the robot, with the reason
+            return None, f"planner error: {type(e).__name__}: {' '.join(str(e).split())[:200]}"
+        if u.shape != (2,) or not np.all(np.isfinite(u)):
+            return None, f"planner returned a bad command {u.tolist()}"
+        return np.clip(u, -1.0, 1.0), None
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        snap = self.inputs.snapshot()
+        reason = state.check(now, snap, self.cfg.safety, self.names)
+        u = None
+        if reason is None:
+            u, reason = self._plan(snap)
+        planned = reason is None and not self._at_goal
+        if reason is not None:
+            u = np.zeros(2)
+        if not self._publish(u):
+            return
+        s = self.stats
+        s["ticks"] += 1
+        if planned:
+            t_pub = time.monotonic()
+            s["plans"] += 1
+            s["first_plan"] = s["first_plan"] or t_pub
+            s["last_plan"] = t_pub
+            if snap.emap.time != self._last_map_stamp:   # first command made from this map
+                self._last_map_stamp = snap.emap.time
+                s["map_to_command_s"].append(time.time() - snap.emap.time)
+                s["receipt_to_command_s"].append(t_pub - snap.map_t)
+            self._publish_plan()
+        log = self.reasons.update(now, reason)
+        if log is not None:
+            (self.rospy.logwarn if log[0] == "warn" else self.rospy.loginfo)(log[1])
+
+    def _publish_plan(self):
+        info = getattr(self.planner, "last_plan", None)
+        if self.path_pub is None or not hasattr(info, "chosen"):
+            return
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Path
+
+        from taljax import geometry
+
+        msg = Path()
+        msg.header.stamp, msg.header.frame_id = self.rospy.Time.now(), "odom"
+        for p in np.asarray(info.chosen, float):
+            ps = PoseStamped()
+            ps.header = msg.header
+            ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = p[:3]
+            w, x, y, z = geometry.quat_from_euler(*p[3:6])
+            ps.pose.orientation.w, ps.pose.orientation.x, ps.pose.orientation.y, ps.pose.orientation.z = w, x, y, z
+            msg.poses.append(ps)
+        self.path_pub.publish(msg)
+
+    def report(self) -> dict[str, Any]:
+        """The run's numbers: counts, rates (Hz), plan time and map-to-command latency (s)."""
+        s = self.stats
+
+        def rate(n, a, b):
+            return (n - 1) / (b - a) if n > 1 and b > a else None
+
+        return {"planner": self.cfg.planner, "topics": {k: self.names[k] for k in ("odometry", "elevation_map",
+                                                                                   "command", "goal")},
+                "rate_hz": self.names["rate_hz"], "ticks": s["ticks"], "plans": s["plans"],
+                "commands": s["commands"], "zero_commands": s["zero_commands"], "overruns": s["overruns"],
+                "maps_received": s["maps"], "odometry_received": s["odometry"],
+                "planning_hz": rate(s["plans"], s["first_plan"], s["last_plan"]),
+                "command_hz": rate(s["commands"], s["first_command"], s["last_command"]),
+                "plan_s": state.summary(s["plan_s"]), "map_to_command_s": state.summary(s["map_to_command_s"]),
+                "receipt_to_command_s": state.summary(s["receipt_to_command_s"]),
+                "stopped_ticks": dict(self.reasons.counts)}
+
+
+def _twist(u):
+    from taljax.ros1.messages import twist
+
+    return twist(float(u[0]), float(u[1]))
+
+
+def run(cfg: DriveConfig, argv=None, duration_s: float | None = None, on_ready=None) -> dict[str, Any]:
+    """Run the node until ROS shuts it down, an interrupt, or ``duration_s``; returns
+    :meth:`DriveNode.report`. Raises :class:`RosError` (no master, bad parameters)."""
+    from taljax.ros1 import import_rospy
+    from taljax.ros1._node import check_master
+
+    cfg.validate()
+    rospy = import_rospy()
+    check_master()                      # before minutes of compiling, not after
+    planner, resolution = build_planner(cfg)
+    init_node(rospy, cfg.node_name, argv)
+    node = DriveNode(rospy, cfg, planner, resolution, _resolved(cfg, rospy))
+    period = 1.0 / node.names["rate_hz"]
+    rospy.loginfo(f"{cfg.planner} planning at {node.names['rate_hz']:g} Hz: {node.names['elevation_map']} + "
+                  f"{node.names['odometry']} -> {node.names['command']}")
+    if on_ready is not None:
+        on_ready(node)
+    t_end = None if duration_s is None else time.monotonic() + duration_s
+    next_t = time.monotonic()
+    try:
+        while not rospy.is_shutdown() and (t_end is None or time.monotonic() < t_end):
+            node.tick()
+            next_t += period
+            wait = next_t - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            else:                       # a tick longer than the period: start the next at once, not in a burst
+                node.stats["overruns"] += 1
+                next_t = time.monotonic()
+    finally:
+        node.stop("interrupted" if not rospy.is_shutdown() else "shutdown")
+        rospy.signal_shutdown("taljax ros1 drive stopped")
+    return node.report()
