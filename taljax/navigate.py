@@ -269,9 +269,14 @@ def judge(sim: Simulator, monitor: Monitor, t: float, p: np.ndarray, goal: np.nd
 
 
 def trial_record(seed: int, outcome: str, reason: str, times, poses, start, goal, *, plans: int,
-                 compute_ms_median: float, planning_hz: float, control_hz: float) -> dict[str, Any]:
+                 compute_ms_median: float | None, planning_hz: float | None,
+                 control_hz: float | None) -> dict[str, Any]:
     """One trial's record (the format of ``taljax navigate --json``'s ``trials``): ``times``
-    [T] s and ``poses`` [T, 6] at the control ticks, start (x, y, yaw), goal (x, y)."""
+    [T] s and ``poses`` [T, 6] at the control ticks, start (x, y, yaw), goal (x, y). A rate
+    or time the caller did not measure is None (``taljax ros1 sim`` plans nothing itself)."""
+    def num(v):
+        return None if v is None else float(v)
+
     P = np.asarray(poses)
     goal = np.asarray(goal, float)
     seg = np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1)
@@ -279,8 +284,8 @@ def trial_record(seed: int, outcome: str, reason: str, times, poses, start, goal
     return {"seed": int(seed), "outcome": outcome, "reason": reason, "time_s": float(times[-1]),
             "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, :2] - goal))),
             "roll_mean": float(roll.mean()), "roll_max": float(roll.max()), "pitch_mean": float(pitch.mean()),
-            "pitch_max": float(pitch.max()), "plans": int(plans), "compute_ms_median": float(compute_ms_median),
-            "planning_hz": float(planning_hz), "control_hz": float(control_hz),
+            "pitch_max": float(pitch.max()), "plans": int(plans), "compute_ms_median": num(compute_ms_median),
+            "planning_hz": num(planning_hz), "control_hz": num(control_hz),
             "start": np.asarray(start, float).tolist(), "goal": goal.tolist(), "path": P[:, :3].round(4).tolist()}
 
 

@@ -1,8 +1,8 @@
 """``taljax`` command line: a thin layer over the library (no logic lives only here).
 
 One module per command group (:mod:`.data`: simulate, bag, dataset; :mod:`.models`: train,
-model; :mod:`.drive`: navigate, demo, view); each adds its parsers, with ``func`` the handler,
-and says what an interrupt leaves behind.
+model; :mod:`.drive`: navigate, demo, view; :mod:`.ros1`: ros1 drive, ros1 sim); each adds
+its parsers, with ``func`` the handler, and says what an interrupt leaves behind.
 
 Exit codes: 0 success, 1 runtime failure, 2 bad input (one line on stderr saying why),
 130 interrupted.
@@ -16,7 +16,7 @@ import sys
 
 from taljax.cli import _common as c
 
-_GROUPS = ("data", "models", "drive")
+_GROUPS = ("data", "models", "drive", "ros1")
 
 
 def _group(name: str):

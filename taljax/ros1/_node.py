@@ -18,16 +18,21 @@ def master_uri() -> str:
     return os.environ.get("ROS_MASTER_URI", "http://localhost:11311")
 
 
-def check_master(timeout: float = MASTER_TIMEOUT_S) -> None:
-    """Raise :class:`RosError` unless the master at ``ROS_MASTER_URI`` answers within ``timeout`` s."""
+def check_master(timeout: float = MASTER_TIMEOUT_S, uri: str | None = None) -> None:
+    """Raise :class:`RosError` unless the master at ``uri`` (default ``ROS_MASTER_URI``)
+    answers within ``timeout`` s."""
+    from taljax.ros1 import import_rospy
+
+    import_rospy()
     import rosgraph
 
+    uri = uri or master_uri()
     old = socket.getdefaulttimeout()
     socket.setdefaulttimeout(timeout)
     try:
-        rosgraph.Master("/taljax_check").getPid()
+        rosgraph.Master("/taljax_check", master_uri=uri).getPid()
     except Exception as e:  # refused, unresolvable, timed out, not a master: all the same to the user
-        raise RosError(f"ROS master at {master_uri()} is not reachable ({type(e).__name__}: {e}); "
+        raise RosError(f"ROS master at {uri} is not reachable ({type(e).__name__}: {e}); "
                        "start roscore or set ROS_MASTER_URI") from None
     finally:
         socket.setdefaulttimeout(old)
@@ -48,3 +53,57 @@ def publisher(rospy, topic: str, data_class, queue_size: int | None, latch: bool
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SyntaxWarning)
         return rospy.Publisher(topic, data_class, queue_size=queue_size, latch=latch)
+
+
+def free_port() -> int:
+    """A TCP port free on loopback now (for a private roscore)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Roscore:
+    """A private ``roscore -p PORT`` (tests, benchmarks): ``env`` points ROS at it (and its
+    logs at ``home``); :meth:`close` ends it. Raises :class:`RosError` if it does not come up."""
+
+    def __init__(self, home: str, port: int | None = None, timeout: float = 30.0):
+        import subprocess
+        import time
+
+        self.port = port or free_port()
+        self.uri = f"http://127.0.0.1:{self.port}"
+        self.env = dict(os.environ, ROS_MASTER_URI=self.uri, ROS_HOME=home, ROS_IP="127.0.0.1")
+        self._log = open(os.path.join(home, "roscore.log"), "wb") if os.path.isdir(home) else subprocess.DEVNULL
+        # Its own process group: ending it ends rosmaster and rosout with it.
+        self.proc = subprocess.Popen(["roscore", "-p", str(self.port)], env=self.env, stdout=self._log,
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+        t_end = time.monotonic() + timeout
+        while True:
+            try:
+                check_master(1.0, self.uri)
+                break
+            except RosError:
+                if self.proc.poll() is not None or time.monotonic() > t_end:
+                    self.close()
+                    raise RosError(f"roscore on port {self.port} did not start") from None
+                time.sleep(0.2)
+
+    def close(self) -> None:
+        import signal
+        import subprocess
+
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGINT)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        if self._log is not subprocess.DEVNULL:
+            self._log.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

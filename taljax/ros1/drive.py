@@ -322,8 +322,12 @@ def run(cfg: DriveConfig, argv=None, duration_s: float | None = None, on_ready=N
         on_ready(node)
     t_end = None if duration_s is None else time.monotonic() + duration_s
     next_t = time.monotonic()
+    ended = "duration"
     try:
-        while not rospy.is_shutdown() and (t_end is None or time.monotonic() < t_end):
+        while t_end is None or time.monotonic() < t_end:
+            if rospy.is_shutdown():
+                ended = "ROS shutdown (e.g. rosnode kill)"
+                break
             node.tick()
             next_t += period
             wait = next_t - time.monotonic()
@@ -332,7 +336,14 @@ def run(cfg: DriveConfig, argv=None, duration_s: float | None = None, on_ready=N
             else:                       # a tick longer than the period: start the next at once, not in a burst
                 node.stats["overruns"] += 1
                 next_t = time.monotonic()
+    except KeyboardInterrupt:           # Ctrl-C / SIGTERM (taljax._interrupt): the way a node is ended
+        from taljax import _interrupt
+
+        ended = f"interrupted ({_interrupt.received() or 'SIGINT'})"
+        _interrupt.acknowledge()        # the expected end: the report is still written
     finally:
-        node.stop("interrupted" if not rospy.is_shutdown() else "shutdown")
+        node.stop(ended)
         rospy.signal_shutdown("taljax ros1 drive stopped")
-    return node.report()
+    rep = node.report()
+    rep["ended"] = ended
+    return rep

@@ -122,3 +122,23 @@ def grid_map(emap: ElevationMap, stamp, seq: int = 0, layer: str = ELEVATION_LAY
     m.data = [arr]
     m.outer_start_index, m.inner_start_index = start_index
     return m
+
+
+def decode_grid_map(raw: bytes, msgtype: str, definition: str, layer: str = ELEVATION_LAYER,
+                    topic: str = "?") -> ElevationMap:
+    """A ``rospy.AnyMsg``'s bytes, with its connection's type and message definition ->
+    :class:`ElevationMap` of ``layer`` (either GridMap layout: :mod:`taljax.bag.messages`).
+    ``time`` is the header stamp, seconds since 1970. Raises :class:`MessageError` with the
+    reason (another type, a definition that is no GridMap layout, bytes that do not decode,
+    a missing layer)."""
+    from taljax import bag
+
+    if msgtype != GRID_MAP_TYPE:
+        raise MessageError(f"{topic} carries {msgtype}, not {GRID_MAP_TYPE}")
+    if not definition:
+        raise MessageError(f"{topic}: the connection sent no message definition")
+    try:
+        bag.check_grid_map_definition(msgtype, definition, topic)
+        return bag.grid_map_from_message(bag.decode_ros1(raw, msgtype, definition), layer)
+    except bag.BagError as e:
+        raise MessageError(str(e)) from None
