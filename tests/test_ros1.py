@@ -1,0 +1,256 @@
+"""The ROS 1 nodes: the drive node's safety rules (no ROS needed), GridMap messages through
+genpy and the project's decoder, and, through a real roscore, the closed loop with the
+simulator, bad input and shutdown. The ROS tests skip where ROS 1 is not installed and
+are required in CI (TALJAX_REQUIRE_ROS=1, set by .ci/run, which installs Debian's ros-core)."""
+
+import functools
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from taljax.ros1 import state
+from taljax.terrain import ElevationMap
+
+REQUIRE_ROS = os.environ.get("TALJAX_REQUIRE_ROS") == "1"
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Phase transitions: a reason shows from the first tick after the data turned bad, at
+# most one map period (0.2 s) plus the stale limit (0.5 s) plus a tick (0.1 s) later.
+SETTLE_S = 0.9
+
+
+@functools.lru_cache(maxsize=None)
+def _ros_missing():
+    """Why ROS 1 is not usable here (None when it is): checked in a child process, so this
+    process's sys.path stays the virtual environment's."""
+    r = subprocess.run([sys.executable, "-c", "from taljax import ros1; print(ros1.available() or '')"],
+                       capture_output=True, text=True, timeout=120, env=_env())
+    return (r.stdout.strip() or None) if r.returncode == 0 else f"ROS check failed: {r.stderr.strip()[-300:]}"
+
+
+def _env(**kw):
+    return dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), **kw)
+
+
+def needs_ros(f):
+    @functools.wraps(f)
+    def wrapped(*a, **kw):
+        why = _ros_missing()
+        if why is not None:
+            assert not REQUIRE_ROS, f"CI must install ROS 1 (TALJAX_REQUIRE_ROS=1): {why}"
+            pytest.skip(f"ROS 1 not available: {why}")
+        return f(*a, **kw)
+    return wrapped
+
+
+def _snap(**kw):
+    base = dict(odometry_t=10.0, pose=np.zeros(6), prev_delta=np.zeros(6), map_t=10.0,
+                emap=ElevationMap(np.zeros((4, 4), np.float32), 0.045, (0.0, 0.0)), map_error=None,
+                goal=np.array([2.0, 0.0]))
+    base.update(kw)
+    return state.Snapshot(**base)
+
+
+def test_check_names_every_bad_input_and_passes_good_data():
+    cfg = state.SafetyConfig(odometry_timeout_s=0.5, map_timeout_s=1.5)
+    topics = {"odometry": "/odom", "elevation_map": "/map"}
+    nan_map = ElevationMap(np.full((4, 4), np.nan, np.float32), 0.045, (0.0, 0.0))
+    cases = [
+        (_snap(), 10.2, None),
+        (_snap(odometry_t=None, pose=None, prev_delta=None), 10.2, "no odometry yet on /odom"),
+        (_snap(), 10.51, "odometry on /odom is stale (0.5 s old, limit 0.5 s)"),
+        (_snap(pose=np.array([0, 0, 0, np.nan, 0, 0])), 10.2, "odometry pose is not finite"),
+        (_snap(map_t=None, emap=None), 10.2, "no map yet on /map"),
+        (_snap(emap=None, map_error="unknown definition"), 10.2, "map on /map unusable: unknown definition"),
+        (_snap(odometry_t=11.5), 11.6, "map on /map is stale (1.6 s old, limit 1.5 s)"),
+        (_snap(emap=nan_map), 10.2, "map on /map has no known cell"),
+        (_snap(goal=None), 10.2, "no goal yet"),
+    ]
+    for snap, now, want in cases:
+        got = state.check(now, snap, cfg, topics)
+        assert (got is None) if want is None else got.startswith(want), (want, got)
+
+
+def test_reasons_log_a_new_reason_at_once_the_same_one_per_period_and_the_recovery_once():
+    r = state.Reasons(period=2.0)
+    stale = "odometry on /odom is stale ({:.1f} s old, limit 0.5 s)"
+    log = [(t, r.update(t, stale.format(t - 9.4))) for t in np.round(np.arange(10.0, 14.05, 0.1), 1)]
+    warned = [t for t, entry in log if entry is not None]
+    # A stale age growing each tick is one reason: logged at 10.0, 12.0, 14.0 only.
+    assert np.allclose(warned, [10.0, 12.0, 14.0]) and all(e[0] == "warn" for _, e in log if e)
+    assert r.update(14.1, "no map yet on /map")[1] == "zero command: no map yet on /map"   # a new one: at once
+    assert r.update(14.2, None) == ("info", "recovered, planning again (was: no map yet on /map)")
+    assert r.update(14.3, None) is None
+    assert r.counts == {"odometry on /odom is stale": 41, "no map yet on /map": 1}
+
+
+def test_increment_spans_the_models_step_from_the_odometry_history():
+    # 50 Hz odometry driving along +x at 0.5 m/s with a constant yaw rate.
+    hist = [(t, np.array([0.5 * t, 0.0, 0.0, 0.0, 0.0, 0.2 * t])) for t in np.arange(0, 0.5, 0.02)]
+    d = state.increment(hist, 0.1)
+    a, b = hist[-6][1], hist[-1][1]                              # 0.10 s apart
+    c, s = math.cos(a[5]), math.sin(a[5])
+    want = [c * (b[0] - a[0]) + s * (b[1] - a[1]), -s * (b[0] - a[0]) + c * (b[1] - a[1]), 0, 0, 0, b[5] - a[5]]
+    assert np.allclose(d, want, atol=1e-12)
+    inputs = state.Inputs()
+    for t, p in hist:
+        inputs.odometry(100.0 + t, t, p)
+    inputs.odometry(101.0, 0.0, np.ones(6))                       # time went back: history restarts
+    snap = inputs.snapshot()
+    assert np.array_equal(snap.pose, np.ones(6)) and np.allclose(snap.prev_delta[[0, 1, 2, 5]], 0)
+
+
+@needs_ros
+def test_grid_map_messages_round_trip_in_both_layouts_through_genpy_and_the_decoder():
+    """Simulator side (genpy-generated class, the real package's md5sum) to the drive side
+    (raw bytes decoded with the connection's definition): exact, for an asymmetric map in
+    both layouts with a circular-buffer offset; other types and definitions refused."""
+    code = r"""
+import io, numpy as np
+from taljax.ros1 import import_rospy; rospy = import_rospy()
+from taljax.ros1 import messages as M
+from taljax.terrain import ElevationMap
+assert M.grid_map_class()._md5sum == "95681e052b1f73bf87b7eb984382b401"   # grid_map_msgs/GridMap (ROS 1)
+h = (np.arange(6)[:, None] * 10 + np.arange(5)[None, :]).astype(np.float32); h[1, 3] = np.nan
+e = ElevationMap(h, 0.045, (1.5, -0.3))
+for row_major, start in ((False, (0, 0)), (True, (2, 3)), (False, (4, 1))):
+    b = io.BytesIO(); M.grid_map(e, rospy.Time(12, 5), 3, row_major=row_major, start_index=start).serialize(b)
+    d = M.decode_grid_map(b.getvalue(), "grid_map_msgs/GridMap", M.GRID_MAP_DEFINITION, topic="/map")
+    assert np.array_equal(d.heights, h, equal_nan=True) and d.center == (1.5, -0.3) and d.resolution == 0.045
+    assert abs(d.time - 12.000000005) < 1e-9
+for args in (("std_msgs/String", "string data"), ("grid_map_msgs/GridMap", "float64 resolution\nstring[] layers"),
+             ("grid_map_msgs/GridMap", "")):
+    try:
+        M.decode_grid_map(b.getvalue(), *args, topic="/map"); raise SystemExit("accepted " + args[0])
+    except M.MessageError as err:
+        print(err)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=_env())
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.strip().splitlines()
+    assert lines[0] == "/map carries std_msgs/String, not grid_map_msgs/GridMap"
+    assert "unknown grid_map_msgs" in lines[1] and "/map" in lines[1]
+    assert lines[2] == "/map: the connection sent no message definition"
+
+
+def _taljax(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "taljax", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **kw)
+
+
+@needs_ros
+def test_unreachable_master_is_one_clear_line(tmp_path):
+    from taljax.ros1._node import free_port
+
+    uri = f"http://127.0.0.1:{free_port()}"
+    for cmd in (("ros1", "drive", "--goal", "1", "0"), ("ros1", "sim")):
+        p = _taljax(*cmd, env=_env(ROS_MASTER_URI=uri, ROS_HOME=str(tmp_path)))
+        out, _ = p.communicate(timeout=120)
+        assert p.returncode == 1, out
+        assert out.strip().splitlines() == [f"taljax: error: ROS master at {uri} is not reachable "
+                                            f"(ConnectionRefusedError: [Errno 111] Connection refused); "
+                                            "start roscore or set ROS_MASTER_URI"]
+
+
+def _roscore(tmp_path):
+    from taljax.ros1._node import Roscore
+
+    return Roscore(str(tmp_path))
+
+
+def _stop(p, sig=signal.SIGINT, timeout=60):
+    if p.poll() is None:
+        p.send_signal(sig)
+    out, _ = p.communicate(timeout=timeout)
+    return out
+
+
+@needs_ros
+def test_closed_loop_through_roscore_reaches_the_goal(tmp_path):
+    """``taljax ros1 sim`` on a tricky layout and ``taljax ros1 drive`` with the shipped TAL,
+    through a real roscore: the robot reaches the goal within the time limit, commands
+    came at the node's 10 Hz, and the stats say how fast it planned. A Ctrl-C then stops
+    the node with a final zero command (the simulator has ended: its odometry went stale
+    first, and the node said so)."""
+    sim_json, drive_json = tmp_path / "trial.json", tmp_path / "drive.json"
+    with _roscore(tmp_path) as core:
+        env = _env(**{k: core.env[k] for k in ("ROS_MASTER_URI", "ROS_HOME", "ROS_IP")})
+        sim = _taljax("ros1", "sim", "--seed", "1001", "--time-limit", "30", "--wait", "240", "--json",
+                      str(sim_json), env=env)
+        drive = _taljax("ros1", "drive", "--topics", "sim", "--json", str(drive_json), env=env)
+        try:
+            sim_out, _ = sim.communicate(timeout=300)
+            time.sleep(1.0)                                   # long enough for the odometry to go stale
+            drive_out = _stop(drive)
+        finally:
+            for p in (sim, drive):
+                if p.poll() is None:
+                    p.kill()
+    assert sim.returncode == 0, sim_out[-3000:]
+    assert drive.returncode == 0, drive_out[-3000:]
+    rec, rep = json.loads(sim_json.read_text()), json.loads(drive_json.read_text())
+    assert rec["outcome"] == "success" and rec["time_s"] < 30.0, rec["reason"]
+    assert rec["final_goal_distance_m"] <= 0.3
+    keys = {"seed", "outcome", "reason", "time_s", "path_length_m", "roll_mean", "pitch_max", "plans", "control_hz",
+            "planning_hz", "start", "goal", "path"}
+    assert keys <= set(rec), "not navigate's trial format"
+    # The node commands at its 10 Hz whatever the data (zero or a plan): 10 Hz within the
+    # scheduling jitter of a shared 2-core machine (a 1 s hiccup over 10 s is 9 Hz).
+    assert 8.0 <= rec["ros"]["command_hz"] <= 10.5 and rec["ros"]["commands"] >= 8 * rec["time_s"]
+    assert rep["planning_hz"] is not None and 5.0 <= rep["planning_hz"] <= 10.5, rep
+    assert rep["plans"] >= 5 * rec["time_s"] and rep["map_to_command_s"]["n"] >= 2 * rec["time_s"]
+    assert "odometry on /odom is stale" in rep["stopped_ticks"] and "zero command: odometry on /odom is stale" in drive_out
+    assert rep["ended"] == "interrupted (SIGINT)" and "stopped (interrupted (SIGINT)): zero command published" in drive_out
+
+
+@needs_ros
+def test_bad_input_gives_zero_commands_with_reasons_and_recovers(tmp_path):
+    """A scripted robot (tests/_ros1_robot.py) feeds the node good data, a GridMap of an
+    unknown definition, good data, no odometry, a NaN pose; the node commands zero
+    whenever the data is bad (never the last plan), says why, rate-limited, plans again
+    when data returns, and ``rosnode kill`` ends it with a final zero command."""
+    phase_s = 2.5
+    out_json, drive_json = tmp_path / "robot.json", tmp_path / "drive.json"
+    with _roscore(tmp_path) as core:
+        env = _env(**{k: core.env[k] for k in ("ROS_MASTER_URI", "ROS_HOME", "ROS_IP")})
+        # The rule-based planner: the rules under test are the node's, whatever plans.
+        drive = _taljax("ros1", "drive", "--topics", "sim", "--planner", "rb", "_goal:=[3.0, 0.0]", "--json",
+                        str(drive_json), env=env)
+        robot = subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "_ros1_robot.py"), str(out_json),
+                                  str(phase_s)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            robot_out, _ = robot.communicate(timeout=240)
+            drive_out, _ = drive.communicate(timeout=60)
+        finally:
+            for p in (robot, drive):
+                if p.poll() is None:
+                    p.kill()
+    assert robot.returncode == 0, robot_out[-3000:]
+    assert drive.returncode == 0, drive_out[-3000:]
+    rec, rep = json.loads(out_json.read_text()), json.loads(drive_json.read_text())
+    assert rec["killed"] == ["/taljax_drive"] and rep["ended"] == "ROS shutdown (e.g. rosnode kill)"
+    by_phase = {}
+    starts = {}
+    for t, phase, u, s in rec["commands"]:
+        starts.setdefault(phase, t)
+        if t - starts[phase] > SETTLE_S:                       # past the transition
+            by_phase.setdefault(phase, []).append((u, s))
+    for phase in ("good", "good_again"):                      # the rule-based planner's cruise throttle
+        assert by_phase[phase] and all(u == 0.5 for u, _ in by_phase[phase]), phase
+    for phase in ("unknown_map", "odometry_stopped", "nan_pose"):
+        assert by_phase[phase] and all(u == 0.0 and s == 0.0 for u, s in by_phase[phase]), phase
+    killed = [c for c in rec["commands"] if c[1] == "killed"]
+    assert killed and killed[-1][2:] == [0.0, 0.0]            # the last word is a zero command
+    for reason in ("map on /elevation_map unusable: /elevation_map: unknown grid_map_msgs/msg/GridMap definition",
+                   "odometry on /odom is stale", "odometry pose is not finite"):
+        assert f"zero command: {reason}" in drive_out, reason
+    # Rate-limited: one line per reason per 2 s period (plus the first) in a 2.5 s phase.
+    assert drive_out.count("zero command: map on /elevation_map unusable") <= math.ceil(phase_s / 2.0) + 1
+    assert drive_out.count("recovered, planning again") >= 2
+    assert rep["stopped_ticks"]["odometry pose is not finite"] >= 10
