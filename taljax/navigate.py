@@ -170,20 +170,8 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
 
     cfg.validate()
     start, goal = start_and_goal(ter, goal)
-    sim = Simulator(ter)
-    sim.reset(start[0], start[1], start[2])
-    mapper = ElevationMapper(ter, cfg.map, np.random.default_rng([seed, 17]))
-    monitor = Monitor(cfg.monitor)
-    state = sim.state()
-    pose = state.pose.copy()
+    sim, mapper, monitor, pose, emap = _start_trial(planner, ter, seed, cfg, start, goal)
     t0 = sim.time
-    emap = mapper.observe(pose, 0.0)
-    obs = NavObservation(0.0, pose, geometry.heading_delta(pose, pose), emap, goal)
-    # Compile and warm up outside the clock: compile time is not planning time.
-    planner.reset(goal, seed)
-    planner.act(obs)
-    planner.reset(goal, seed)
-    monitor.reset(0.0)
     map_period = 1.0 / cfg.map.rate_hz
     clock = {"next_tick": TICK, "next_map": map_period, "emap": emap, "outcome": None, "reason": ""}
     poses, times, compute, plans = [pose.copy()], [0.0], [], []
@@ -237,15 +225,37 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         wait = clock["next_tick"] - (sim.time - t0)
         if delay < TICK and wait > eps:
             advance(wait)
-    med = statistics.median(compute) if compute else float("nan")
-    eff = cfg.compute_scale * med if cfg.mode == "realtime" else med
     rec = trial_record(seed, clock["outcome"], clock["reason"], times, poses, start, goal,
-                       plans=len(compute), compute_ms_median=med * 1e3, planning_hz=float(1.0 / max(eff, 1e-9)),
-                       control_hz=(float(min(1.0 / TICK, 1.0 / max(eff, 1e-9))) if cfg.mode == "realtime"
-                                   else 1.0 / TICK))
+                       **_compute_rates(compute, cfg))
     if cfg.record_plans:
         rec["plans_xyz"] = [p.round(4).tolist() for p in plans]
     return rec
+
+
+def _compute_rates(compute: list[float], cfg: TrialConfig) -> dict[str, Any]:
+    """Plans, median compute time and the planning / control rates of a trial's plan times (s)."""
+    med = statistics.median(compute) if compute else float("nan")
+    eff = cfg.compute_scale * med if cfg.mode == "realtime" else med
+    return {"plans": len(compute), "compute_ms_median": med * 1e3, "planning_hz": float(1.0 / max(eff, 1e-9)),
+            "control_hz": (float(min(1.0 / TICK, 1.0 / max(eff, 1e-9))) if cfg.mode == "realtime" else 1.0 / TICK)}
+
+
+def _start_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig, start, goal):
+    """The robot placed at ``start``, the mapper's first map, the planner compiled and
+    warmed up outside the clock (compile time is not planning time), the monitor reset."""
+    from taljax.planners import NavObservation
+
+    sim = Simulator(ter)
+    sim.reset(start[0], start[1], start[2])
+    mapper = ElevationMapper(ter, cfg.map, np.random.default_rng([seed, 17]))
+    monitor = Monitor(cfg.monitor)
+    pose = sim.state().pose.copy()
+    emap = mapper.observe(pose, 0.0)
+    planner.reset(goal, seed)
+    planner.act(NavObservation(0.0, pose, geometry.heading_delta(pose, pose), emap, goal))
+    planner.reset(goal, seed)
+    monitor.reset(0.0)
+    return sim, mapper, monitor, pose, emap
 
 
 def judge(sim: Simulator, monitor: Monitor, t: float, p: np.ndarray, goal: np.ndarray,
