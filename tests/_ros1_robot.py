@@ -79,6 +79,8 @@ def main(out: str, phase_s: float) -> None:
 
     killed = rosnode.kill_nodes(["/taljax_drive"])
     time.sleep(1.5)
+    if rospy.has_param("/taljax_drive/goal"):      # set by the node's _goal:= (the master outlives it)
+        rospy.delete_param("/taljax_drive/goal")
     with lock:
         rec = {"killed": killed[0], "commands": [(t - t0, p, u, s) for t, p, u, s in got]}
     with open(out, "w") as f:

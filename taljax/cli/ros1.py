@@ -80,7 +80,21 @@ def _write(path, obj):
         json.dump(obj, f, indent=1)
 
 
+def _master_missing() -> str | None:
+    """Why no node can start (rospy missing, master unreachable), before JAX or MuJoCo load."""
+    from taljax.ros1 import RosUnavailable
+    from taljax.ros1._node import RosError, check_master
+
+    try:
+        check_master()
+    except (RosUnavailable, RosError) as e:
+        return str(e)
+    return None
+
+
 def _drive(args) -> int:
+    if (why := _master_missing()) is not None:
+        return c.fail(why, 1)
     from taljax import checkpoint
     from taljax._fs import check_output_file
     from taljax.ros1 import RosUnavailable, drive, state
@@ -115,6 +129,8 @@ def _drive(args) -> int:
 
 
 def _sim(args) -> int:
+    if (why := _master_missing()) is not None:
+        return c.fail(why, 1)
     from taljax import navigate
     from taljax._fs import check_output_file
     from taljax.ros1 import RosUnavailable, sim
