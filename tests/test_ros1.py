@@ -111,7 +111,8 @@ def test_increment_spans_the_models_step_from_the_odometry_history():
 def test_grid_map_messages_round_trip_in_both_layouts_through_genpy_and_the_decoder():
     """Simulator side (genpy-generated class, the real package's md5sum) to the drive side
     (raw bytes decoded with the connection's definition): exact, for an asymmetric map in
-    both layouts with a circular-buffer offset; other types and definitions refused."""
+    both layouts with a circular-buffer offset; other types and definitions refused. The
+    plan's Path and the best rollouts' markers carry the poses given, best first."""
     code = r"""
 import io, numpy as np
 from taljax.ros1 import import_rospy; rospy = import_rospy()
@@ -125,6 +126,15 @@ for row_major, start in ((False, (0, 0)), (True, (2, 3)), (False, (4, 1))):
     d = M.decode_grid_map(b.getvalue(), "grid_map_msgs/GridMap", M.GRID_MAP_DEFINITION, topic="/map")
     assert np.array_equal(d.heights, h, equal_nan=True) and d.center == (1.5, -0.3) and d.resolution == 0.045
     assert abs(d.time - 12.000000005) < 1e-9
+poses = np.array([[0.1 * i, 0.0, 0.05, 0.0, 0.0, 0.3] for i in range(4)])
+pm = M.path(poses, rospy.Time(1, 0))
+q = pm.poses[2].pose.orientation
+assert len(pm.poses) == 4 and pm.poses[3].pose.position.x == poses[3, 0] and abs(q.z - np.sin(0.15)) < 1e-12
+roll = np.random.default_rng(0).normal(size=(30, 5, 6)); w = np.random.default_rng(1).random(30)
+ma = M.rollout_markers(roll, w, rospy.Time(1, 0), n=10)
+order = np.argsort(-w)[:10]
+assert [m.id for m in ma.markers] == list(range(10)) and ma.markers[0].color.a == 1.0
+assert all(m.points[4].x == roll[k, 4, 0] and m.points[4].z == roll[k, 4, 2] for m, k in zip(ma.markers, order))
 for args in (("std_msgs/String", "string data"), ("grid_map_msgs/GridMap", "float64 resolution\nstring[] layers"),
              ("grid_map_msgs/GridMap", "")):
     try:
@@ -193,7 +203,7 @@ def test_closed_loop_through_roscore_reaches_the_goal(tmp_path, core):
     env = _core_env(core)
     sim = _taljax("ros1", "sim", "--seed", "1001", "--time-limit", "30", "--wait", "240", "--json",
                   str(sim_json), env=env)
-    drive = _taljax("ros1", "drive", "--topics", "sim", "--json", str(drive_json), env=env)
+    drive = _taljax("ros1", "drive", "--topics", "sim", "--publish-plan", "--json", str(drive_json), env=env)
     try:
         sim_out, _ = sim.communicate(timeout=300)
         time.sleep(1.0)                                   # long enough for the odometry to go stale

@@ -44,7 +44,8 @@ def add_parsers(sub) -> None:
     d.add_argument("--layer", default="elevation", help="grid map layer to plan on (default: elevation)")
     d.add_argument("--odom-timeout", type=c.positive, default=0.5, help="odometry older than this is stale, s (default: 0.5)")
     d.add_argument("--map-timeout", type=c.positive, default=1.5, help="a map older than this is stale, s (default: 1.5)")
-    d.add_argument("--publish-plan", action="store_true", help="publish the chosen plan as nav_msgs/Path on ~plan")
+    d.add_argument("--publish-plan", action="store_true", help="publish the chosen plan (nav_msgs/Path, ~plan) and the 10 best "
+                                                                 "rollouts (visualization_msgs/MarkerArray, ~rollouts)")
     d.add_argument("--seed", type=c.seed, default=0, help="MPPI noise seed (default: 0)")
     d.add_argument("--duration", type=c.seconds, default=None, help="stop after this many seconds")
     d.add_argument("--json", help="write the run's numbers (rates, plan time, latency, stops) to this file at the end")

@@ -24,8 +24,10 @@ values override both.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
+import threading
 import time
 from typing import Any
 
@@ -37,6 +39,7 @@ from taljax.ros1._node import RosError, init_node, publisher
 TOPIC_SETS = ("real", "sim")
 GOAL_TOPIC = "/move_base_simple/goal"        # RViz's "2D Nav Goal"
 RESOLUTION_TOLERANCE = 0.01                  # relative: maps within 1% of the model's cell size are planned on
+KEEP_TIMES = 36_000                          # plan and latency times kept for the report: the last hour at 10 Hz
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +61,7 @@ class DriveConfig:
     goal_tolerance: float = 0.3             # m: within it the node stops (zero commands)
     layer: str = "elevation"
     seed: int = 0
-    publish_plan: bool = False              # nav_msgs/Path of the chosen plan on ~plan
+    publish_plan: bool = False              # the chosen plan (~plan, nav_msgs/Path), best rollouts (~rollouts)
     safety: state.SafetyConfig = state.SafetyConfig()
     node_name: str = "taljax_drive"
 
@@ -100,14 +103,12 @@ def _resolved(cfg: DriveConfig, rospy) -> dict[str, Any]:
 def build_planner(cfg: DriveConfig):
     """The planner, compiled: one plan on a flat map of the model's size before any data
     arrives, so the first real tick is not a multi-second compile."""
-    import dataclasses as dc
-
     from taljax import planners
     from taljax.sim.perception import MapConfig
     from taljax.terrain import ElevationMap
 
     p = planners.make(cfg.planner, cfg.checkpoint,
-                      dc.replace(planners.NAV_MPPI, samples=cfg.samples, horizon=cfg.horizon))
+                      dataclasses.replace(planners.NAV_MPPI, samples=cfg.samples, horizon=cfg.horizon))
     mc = getattr(getattr(p, "model", None), "config", None)
     cells = getattr(mc, "map_cells", MapConfig().cells)
     res = getattr(mc, "map_length", MapConfig().length) / cells
@@ -133,17 +134,19 @@ class DriveNode:
         self._stopped = False
         self._last_map_stamp = None
         self.stats = {"ticks": 0, "plans": 0, "commands": 0, "zero_commands": 0, "overruns": 0,
-                      "plan_s": [], "map_to_command_s": [], "receipt_to_command_s": [], "first_command": None,
-                      "last_command": None, "first_plan": None, "last_plan": None, "maps": 0, "odometry": 0}
-        import threading
-
+                      "first_command": None, "last_command": None, "first_plan": None, "last_plan": None,
+                      "maps": 0, "odometry": 0,
+                      **{k: collections.deque(maxlen=KEEP_TIMES) for k in ("plan_s", "map_to_command_s",
+                                                                           "receipt_to_command_s")}}
         self._lock = threading.Lock()
         self.pub = publisher(rospy, names["command"], Twist, queue_size=None)
-        self.path_pub = None
+        self.path_pub = self.rollouts_pub = None
         if cfg.publish_plan:
             from nav_msgs.msg import Path
+            from visualization_msgs.msg import MarkerArray
 
             self.path_pub = publisher(rospy, "~plan", Path, queue_size=1)
+            self.rollouts_pub = publisher(rospy, "~rollouts", MarkerArray, queue_size=1)
         rospy.on_shutdown(lambda: self.stop("shutdown"))
         self._subs = [rospy.Subscriber(names["odometry"], Odometry, self._on_odometry, queue_size=10),
                       rospy.Subscriber(names["elevation_map"], rospy.AnyMsg, self._on_map, queue_size=1,
@@ -262,21 +265,11 @@ class DriveNode:
         info = getattr(self.planner, "last_plan", None)
         if self.path_pub is None or not hasattr(info, "chosen"):
             return
-        from geometry_msgs.msg import PoseStamped
-        from nav_msgs.msg import Path
+        from taljax.ros1.messages import path, rollout_markers
 
-        from taljax import geometry
-
-        msg = Path()
-        msg.header.stamp, msg.header.frame_id = self.rospy.Time.now(), "odom"
-        for p in np.asarray(info.chosen, float):
-            ps = PoseStamped()
-            ps.header = msg.header
-            ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = p[:3]
-            w, x, y, z = geometry.quat_from_euler(*p[3:6])
-            ps.pose.orientation.w, ps.pose.orientation.x, ps.pose.orientation.y, ps.pose.orientation.z = w, x, y, z
-            msg.poses.append(ps)
-        self.path_pub.publish(msg)
+        stamp = self.rospy.Time.now()
+        self.path_pub.publish(path(np.asarray(info.chosen), stamp))
+        self.rollouts_pub.publish(rollout_markers(np.asarray(info.rollouts), np.asarray(info.weights), stamp))
 
     def report(self) -> dict[str, Any]:
         """The run's numbers: counts, rates (Hz), plan time and map-to-command latency (s)."""

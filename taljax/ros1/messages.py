@@ -142,3 +142,43 @@ def decode_grid_map(raw: bytes, msgtype: str, definition: str, layer: str = ELEV
         return bag.grid_map_from_message(bag.decode_ros1(raw, msgtype, definition), layer)
     except bag.BagError as e:
         raise MessageError(str(e)) from None
+
+
+def path(poses: np.ndarray, stamp, frame_id: str = "odom"):
+    """A ``nav_msgs/Path`` through ``poses`` ``[H, 6]`` (a plan's trajectory)."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path
+
+    msg = Path()
+    msg.header.stamp, msg.header.frame_id = stamp, frame_id
+    for p in np.asarray(poses, float):
+        ps = PoseStamped()
+        ps.header = msg.header
+        ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = (float(v) for v in p[:3])
+        o = ps.pose.orientation
+        o.w, o.x, o.y, o.z = (float(v) for v in geometry.quat_from_euler(*p[3:6]))
+        msg.poses.append(ps)
+    return msg
+
+
+def rollout_markers(rollouts: np.ndarray, weights: np.ndarray, stamp, frame_id: str = "odom", n: int = 10):
+    """A ``visualization_msgs/MarkerArray`` of the ``n`` highest-weight rollouts
+    ``[K, H, 6]`` as line strips (ids 0..n-1 in weight order, best first; opacity by weight
+    relative to the best)."""
+    from geometry_msgs.msg import Point
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    w = np.nan_to_num(np.asarray(weights, float), nan=0.0)
+    best = np.argsort(-w, kind="stable")[:n]
+    top = max(float(w[best[0]]), 1e-12) if best.size else 1.0
+    out = MarkerArray()
+    for rank, k in enumerate(best):
+        m = Marker()
+        m.header.stamp, m.header.frame_id = stamp, frame_id
+        m.ns, m.id, m.type, m.action = "taljax_rollouts", rank, Marker.LINE_STRIP, Marker.ADD
+        m.pose.orientation.w, m.scale.x = 1.0, 0.01
+        m.color.r, m.color.g, m.color.b = 0.1, 0.6, 1.0
+        m.color.a = float(0.2 + 0.8 * w[k] / top)
+        m.points = [Point(float(x), float(y), float(z)) for x, y, z in np.asarray(rollouts[k], float)[:, :3]]
+        out.markers.append(m)
+    return out

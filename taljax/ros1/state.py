@@ -159,10 +159,10 @@ def kind(reason: str) -> str:
     return reason.split(" (")[0]
 
 
-def summary(values: list[float]) -> dict[str, Any]:
+def summary(values) -> dict[str, Any]:
     """Median, 90th percentile and maximum of ``values`` (None when empty)."""
-    if not values:
+    if not len(values):
         return {"n": 0, "median": None, "p90": None, "max": None}
-    a = np.asarray(values, float)
+    a = np.asarray(list(values), float)
     return {"n": int(a.size), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
             "max": float(a.max())}
