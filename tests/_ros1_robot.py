@@ -1,6 +1,6 @@
 """A scripted ROS 1 robot for the drive node's bad-input test (run as a script, against the
 master in ROS_MASTER_URI): it publishes odometry and maps on the simulator's topics in
-phases (good data, a map of an unknown GridMap definition, good again, odometry stopped,
+phases (odometry but no map yet, good data, a map of an unknown GridMap definition, good again, odometry stopped,
 a NaN pose), records every /cmd_vel it receives with the phase it came in, then shuts the
 drive node down as ``rosnode kill`` does and records what comes after.
 
@@ -28,7 +28,7 @@ from taljax.terrain import ElevationMap  # noqa: E402
 # A GridMap whose fields are neither layout's (no info, resolution at the top): the node
 # must refuse it by its definition, whatever its md5sum.
 UNKNOWN_DEFINITION = "float64 resolution\nstring[] layers\nfloat32[] data\n"
-PHASES = ("good", "unknown_map", "good_again", "odometry_stopped", "nan_pose")
+PHASES = ("no_map", "good", "unknown_map", "good_again", "odometry_stopped", "nan_pose")
 
 
 def main(out: str, phase_s: float) -> None:
@@ -66,7 +66,7 @@ def main(out: str, phase_s: float) -> None:
             pose = np.full(6, np.nan) if name == "nan_pose" else np.zeros(6)
             if name != "odometry_stopped":
                 odom_pub.publish(M.odometry(rospy.Time.now(), pose, quat, np.zeros(3), np.zeros(3)))
-            if k % 10 == 0:
+            if k % 10 == 0 and name != "no_map":
                 if name == "unknown_map":
                     bad_pub.publish(bad_cls(resolution=0.045, layers=["elevation"], data=[0.0] * 16))
                 else:

@@ -232,7 +232,7 @@ def test_closed_loop_through_roscore_reaches_the_goal(tmp_path, core):
 
 @needs_ros
 def test_bad_input_gives_zero_commands_with_reasons_and_recovers(tmp_path, core):
-    """A scripted robot (tests/_ros1_robot.py) feeds the node good data, a GridMap of an
+    """A scripted robot (tests/_ros1_robot.py) feeds the node no map, good data, a GridMap of an
     unknown definition, good data, no odometry, a NaN pose; the node commands zero
     whenever the data is bad (never the last plan), says why, rate-limited, plans again
     when data returns, and ``rosnode kill`` ends it with a final zero command."""
@@ -263,11 +263,11 @@ def test_bad_input_gives_zero_commands_with_reasons_and_recovers(tmp_path, core)
             by_phase.setdefault(phase, []).append((u, s))
     for phase in ("good", "good_again"):                      # the rule-based planner's cruise throttle
         assert by_phase[phase] and all(u == 0.5 for u, _ in by_phase[phase]), phase
-    for phase in ("unknown_map", "odometry_stopped", "nan_pose"):
+    for phase in ("no_map", "unknown_map", "odometry_stopped", "nan_pose"):
         assert by_phase[phase] and all(u == 0.0 and s == 0.0 for u, s in by_phase[phase]), phase
     killed = [c for c in rec["commands"] if c[1] == "killed"]
     assert killed and killed[-1][2:] == [0.0, 0.0]            # the last word is a zero command
-    for reason in ("map on /elevation_map unusable: /elevation_map: unknown grid_map_msgs/msg/GridMap definition",
+    for reason in ("no map yet on /elevation_map", "map on /elevation_map unusable: /elevation_map: unknown grid_map_msgs/msg/GridMap definition",
                    "odometry on /odom is stale", "odometry pose is not finite"):
         assert f"zero command: {reason}" in drive_out, reason
     # Rate-limited: one line per reason per 2 s period (plus the first) in a phase.
