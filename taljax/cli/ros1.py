@@ -71,7 +71,10 @@ def add_parsers(sub) -> None:
     s.set_defaults(func=_sim)
 
 
-INTERRUPTED = {"ros1": "stopped before driving; nothing written"}
+# Only what ends a command with exit 130: a drive node interrupted while it starts (once it
+# runs, Ctrl-C / SIGTERM are its normal end: a final zero command, the report, exit 0).
+INTERRUPTED = {"ros1": lambda a: ("trial stopped; no --json written" if a.ros1_command == "sim"
+                                  else "stopped while starting; nothing published, nothing written")}
 
 
 def _write(path, obj):
