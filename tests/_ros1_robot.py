@@ -1,7 +1,7 @@
 """A scripted ROS 1 robot for the drive node's bad-input test (run as a script, against the
 master in ROS_MASTER_URI): it publishes odometry and maps on the simulator's topics in
-phases (odometry but no map yet, good data, a map of an unknown GridMap definition, good again, odometry stopped,
-a NaN pose), records every /cmd_vel it receives with the phase it came in, then shuts the
+phases (odometry but no map yet, good data, a map of an unknown GridMap definition, good
+again with a finer map, odometry stopped, a NaN pose), records every /cmd_vel it receives with the phase it came in, then shuts the
 drive node down as ``rosnode kill`` does and records what comes after.
 
 Usage: python _ros1_robot.py OUT.json PHASE_SECONDS
@@ -47,6 +47,8 @@ def main(out: str, phase_s: float) -> None:
     heights = np.zeros((64, 64), np.float32)
     heights[:8] = np.nan                                    # unknown cells, filled by the planner
     emap = ElevationMap(heights, 0.045, (0.0, 0.0))
+    # After the bad maps, a finer one (twice the cells, half their size): averaged down.
+    fine = ElevationMap(np.repeat(np.repeat(heights, 2, 0), 2, 1), 0.0225, (0.0, 0.0))
     quat = np.array([1.0, 0.0, 0.0, 0.0])
     t0 = time.monotonic()
     while not got and time.monotonic() - t0 < 120:          # the node is up once it commands
@@ -70,7 +72,7 @@ def main(out: str, phase_s: float) -> None:
                 if name == "unknown_map":
                     bad_pub.publish(bad_cls(resolution=0.045, layers=["elevation"], data=[0.0] * 16))
                 else:
-                    map_pub.publish(M.grid_map(emap, rospy.Time.now(), k))
+                    map_pub.publish(M.grid_map(fine if name == "good_again" else emap, rospy.Time.now(), k))
             k += 1
             time.sleep(0.02)
     with lock:

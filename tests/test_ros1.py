@@ -23,6 +23,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Phase transitions: a reason shows from the first tick after the data turned bad, at
 # most one map period (0.2 s) plus the stale limit (0.5 s) plus a tick (0.1 s) later.
 SETTLE_S = 0.9
+FLOAT32_ATOL = 1e-6  # m: heights of about 1 m averaged in float64, stored as float32 (6e-8 relative)
 MAX_RATE_HZ = 10.5   # the node's 10 Hz; a tick's sleep ending a few ms early is jitter
 
 
@@ -105,6 +106,30 @@ def test_increment_spans_the_models_step_from_the_odometry_history():
     inputs.odometry(101.0, 0.0, np.ones(6))                       # time went back: history restarts
     snap = inputs.snapshot()
     assert np.array_equal(snap.pose, np.ones(6)) and np.allclose(snap.prev_delta[[0, 1, 2, 5]], 0)
+
+
+def test_resample_averages_a_finer_map_onto_the_models_grid():
+    """A 0.007 m map (412 cells: 2.884 m, its cell centres never on a 0.045 m cell's edge)
+    onto 64 x 64 cells of 0.045 m about the same centre, against a direct loop over the
+    target cells: each the mean of the known source cells whose centres lie inside it."""
+    n, r, cells, res, c = 412, 0.007, 64, 0.045, (1.3, -0.4)
+    src = c[0] + (np.arange(n) - (n - 1) / 2) * r, c[1] + (np.arange(n) - (n - 1) / 2) * r
+    h = (0.3 * src[0][:, None] - 0.1 * src[1][None, :] + 0.02 * np.sin(40 * src[0][:, None])).astype(np.float32)
+    h[100:180, 50:90] = np.nan                                  # unknown source cells
+    h[:, :4] = np.nan                                           # edge cells partly unknown
+    out = state.resample(ElevationMap(h, r, c, 7.0, "odom"), res, cells)
+    want = np.full((cells, cells), np.nan)
+    for i in range(cells):
+        lo_x = c[0] - cells * res / 2 + i * res
+        ii = (src[0] >= lo_x) & (src[0] < lo_x + res)
+        for j in range(cells):
+            lo_y = c[1] - cells * res / 2 + j * res
+            block = h[np.ix_(ii, (src[1] >= lo_y) & (src[1] < lo_y + res))]
+            if np.isfinite(block).any():
+                want[i, j] = np.nanmean(block.astype(np.float64))
+    assert out.heights.shape == (cells, cells) and out.resolution == res and out.center == c and out.time == 7.0
+    assert np.array_equal(np.isnan(out.heights), np.isnan(want)) and np.isnan(want).any()
+    assert np.allclose(out.heights, want, atol=FLOAT32_ATOL, equal_nan=True)
 
 
 @needs_ros
@@ -226,8 +251,10 @@ def test_closed_loop_through_roscore_reaches_the_goal(tmp_path, core):
     assert 0 < rec["ros"]["command_hz"] <= MAX_RATE_HZ and 0 < rep["planning_hz"] <= MAX_RATE_HZ, (rec["ros"], rep)
     assert rec["control_hz"] == rec["ros"]["command_hz"] and rec["plans"] == rec["ros"]["commands"]
     assert rep["commands"] >= rec["ros"]["commands"] > 0 and rep["plans"] > 0 and rep["map_to_command_s"]["n"] > 0
-    assert "odometry on /odom is stale" in rep["stopped_ticks"] and "zero command: odometry on /odom is stale" in drive_out
-    assert rep["ended"] == "interrupted (SIGINT)" and "stopped (interrupted (SIGINT)): zero command published" in drive_out
+    assert "odometry on /odom is stale" in rep["stopped_ticks"]
+    assert "zero command: odometry on /odom is stale" in drive_out
+    assert rep["ended"] == "interrupted (SIGINT)"
+    assert "stopped (interrupted (SIGINT)): zero command published" in drive_out
 
 
 @needs_ros
@@ -267,7 +294,8 @@ def test_bad_input_gives_zero_commands_with_reasons_and_recovers(tmp_path, core)
         assert by_phase[phase] and all(u == 0.0 and s == 0.0 for u, s in by_phase[phase]), phase
     killed = [c for c in rec["commands"] if c[1] == "killed"]
     assert killed and killed[-1][2:] == [0.0, 0.0]            # the last word is a zero command
-    for reason in ("no map yet on /elevation_map", "map on /elevation_map unusable: /elevation_map: unknown grid_map_msgs/msg/GridMap definition",
+    for reason in ("no map yet on /elevation_map",
+                   "map on /elevation_map unusable: /elevation_map: unknown grid_map_msgs/msg/GridMap definition",
                    "odometry on /odom is stale", "odometry pose is not finite"):
         assert f"zero command: {reason}" in drive_out, reason
     # Rate-limited: one line per reason per 2 s period (plus the first) in a phase.

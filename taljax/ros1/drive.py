@@ -9,8 +9,9 @@ the models' step) on the latest snapshot and publishes ``geometry_msgs/Twist`` o
 are filled as the planners do (:func:`taljax.planners.filled_map`).
 
 Safety: whenever the inputs are not fit to plan on (:func:`taljax.ros1.state.check`: stale
-or missing odometry or map, a non-finite pose, an undecodable map, no goal, a map of
-another resolution than the model's) or the planner fails, the command is zero and
+or missing odometry or map, a non-finite pose, an undecodable map, no goal, a map
+coarser than the model's: finer ones, like the real robot's, are averaged down to the
+model's grid by :func:`taljax.ros1.state.resample`) or the planner fails, the command is zero and
 ``rospy.logwarn`` says why (a new reason at once, the same one every
 ``SafetyConfig.warn_period_s``); planning resumes, with a log line, when data returns. A
 shutdown (Ctrl-C, SIGTERM, ``rosnode kill``) publishes a final zero command. A plan is
@@ -101,8 +102,9 @@ def _resolved(cfg: DriveConfig, rospy) -> dict[str, Any]:
 
 
 def build_planner(cfg: DriveConfig):
-    """The planner, compiled: one plan on a flat map of the model's size before any data
-    arrives, so the first real tick is not a multi-second compile."""
+    """The planner, compiled (one plan on a flat map of the model's size before any data
+    arrives, so the first real tick is not a multi-second compile), and the model's map
+    cell size (m) and cells a side."""
     from taljax import planners
     from taljax.sim.perception import MapConfig
     from taljax.terrain import ElevationMap
@@ -116,17 +118,18 @@ def build_planner(cfg: DriveConfig):
     emap = ElevationMap(np.zeros((cells, cells), np.float32), res, (0.0, 0.0))
     p.reset(np.array([1.0, 0.0]), cfg.seed)
     p.act(planners.NavObservation(0.0, pose, np.zeros(6), emap, np.array([1.0, 0.0])))
-    return p, res
+    return p, res, cells
 
 
 class DriveNode:
     """The subscribers, the command publisher and one planning tick (:meth:`tick`)."""
 
-    def __init__(self, rospy, cfg: DriveConfig, planner, resolution: float, names: dict[str, Any]):
+    def __init__(self, rospy, cfg: DriveConfig, planner, resolution: float, cells: int, names: dict[str, Any]):
         from geometry_msgs.msg import PoseStamped, Twist
         from nav_msgs.msg import Odometry
 
-        self.rospy, self.cfg, self.planner, self.resolution, self.names = rospy, cfg, planner, resolution, names
+        self.rospy, self.cfg, self.planner, self.names = rospy, cfg, planner, names
+        self.resolution, self.cells = resolution, cells        # the model's map: cell size m, cells a side
         self.inputs = state.Inputs(names["goal_xy"])
         self.reasons = state.Reasons(cfg.safety.warn_period_s)
         self._planned_goal = None
@@ -210,9 +213,12 @@ class DriveNode:
         from taljax.planners import NavObservation
 
         emap = snap.emap
-        if abs(emap.resolution - self.resolution) > RESOLUTION_TOLERANCE * self.resolution:
-            return None, (f"map resolution {emap.resolution:g} m is not the model's {self.resolution:g} m "
-                          "(resample the map upstream)")
+        if emap.resolution > (1 + RESOLUTION_TOLERANCE) * self.resolution:
+            return None, (f"map resolution {emap.resolution:g} m is coarser than the model's {self.resolution:g} m "
+                          "(a finer map is averaged down; a coarser one is not made up)")
+        finer = emap.resolution < (1 - RESOLUTION_TOLERANCE) * self.resolution
+        if finer or emap.heights.shape != (self.cells, self.cells):
+            emap = state.resample(emap, self.resolution, self.cells)      # the model's grid about the same centre
         goal = snap.goal
         if self._planned_goal is None or not np.array_equal(goal, self._planned_goal):
             self.planner.reset(goal, self.cfg.seed)
@@ -305,9 +311,9 @@ def run(cfg: DriveConfig, argv=None, duration_s: float | None = None, on_ready=N
     cfg.validate()
     rospy = import_rospy()
     check_master()                      # before minutes of compiling, not after
-    planner, resolution = build_planner(cfg)
+    planner, resolution, cells = build_planner(cfg)
     init_node(rospy, cfg.node_name, argv)
-    node = DriveNode(rospy, cfg, planner, resolution, _resolved(cfg, rospy))
+    node = DriveNode(rospy, cfg, planner, resolution, cells, _resolved(cfg, rospy))
     period = 1.0 / node.names["rate_hz"]
     rospy.loginfo(f"{cfg.planner} planning at {node.names['rate_hz']:g} Hz: {node.names['elevation_map']} + "
                   f"{node.names['odometry']} -> {node.names['command']}")

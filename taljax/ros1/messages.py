@@ -109,7 +109,8 @@ def grid_map(emap: ElevationMap, stamp, seq: int = 0, layer: str = ELEVATION_LAY
     data, rows, cols = heights_to_grid(emap.heights, row_major=row_major, start_index=start_index)
     m = classes[GRID_MAP_TYPE]()
     m.info.header.seq, m.info.header.stamp, m.info.header.frame_id = seq, stamp, emap.frame_id
-    m.info.resolution, m.info.length_x, m.info.length_y = emap.resolution, rows * emap.resolution, cols * emap.resolution
+    m.info.resolution = emap.resolution
+    m.info.length_x, m.info.length_y = rows * emap.resolution, cols * emap.resolution
     m.info.pose.position.x, m.info.pose.position.y = float(emap.center[0]), float(emap.center[1])
     m.info.pose.orientation.w = 1.0
     m.layers, m.basic_layers = [layer], []

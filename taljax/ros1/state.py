@@ -166,3 +166,23 @@ def summary(values) -> dict[str, Any]:
     a = np.asarray(list(values), float)
     return {"n": int(a.size), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
             "max": float(a.max())}
+
+
+def resample(emap: ElevationMap, resolution: float, cells: int) -> ElevationMap:
+    """``emap`` on ``cells`` x ``cells`` cells of ``resolution`` m about the same centre:
+    each cell the mean of the known source cells whose centres lie in it, NaN where none
+    does. For maps finer than the model's (the real robot's 0.008 m cells into the shipped
+    TAL's 0.045 m); source cells outside the new extent are dropped."""
+    h = np.asarray(emap.heights, np.float32)
+    ox, oy = emap.origin
+    base = (emap.center[0] - cells * resolution / 2, emap.center[1] - cells * resolution / 2)
+    ix = np.floor((ox + np.arange(h.shape[0]) * emap.resolution - base[0]) / resolution).astype(np.int64)
+    iy = np.floor((oy + np.arange(h.shape[1]) * emap.resolution - base[1]) / resolution).astype(np.int64)
+    i, j = np.meshgrid(ix, iy, indexing="ij")
+    use = (i >= 0) & (i < cells) & (j >= 0) & (j < cells) & np.isfinite(h)
+    flat = i[use] * cells + j[use]
+    total = np.bincount(flat, weights=h[use].astype(np.float64), minlength=cells * cells)
+    count = np.bincount(flat, minlength=cells * cells)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(count > 0, total / count, np.nan).reshape(cells, cells).astype(np.float32)
+    return ElevationMap(out, float(resolution), emap.center, emap.time, emap.frame_id)
