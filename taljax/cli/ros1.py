@@ -97,10 +97,6 @@ def _master_missing() -> str | None:
 
 
 def _drive(args) -> int:
-    if (why := _master_missing()) is not None:
-        return c.fail(why, 1)
-    from taljax import checkpoint
-    from taljax._fs import check_output_file
     from taljax.ros1 import RosUnavailable, drive, state
     from taljax.ros1._node import RosError
 
@@ -112,6 +108,15 @@ def _drive(args) -> int:
                             publish_plan=args.publish_plan,
                             safety=state.SafetyConfig(odometry_timeout_s=args.odom_timeout,
                                                       map_timeout_s=args.map_timeout))
+    try:
+        cfg.validate()
+    except ValueError as e:
+        return c.fail(str(e))
+    if (why := _master_missing()) is not None:
+        return c.fail(why, 1)
+    from taljax import checkpoint
+    from taljax._fs import check_output_file
+
     try:
         if args.json:
             check_output_file(args.json, args.overwrite, "--json")
