@@ -34,11 +34,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
-import json
 import math
 import os
+import shutil
 import statistics
+import tempfile
 import time
 from typing import Any, Callable
 
@@ -46,6 +46,8 @@ import numpy as np
 
 from taljax import geometry
 from taljax import terrain as T
+from taljax._fs import atomic_file
+from taljax.journal import TrialJournal, checkpoint_file, run_key  # noqa: F401 (TrialJournal: this module's API)
 from taljax.sim.driver import Monitor, MonitorConfig
 from taljax.sim.perception import ElevationMapper, MapConfig
 from taljax.sim.world import Simulator
@@ -171,20 +173,8 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
 
     cfg.validate()
     start, goal = start_and_goal(ter, goal)
-    sim = Simulator(ter)
-    sim.reset(start[0], start[1], start[2])
-    mapper = ElevationMapper(ter, cfg.map, np.random.default_rng([seed, 17]))
-    monitor = Monitor(cfg.monitor)
-    state = sim.state()
-    pose = state.pose.copy()
+    sim, mapper, monitor, pose, emap = _start_trial(planner, ter, seed, cfg, start, goal)
     t0 = sim.time
-    emap = mapper.observe(pose, 0.0)
-    obs = NavObservation(0.0, pose, geometry.heading_delta(pose, pose), emap, goal)
-    # Compile and warm up outside the clock: compile time is not planning time.
-    planner.reset(goal, seed)
-    planner.act(obs)
-    planner.reset(goal, seed)
-    monitor.reset(0.0)
     map_period = 1.0 / cfg.map.rate_hz
     clock = {"next_tick": TICK, "next_map": map_period, "emap": emap, "outcome": None, "reason": ""}
     poses, times, compute, plans = [pose.copy()], [0.0], [], []
@@ -197,19 +187,7 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
             clock["next_map"] += map_period
         poses.append(p.copy())
         times.append(t)
-        ev = monitor.update(t, p)
-        if not sim.is_finite():
-            clock["outcome"], clock["reason"] = "rollover", "simulation diverged"
-        elif ev is not None:
-            clock["outcome"] = ev
-        elif math.hypot(p[0] - goal[0], p[1] - goal[1]) <= cfg.goal_tolerance:
-            clock["outcome"] = "success"
-        elif not sim.in_bounds(0.3):
-            tumbling = max(abs(p[3]), abs(p[4])) > cfg.monitor.rollover_angle
-            clock["outcome"] = "rollover" if tumbling else "timeout"
-            clock["reason"] = "left the terrain" + (" tumbling" if tumbling else "")
-        elif t >= cfg.time_limit_s - eps:
-            clock["outcome"], clock["reason"] = "timeout", "time limit"
+        clock["outcome"], clock["reason"] = judge(sim, monitor, t, p, goal, cfg)
 
     def advance(seconds):
         """Run the simulation ``seconds`` on, handling every tick boundary crossed."""
@@ -250,22 +228,78 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         wait = clock["next_tick"] - (sim.time - t0)
         if delay < TICK and wait > eps:
             advance(wait)
-    outcome, reason = clock["outcome"], clock["reason"]
-    P = np.asarray(poses)
-    seg = np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1)
-    roll, pitch = np.abs(P[:, 3]), np.abs(P[:, 4])
-    med = statistics.median(compute) if compute else float("nan")
-    eff = cfg.compute_scale * med if cfg.mode == "realtime" else med
-    rec = {"seed": int(seed), "outcome": outcome, "reason": reason, "time_s": float(times[-1]),
-           "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, :2] - goal))),
-           "roll_mean": float(roll.mean()), "roll_max": float(roll.max()), "pitch_mean": float(pitch.mean()),
-           "pitch_max": float(pitch.max()), "plans": len(compute), "compute_ms_median": med * 1e3,
-           "planning_hz": float(1.0 / max(eff, 1e-9)),
-           "control_hz": float(min(1.0 / TICK, 1.0 / max(eff, 1e-9))) if cfg.mode == "realtime" else 1.0 / TICK,
-           "start": start.tolist(), "goal": goal.tolist(), "path": P[:, :3].round(4).tolist()}
+    rec = trial_record(seed, clock["outcome"], clock["reason"], times, poses, start, goal,
+                       **_compute_rates(compute, cfg))
     if cfg.record_plans:
         rec["plans_xyz"] = [p.round(4).tolist() for p in plans]
     return rec
+
+
+def _compute_rates(compute: list[float], cfg: TrialConfig) -> dict[str, Any]:
+    """Plans, median compute time and the planning / control rates of a trial's plan times (s)."""
+    med = statistics.median(compute) if compute else float("nan")
+    eff = cfg.compute_scale * med if cfg.mode == "realtime" else med
+    return {"plans": len(compute), "compute_ms_median": med * 1e3, "planning_hz": float(1.0 / max(eff, 1e-9)),
+            "control_hz": (float(min(1.0 / TICK, 1.0 / max(eff, 1e-9))) if cfg.mode == "realtime" else 1.0 / TICK)}
+
+
+def _start_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig, start, goal):
+    """The robot placed at ``start``, the mapper's first map, the planner compiled and
+    warmed up outside the clock (compile time is not planning time), the monitor reset."""
+    from taljax.planners import NavObservation
+
+    sim = Simulator(ter)
+    sim.reset(start[0], start[1], start[2])
+    mapper = ElevationMapper(ter, cfg.map, np.random.default_rng([seed, 17]))
+    monitor = Monitor(cfg.monitor)
+    pose = sim.state().pose.copy()
+    emap = mapper.observe(pose, 0.0)
+    planner.reset(goal, seed)
+    planner.act(NavObservation(0.0, pose, geometry.heading_delta(pose, pose), emap, goal))
+    planner.reset(goal, seed)
+    monitor.reset(0.0)
+    return sim, mapper, monitor, pose, emap
+
+
+def judge(sim: Simulator, monitor: Monitor, t: float, p: np.ndarray, goal: np.ndarray,
+          cfg: TrialConfig) -> tuple[str | None, str]:
+    """The trial's state at a control tick (``t`` s since its start, pose ``p`` [6]):
+    ``(outcome, reason)``, outcome None while it goes on. Feeds ``monitor`` the pose, so
+    call it once a tick (10 Hz), as :func:`run_trial` and ``taljax ros1 sim`` do."""
+    ev = monitor.update(t, p)
+    if not sim.is_finite():
+        return "rollover", "simulation diverged"
+    if ev is not None:
+        return ev, ""
+    if math.hypot(p[0] - goal[0], p[1] - goal[1]) <= cfg.goal_tolerance:
+        return "success", ""
+    if not sim.in_bounds(0.3):
+        tumbling = max(abs(p[3]), abs(p[4])) > cfg.monitor.rollover_angle
+        return ("rollover" if tumbling else "timeout"), "left the terrain" + (" tumbling" if tumbling else "")
+    if t >= cfg.time_limit_s - 0.5 * sim.timestep:
+        return "timeout", "time limit"
+    return None, ""
+
+
+def trial_record(seed: int, outcome: str, reason: str, times, poses, start, goal, *, plans: int,
+                 compute_ms_median: float | None, planning_hz: float | None,
+                 control_hz: float | None) -> dict[str, Any]:
+    """One trial's record (the format of ``taljax navigate --json``'s ``trials``): ``times``
+    [T] s and ``poses`` [T, 6] at the control ticks, start (x, y, yaw), goal (x, y). A rate
+    or time the caller did not measure is None (``taljax ros1 sim`` plans nothing itself)."""
+    def num(v):
+        return None if v is None else float(v)
+
+    P = np.asarray(poses)
+    goal = np.asarray(goal, float)
+    seg = np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1)
+    roll, pitch = np.abs(P[:, 3]), np.abs(P[:, 4])
+    return {"seed": int(seed), "outcome": outcome, "reason": reason, "time_s": float(times[-1]),
+            "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, :2] - goal))),
+            "roll_mean": float(roll.mean()), "roll_max": float(roll.max()), "pitch_mean": float(pitch.mean()),
+            "pitch_max": float(pitch.max()), "plans": int(plans), "compute_ms_median": num(compute_ms_median),
+            "planning_hz": num(planning_hz), "control_hz": num(control_hz),
+            "start": np.asarray(start, float).tolist(), "goal": goal.tolist(), "path": P[:, :3].round(4).tolist()}
 
 
 # ---------------------------------------------------------------------------------------
@@ -292,9 +326,19 @@ def _unit_worker(threads: int, cache: str | None):
         _cache.enable(cache)
 
 
-def _trial_job(name, checkpoint, mppi_kw, terrain, cfg, goal, seed):
+REPLAY = "replay_html"   # a remote unit's record: its replay's bytes, for the driver to write
+
+
+def record_name(planner: str, seed: int) -> str:
+    """The file name of a trial's replay under ``--record DIR``."""
+    return f"{planner}_{seed}.html"
+
+
+def _trial_job(name, checkpoint, mppi_kw, terrain, cfg, goal, record, seed):
     """One trial (a unit of :mod:`taljax.executor`); ``checkpoint`` and ``terrain`` are
-    paths, or :class:`taljax.executor.FileBlob` s sent to a machine without the driver's disk."""
+    paths, or :class:`taljax.executor.FileBlob` s sent to a machine without the driver's
+    disk. ``record``: a folder for the trial's replay, ``True`` to return the replay's
+    bytes in the record (:data:`REPLAY`, a unit on another machine), or None."""
     from taljax import executor, planners
 
     ck_key = checkpoint.digest if isinstance(checkpoint, executor.FileBlob) else checkpoint
@@ -306,62 +350,20 @@ def _trial_job(name, checkpoint, mppi_kw, terrain, cfg, goal, seed):
     if isinstance(terrain, executor.FileBlob):
         terrain = executor.land(terrain)
     ter = T.Terrain.load(terrain) if terrain else T.course(seed, cfg.level)
-    return run_trial(_WORKER["planner"], ter, seed, cfg, goal)
+    if record is None:
+        return run_trial(_WORKER["planner"], ter, seed, cfg, goal)
+    from taljax.viewer import record_trial   # the view only when a replay is asked for
 
-
-def _checkpoint_file(path: str | None) -> str | None:
-    return os.path.join(path, "checkpoint.msgpack") if path and os.path.isdir(path) else path
-
-
-def run_key(planner: str, cfg: TrialConfig, terrain_path=None, checkpoint=None, mppi_kw=None, goal=None) -> str:
-    """What makes a trial of a given seed what it is (the planner, its model's bytes, the
-    terrain file's bytes, the trial settings): trials of equal keys are interchangeable."""
-    def digest(path):
-        if not path:
-            return None
+    if record is not True:
+        return record_trial(_WORKER["planner"], ter, seed, cfg, os.path.join(record, record_name(name, seed)), goal)
+    d = tempfile.mkdtemp(prefix="taljax-replay-")
+    try:
+        path = os.path.join(d, record_name(name, seed))
+        rec = record_trial(_WORKER["planner"], ter, seed, cfg, path, goal)
         with open(path, "rb") as f:
-            return hashlib.sha256(f.read()).hexdigest()
-
-    what = {"planner": planner, "cfg": dataclasses.asdict(cfg), "mppi": dict(sorted((mppi_kw or {}).items())),
-            "goal": None if goal is None else [float(v) for v in goal], "terrain": digest(terrain_path),
-            "checkpoint": digest(_checkpoint_file(checkpoint))}
-    return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-class TrialJournal:
-    """The finished trials of a run, one JSON line each (``{"key", "record"}``), appended
-    and flushed as each finishes, so that an interrupted run resumes where it stopped.
-    Lines of other keys (another run's) are ignored; so is a last line cut short."""
-
-    def __init__(self, path: str, key: str):
-        self.path, self.key = path, key
-
-    def load(self) -> dict[int, dict]:
-        """``{seed: record}`` of this key's finished trials."""
-        done = {}
-        try:
-            with open(self.path) as f:
-                for line in f:
-                    try:
-                        entry = json.loads(line)
-                    except ValueError:
-                        continue
-                    if isinstance(entry, dict) and entry.get("key") == self.key:
-                        done[int(entry["record"]["seed"])] = entry["record"]
-        except FileNotFoundError:
-            pass
-        return done
-
-    def add(self, rec: dict) -> None:
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        with open(self.path, "a") as f:
-            f.write(json.dumps({"key": self.key, "record": rec}) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-
-    def remove(self) -> None:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.path)
+            return {**rec, REPLAY: f.read()}
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal):
@@ -387,7 +389,7 @@ def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal):
 def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
                terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
                jobs: int | None = None, goal=None, show_progress: bool = True, ray: str | None = None,
-               journal: str | None = None) -> dict[str, Any]:
+               journal: str | None = None, record_dir: str | None = None) -> dict[str, Any]:
     """``trials`` trials of one planner (layouts ``seed .. seed + trials - 1``) on ``jobs``
     processes, or as tasks on the Ray cluster at ``ray`` (``"auto"`` or ``HOST:PORT``);
     returns ``{"planner", "successes", "trials": [...], ...}``, trials in seed order.
@@ -395,7 +397,8 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     ``journal``: a file that receives every finished trial as it finishes; trials found
     there from an earlier, interrupted run of the same settings (:func:`run_key`) are
     kept, not run again. The caller removes it once the results are safe elsewhere.
-    Raises :class:`taljax.executor.ExecutorError` when Ray is missing or unreachable."""
+    ``record_dir``: each trial's replay is written there as one HTML file
+    (:func:`record_name`; by this process when the trials run on Ray). Raises :class:`taljax.executor.ExecutorError` when Ray is missing or unreachable."""
     from tqdm import tqdm
 
     from taljax import _cache, executor
@@ -414,10 +417,10 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     t0 = time.perf_counter()
     bar = tqdm(total=trials, initial=len(results), unit="trial", desc=f"navigate {planner}",
                disable=not show_progress)
-    shared = (planner, checkpoint, mppi_kw or {}, terrain_path, cfg, goal)
-    if ex.remote:   # the files travel with the tasks, to machines without this disk
-        shared = (planner, checkpoint and executor.FileBlob.read(_checkpoint_file(checkpoint)), mppi_kw or {},
-                  terrain_path and executor.FileBlob.read(terrain_path), cfg, goal)
+    shared = (planner, checkpoint, mppi_kw or {}, terrain_path, cfg, goal, record_dir)
+    if ex.remote:   # the files travel with the tasks, to machines without this disk, and back
+        shared = (planner, checkpoint and executor.FileBlob.read(checkpoint_file(checkpoint)), mppi_kw or {},
+                  terrain_path and executor.FileBlob.read(terrain_path), cfg, goal, record_dir and True)
     if not ex.remote and ex.workers == 1:   # in this process, no pool to start
         _init_worker(cores)
         units = ((i, _trial_job(*shared, s)) for i, s in enumerate(seeds))
@@ -425,6 +428,9 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
         units = ex.run(_trial_job, [(s,) for s in seeds], shared=shared)
     with contextlib.closing(units):
         for i, rec in units:
+            if REPLAY in rec:
+                with atomic_file(os.path.join(record_dir, record_name(planner, seeds[i])), "wb") as f:
+                    f.write(rec.pop(REPLAY))
             results[seeds[i]] = rec
             if log:
                 log.add(rec)
