@@ -124,14 +124,15 @@ def load(path: str | os.PathLike, preset: str | None = None, model: str | None =
     """
     path, blob = _read(path)
     kind = blob.get("model")
-    if kind not in models.CONFIGS:
+    spec = models.REGISTRY.get(kind) if isinstance(kind, str) else None
+    if spec is None:
         raise CheckpointError(f"{path}: unknown model kind {kind!r}")
     if model is not None and kind != model:
         raise CheckpointError(f"{path}: a {kind!r} checkpoint, expected {model!r}")
     if preset is not None and kind != "tal":
         raise CheckpointError(f"{path}: a {kind!r} checkpoint, expected 'tal' (preset {preset!r})")
     try:
-        config = _config_from(models.CONFIGS[kind], json.loads(blob["config"]))
+        config = _config_from(spec.config, json.loads(blob["config"]))
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: bad model config ({e})") from None
     if preset is not None and config.preset != preset:

@@ -26,6 +26,7 @@ import numpy as np
 
 from taljax import geometry
 from taljax.dataset import DatasetView, pad_rows
+from taljax.interfaces import ANGLES, POSE
 from taljax.models import base, tal
 
 DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -69,7 +70,7 @@ def one_step(model, variables, view: DatasetView, batch: int = 512) -> tuple[np.
         out = step_batch(model, variables, jnp.asarray(pad_rows(heights, batch)),
                          jnp.asarray(pad_rows(np.asarray(a["map_center"][mi], np.float32), batch)),
                          jnp.asarray(pad_rows(x, batch)), jnp.asarray(pad_rows(t["control"].astype(np.float32), batch)))
-        preds.append(np.asarray(out)[:n, :6])
+        preds.append(np.asarray(out)[:n, POSE])
         trues.append(t["pose_next"])
     return np.concatenate(preds).astype(np.float64), np.concatenate(trues).astype(np.float64)
 
@@ -87,7 +88,7 @@ def open_loop(model, variables, view: DatasetView, starts: np.ndarray, horizon: 
                             jnp.asarray(pad_rows(np.asarray(a["map_center"][mi], np.float32), batch)),
                             jnp.asarray(pad_rows(_start_state(q["pose_prev"], poses[:, 0]), batch)),
                             jnp.asarray(pad_rows(q["controls"].astype(np.float32), batch)))
-        preds.append(np.asarray(out)[:n, :, :6])
+        preds.append(np.asarray(out)[:n, :, POSE])
         trues.append(poses[:, 1:])
     return np.concatenate(preds).astype(np.float64), np.concatenate(trues).astype(np.float64)
 
@@ -95,7 +96,7 @@ def open_loop(model, variables, view: DatasetView, starts: np.ndarray, horizon: 
 def pose_errors(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
     """Absolute errors ``[..., 6]``: metres for x, y, z, wrapped radians for roll, pitch, yaw."""
     e = np.asarray(pred, np.float64) - np.asarray(true, np.float64)
-    e[..., 3:] = geometry.wrap_angle(e[..., 3:])
+    e[..., ANGLES] = geometry.wrap_angle(e[..., ANGLES])
     return np.abs(e)
 
 

@@ -79,6 +79,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from taljax.interfaces import PITCH, POSE, ROLL, XY, YAW
 from taljax.models.base import initial_state
 from taljax.patches import map_height
 from taljax.robot import VehicleParams
@@ -236,21 +237,21 @@ def obstacle_rise(config: MPPIConfig, x, obs: Observation):
     """Map rise (m) from under the pose ``x`` to ``obstacle_ahead`` in front of it (the
     highest of three points across the bumper): a wall the wheels cannot climb."""
     res = config.map_length / obs.heights.shape[0]
-    c, s = jnp.cos(x[5]), jnp.sin(x[5])
+    c, s = jnp.cos(x[YAW]), jnp.sin(x[YAW])
     lat = jnp.array([-0.1, 0.0, 0.1])
-    pts = x[:2] + config.obstacle_ahead * jnp.stack([c, s]) + lat[:, None] * jnp.stack([-s, c]) - obs.center
-    under = map_height(obs.heights, res, x[:2] - obs.center)
+    pts = x[XY] + config.obstacle_ahead * jnp.stack([c, s]) + lat[:, None] * jnp.stack([-s, c]) - obs.center
+    under = map_height(obs.heights, res, x[XY] - obs.center)
     return jnp.max(map_height(obs.heights, res, pts)) - under
 
 
 def _wheel_contacts(config: MPPIConfig, x, obs: Observation):
     """Map-frame x, y ``[4, 2]`` of the wheel contacts at pose ``x``: front-left,
     front-right, rear-left, rear-right."""
-    c, s = jnp.cos(x[5]), jnp.sin(x[5])
+    c, s = jnp.cos(x[YAW]), jnp.sin(x[YAW])
     fwd, left = jnp.stack([c, s]), jnp.stack([-s, c])
     a = jnp.array([1.0, 1.0, -1.0, -1.0]) * config.wheelbase / 2
     b = jnp.array([1.0, -1.0, 1.0, -1.0]) * config.track / 2
-    return x[:2] + a[:, None] * fwd + b[:, None] * left - obs.center
+    return x[XY] + a[:, None] * fwd + b[:, None] * left - obs.center
 
 
 def belly_rise(config: MPPIConfig, x, obs: Observation):
@@ -258,8 +259,8 @@ def belly_rise(config: MPPIConfig, x, obs: Observation):
     along it) above the mean ground under the four wheels at pose ``x``: above the skid
     plate's clearance the robot sits on a rock, its wheels unloaded (high-centred)."""
     res = config.map_length / obs.heights.shape[0]
-    fwd = jnp.stack([jnp.cos(x[5]), jnp.sin(x[5])])
-    belly = x[:2] + jnp.array([-0.08, 0.0, 0.08])[:, None] * fwd - obs.center
+    fwd = jnp.stack([jnp.cos(x[YAW]), jnp.sin(x[YAW])])
+    belly = x[XY] + jnp.array([-0.08, 0.0, 0.08])[:, None] * fwd - obs.center
     wheels = map_height(obs.heights, res, _wheel_contacts(config, x, obs))
     return jnp.max(map_height(obs.heights, res, belly)) - jnp.mean(wheels)
 
@@ -277,7 +278,7 @@ def map_tilt(config: MPPIConfig, x, obs: Observation):
 
 def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):
     d = jnp.linalg.norm(x[:2] - obs.goal)
-    roll, pitch = jnp.abs(x[3]), jnp.abs(x[4])
+    roll, pitch = jnp.abs(x[ROLL]), jnp.abs(x[PITCH])
     if config.map_tilt:
         ground = map_tilt(config, x, obs)
         roll, pitch = jnp.maximum(roll, ground[0]), jnp.maximum(pitch, ground[1])
@@ -460,7 +461,7 @@ def _plan_one(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: 
     xs, v, costs, w, n_finite = xs[-1], v[-1], costs[-1], w[-1], n_finite[-1]
 
     def traj(seq):
-        return jax.lax.scan(lambda x, u: (model.step(variables, ctx, x, u),) * 2, obs.state, seq)[1][:, :6]
+        return jax.lax.scan(lambda x, u: (model.step(variables, ctx, x, u),) * 2, obs.state, seq)[1][:, POSE]
 
     chosen = traj(new)
     fill = new[-1:] if config.tail == "repeat" else jnp.zeros((1, 2), new.dtype)

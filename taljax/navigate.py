@@ -45,6 +45,7 @@ import numpy as np
 
 from taljax import geometry
 from taljax import terrain as T
+from taljax.interfaces import PITCH, ROLL, X, XY, XYZ, Y
 from taljax.sim.driver import Monitor, MonitorConfig
 from taljax.sim.perception import ElevationMapper, MapConfig
 from taljax.sim.world import Simulator
@@ -174,15 +175,10 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
     sim.reset(start[0], start[1], start[2])
     mapper = ElevationMapper(ter, cfg.map, np.random.default_rng([seed, 17]))
     monitor = Monitor(cfg.monitor)
-    state = sim.state()
-    pose = state.pose.copy()
+    pose = sim.state().pose.copy()
     t0 = sim.time
     emap = mapper.observe(pose, 0.0)
-    obs = NavObservation(0.0, pose, geometry.heading_delta(pose, pose), emap, goal)
-    # Compile and warm up outside the clock: compile time is not planning time.
-    planner.reset(goal, seed)
-    planner.act(obs)
-    planner.reset(goal, seed)
+    _warm_up(planner, NavObservation(0.0, pose, geometry.heading_delta(pose, pose), emap, goal), goal, seed)
     monitor.reset(0.0)
     map_period = 1.0 / cfg.map.rate_hz
     clock = {"next_tick": TICK, "next_map": map_period, "emap": emap, "outcome": None, "reason": ""}
@@ -196,19 +192,9 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
             clock["next_map"] += map_period
         poses.append(p.copy())
         times.append(t)
-        ev = monitor.update(t, p)
-        if not sim.is_finite():
-            clock["outcome"], clock["reason"] = "rollover", "simulation diverged"
-        elif ev is not None:
-            clock["outcome"] = ev
-        elif math.hypot(p[0] - goal[0], p[1] - goal[1]) <= cfg.goal_tolerance:
-            clock["outcome"] = "success"
-        elif not sim.in_bounds(0.3):
-            tumbling = max(abs(p[3]), abs(p[4])) > cfg.monitor.rollover_angle
-            clock["outcome"] = "rollover" if tumbling else "timeout"
-            clock["reason"] = "left the terrain" + (" tumbling" if tumbling else "")
-        elif t >= cfg.time_limit_s - eps:
-            clock["outcome"], clock["reason"] = "timeout", "time limit"
+        ended = _ending(cfg, sim, monitor.update(t, p), t, p, goal, eps)
+        if ended is not None:
+            clock["outcome"], clock["reason"] = ended
 
     def advance(seconds):
         """Run the simulation ``seconds`` on, handling every tick boundary crossed."""
@@ -225,12 +211,8 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         p = sim.state().pose
         prev = poses[-2] if len(poses) > 1 else p
         obs = NavObservation(sim.time - t0, p, geometry.heading_delta(prev, poses[-1]), clock["emap"], goal)
-        c0 = timer()
-        u = np.asarray(planner.act(obs), float)
-        dt_plan = timer() - c0
+        u, dt_plan = _act(planner, obs, timer, plans if cfg.record_plans else None)
         compute.append(dt_plan)
-        if cfg.record_plans and hasattr(getattr(planner, "last_plan", None), "chosen"):
-            plans.append(np.asarray(planner.last_plan.chosen)[:, :3])
         if callback is not None:
             try:
                 callback(sim.time - t0, p, planner, dt_plan)
@@ -249,19 +231,62 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         wait = clock["next_tick"] - (sim.time - t0)
         if delay < TICK and wait > eps:
             advance(wait)
-    outcome, reason = clock["outcome"], clock["reason"]
+    return _record(cfg, seed, clock["outcome"], clock["reason"], poses, times, compute, plans, start, goal)
+
+
+def _ending(cfg: TrialConfig, sim, event, t: float, p, goal, eps: float) -> tuple[str, str] | None:
+    """``(outcome, reason)`` if the trial ends at time ``t`` (s) with pose ``p [6]`` (the
+    monitor's ``event``, if any, the reason), else None."""
+    if not sim.is_finite():
+        return "rollover", "simulation diverged"
+    if event is not None:
+        return event, ""
+    if math.hypot(p[X] - goal[0], p[Y] - goal[1]) <= cfg.goal_tolerance:
+        return "success", ""
+    if not sim.in_bounds(0.3):
+        tumbling = max(abs(p[ROLL]), abs(p[PITCH])) > cfg.monitor.rollover_angle
+        return ("rollover" if tumbling else "timeout"), "left the terrain" + (" tumbling" if tumbling else "")
+    if t >= cfg.time_limit_s - eps:
+        return "timeout", "time limit"
+    return None
+
+
+def _act(planner, obs, timer, plans: list | None):
+    """The planner's command ``[2]`` and its compute time (s); MPPI's chosen path ``[H, 3]``
+    appended to ``plans`` where given."""
+    from taljax.mppi import PlanInfo
+
+    c0 = timer()
+    u = np.asarray(planner.act(obs), float)
+    dt_plan = timer() - c0
+    if plans is not None and isinstance(planner.last_plan, PlanInfo):
+        plans.append(np.asarray(planner.last_plan.chosen)[:, XYZ])
+    return u, dt_plan
+
+
+def _warm_up(planner, obs, goal, seed: int) -> None:
+    """Compile and warm up outside the clock: compile time is not planning time."""
+    planner.reset(goal, seed)
+    planner.act(obs)
+    planner.reset(goal, seed)
+
+
+def _record(cfg: TrialConfig, seed: int, outcome: str, reason: str, poses: list, times: list, compute: list,
+            plans: list, start, goal) -> dict[str, Any]:
+    """A trial's record from its poses ``[T, 6]`` at each tick, their times (s), each plan's
+    compute time (s) and, with ``cfg.record_plans``, each plan's chosen path ``[H, 3]``."""
     P = np.asarray(poses)
-    seg = np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1)
-    roll, pitch = np.abs(P[:, 3]), np.abs(P[:, 4])
+    seg = np.linalg.norm(np.diff(P[:, XY], axis=0), axis=1)
+    roll, pitch = np.abs(P[:, ROLL]), np.abs(P[:, PITCH])
     med = statistics.median(compute) if compute else float("nan")
     eff = cfg.compute_scale * med if cfg.mode == "realtime" else med
     rec = {"seed": int(seed), "outcome": outcome, "reason": reason, "time_s": float(times[-1]),
-           "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, :2] - goal))),
+           "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, XY] - goal))),
            "roll_mean": float(roll.mean()), "roll_max": float(roll.max()), "pitch_mean": float(pitch.mean()),
            "pitch_max": float(pitch.max()), "plans": len(compute), "compute_ms_median": med * 1e3,
            "planning_hz": float(1.0 / max(eff, 1e-9)),
            "control_hz": float(min(1.0 / TICK, 1.0 / max(eff, 1e-9))) if cfg.mode == "realtime" else 1.0 / TICK,
-           "start": start.tolist(), "goal": goal.tolist(), "path": P[:, :3].round(4).tolist()}
+           "start": start.tolist(), "goal": goal.tolist(), "path": P[:, XYZ].round(4).tolist()}
     if cfg.record_plans:
         rec["plans_xyz"] = [p.round(4).tolist() for p in plans]
     return rec
@@ -290,29 +315,30 @@ def _pool_worker(threads: int):
 
 
 def _trial_job(args):
-    name, checkpoint, mppi_kw, terrain_path, seed, cfg, goal = args
-    from taljax import planners
-
-    key = (name, checkpoint, tuple(sorted(mppi_kw.items())))
-    if _WORKER.get("key") != key:
-        _WORKER["planner"] = planners.make(name, checkpoint, dataclasses.replace(planners.NAV_MPPI, **mppi_kw))
-        _WORKER["key"] = key
+    factory, terrain_path, seed, cfg, goal = args
+    if _WORKER.get("factory") != factory:          # one planner (and its compilation) a worker
+        _WORKER["planner"] = factory()
+        _WORKER["factory"] = factory
     ter = T.Terrain.load(terrain_path) if terrain_path else T.course(seed, cfg.level)
     return run_trial(_WORKER["planner"], ter, seed, cfg, goal)
 
 
-def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
+def run_trials(planner, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
                terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
                jobs: int | None = None, goal=None, show_progress: bool = True) -> dict[str, Any]:
     """``trials`` trials of one planner (layouts ``seed .. seed + trials - 1``) on ``jobs``
-    processes; returns ``{"planner", "successes", "trials": [...], ...}``."""
+    processes; returns ``{"planner", "successes", "trials": [...], ...}``. ``planner``: a
+    :class:`taljax.planners.PlannerFactory` (what each worker builds its planner from), or a
+    registered name, made one with ``checkpoint`` and ``mppi_kw``."""
     from tqdm import tqdm
 
     from taljax import planners
 
     cfg.validate()
-    if planner not in planners.PLANNERS:
-        raise NavigationError(f"unknown planner {planner!r}; choose from {', '.join(planners.PLANNERS)}")
+    if not isinstance(planner, planners.PlannerFactory):
+        if planner not in planners.PLANNERS:
+            raise NavigationError(f"unknown planner {planner!r}; choose from {', '.join(planners.PLANNERS)}")
+        planner = planners.PlannerFactory(planner, checkpoint, tuple(sorted((mppi_kw or {}).items())))
     if not 1 <= trials <= MAX_TRIALS:
         raise NavigationError(f"trials must be in 1..{MAX_TRIALS}, got {trials}")
     if terrain_path is not None:
@@ -323,14 +349,14 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
         start_and_goal(ter, goal)
     else:
         start_and_goal(T.course(seed, cfg.level), goal)
-    if not planners.REGISTRY[planner].shipped:
-        planners.make(planner, checkpoint)  # fails here, not in a worker, without a checkpoint
+    if not planners.REGISTRY[planner.name].shipped:
+        planner()                           # fails here, not in a worker, without a checkpoint
     jobs = max(1, min(jobs or os.cpu_count() or 1, trials))
     # Realtime trials measure compute time: give each its own core.
-    args = [(planner, checkpoint, mppi_kw or {}, terrain_path, seed + i, cfg, goal) for i in range(trials)]
+    args = [(planner, terrain_path, seed + i, cfg, goal) for i in range(trials)]
     t0 = time.perf_counter()
     results = []
-    bar = tqdm(total=trials, unit="trial", desc=f"navigate {planner}", disable=not show_progress)
+    bar = tqdm(total=trials, unit="trial", desc=f"navigate {planner.name}", disable=not show_progress)
     if jobs == 1:
         _init_worker(os.cpu_count() or 1)
         for a in args:
@@ -349,7 +375,7 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     bar.close()
     ok = [r for r in results if r["outcome"] == "success"]
     times = [r["time_s"] for r in ok]
-    return {"planner": planner, "mode": cfg.mode, "compute_scale": cfg.compute_scale, "level": cfg.level,
+    return {"planner": planner.name, "mode": cfg.mode, "compute_scale": cfg.compute_scale, "level": cfg.level,
             "terrain": terrain_path, "seed": seed, "successes": len(ok), "n_trials": trials,
             "outcomes": {o: sum(r["outcome"] == o for r in results) for o in OUTCOMES},
             "time_s_mean": float(np.mean(times)) if times else None,

@@ -1,7 +1,7 @@
 """Navigation planners behind one interface, from open loop to TAL-MPPI.
 
-Every planner has ``name``, ``reset(goal, seed)``, ``act(obs) -> control [2]`` (throttle,
-steering in [-1, 1]) and ``last_plan`` (what the view draws: for MPPI the
+Every planner (:class:`taljax.interfaces.Planner`) has ``name``, ``reset(goal, seed)``,
+``act(obs) -> control [2]`` (throttle, steering in [-1, 1]) and ``last_plan`` (what the view draws: for MPPI the
 :class:`taljax.mppi.PlanInfo`, for WMVCT the scored arcs; None otherwise). The observation
 (:class:`NavObservation`) is what the robot has: odometry pose, the increment over the last
 0.1 s, the latest elevation map (NaN = unknown) and the goal.
@@ -26,7 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +34,7 @@ import numpy as np
 
 from taljax import checkpoint as ckpt
 from taljax import geometry, models, mppi, patches
+from taljax.interfaces import Planner
 from taljax.models import wmvct
 from taljax.terrain import ElevationMap, fill_nearest
 
@@ -293,17 +294,6 @@ NAV_MPPI = mppi.MPPIConfig(u_min=(0.4, -1.0), belly_weight=20.0, belly_clearance
                            smoothing=5)
 
 
-class Planner(Protocol):
-    """What every planner is: trials and the view use nothing else."""
-
-    name: str
-    last_plan: Any          # what the view draws (MPPI's PlanInfo, WMVCT's arcs) or None
-
-    def reset(self, goal, seed: int = 0) -> None: ...
-
-    def act(self, obs: NavObservation) -> np.ndarray: ...   # control [2]: throttle, steering
-
-
 @dataclasses.dataclass(frozen=True)
 class PlannerSpec:
     """One registered planner: its name, a line for help texts, how to build it from an
@@ -353,3 +343,21 @@ def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig 
     if spec is None:
         raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")
     return spec.build(checkpoint, mppi_config or NAV_MPPI)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerFactory:
+    """A picklable, hashable recipe for a planner (:func:`make`'s arguments): what a trial
+    worker builds its planner from. ``mppi_kw``: ``(field, value)`` pairs replacing
+    :data:`NAV_MPPI`'s (MPPI planners only)."""
+
+    name: str
+    checkpoint: str | None = None
+    mppi_kw: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self):
+        if self.name not in REGISTRY:
+            raise ValueError(f"unknown planner {self.name!r}; choose from {', '.join(PLANNERS)}")
+
+    def __call__(self) -> Planner:
+        return make(self.name, self.checkpoint, dataclasses.replace(NAV_MPPI, **dict(self.mppi_kw)))

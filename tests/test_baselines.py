@@ -2,6 +2,7 @@
 and the prediction-accuracy experiment: known gains recovered, exact rollouts for known
 dynamics, metrics against hand-computed values, shipped checkpoints, bad input."""
 
+import dataclasses
 import json
 import math
 import os
@@ -211,6 +212,21 @@ def test_baseline_training_writes_loadable_checkpoints(baselines, small_data):
     g = ckpt.load(baselines["wmvct"]["checkpoint"]).meta["gains"]
     # Fitted on the simulator: forward gain within the nominal 1 m/s, curvature of the right sign.
     assert 0.2 < g["v_fwd"] <= 1.1 and g["k_left"] > 0 and g["k_right"] > 0 and 0.0 < g["ride"] < 0.15
+
+
+def test_a_baseline_resumes_exactly(baselines, small_data, tmp_path):
+    """Baselines run the one training loop: a run cut after 3 steps and resumed ends bitwise
+    as the uninterrupted run of the fixture."""
+    cut = str(tmp_path / "cut")
+    train.train_baseline("bc", str(small_data / "data"), cut, dataclasses.replace(SMALL, max_steps=3),
+                         show_progress=False)
+    assert ckpt.load(cut).meta["steps"] == 3
+    r = train.train_baseline("bc", str(small_data / "data"), cut, SMALL, show_progress=False, resume=True)
+    a, b = ckpt.load(baselines["bc"]["checkpoint"]), ckpt.load(cut)
+    assert r["steps"] == baselines["bc"]["steps"] == b.meta["steps"]
+    for x, y in zip(jax.tree_util.tree_leaves((a.variables, a.train_state)),
+                    jax.tree_util.tree_leaves((b.variables, b.train_state))):
+        assert np.array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_baseline_training_rejects_an_unknown_kind(small_data, tmp_path):

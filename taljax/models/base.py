@@ -1,6 +1,7 @@
-"""The model protocol, the constant-velocity floor and the open-loop rollout.
+"""The constant-velocity floor, the open-loop rollout and the state helpers.
 
-Every taljax kinodynamic model is a frozen, hashable object (a ``jit`` static argument)
+Every taljax kinodynamic model (the protocol: :class:`taljax.interfaces.Model`; the state's
+index constants live there too) is a frozen, hashable object (a ``jit`` static argument)
 with
 
 * ``name``: ``"tal"``, ``"wmvct"``, ``"explicit"``, ``"kinematic"`` or ``"cv"``;
@@ -23,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from taljax import geometry
+from taljax.interfaces import ATTITUDE, POSE, PREV, XYZ, YAW
 
 DT = 0.1  # s: every model steps at the data set's 10 Hz tick
 
@@ -31,7 +33,7 @@ def initial_state(pose, prev_delta=None):
     """Model state ``[12]`` from a pose ``[6]`` and the last increment (default: standing still)."""
     pose = jnp.asarray(pose, jnp.float32)
     if prev_delta is None:
-        prev_delta = jnp.concatenate([jnp.zeros(3), pose[3:5], jnp.zeros(1)])
+        prev_delta = jnp.concatenate([jnp.zeros(3), pose[ATTITUDE], jnp.zeros(1)])
     return jnp.concatenate([pose, jnp.asarray(prev_delta, jnp.float32)])
 
 
@@ -53,8 +55,8 @@ class ConstantVelocity:
         return {"center": jnp.asarray(center, jnp.float32)}
 
     def step(self, variables, ctx, x, u):
-        pose, prev = x[:6], x[6:]
-        return advance(pose, jnp.concatenate([prev[:3], pose[3:5], prev[5:]]))
+        pose, prev = x[POSE], x[PREV]
+        return advance(pose, jnp.concatenate([prev[XYZ], pose[ATTITUDE], prev[YAW:]]))
 
 
 def rollout(model, variables, ctx, x0, controls):

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from taljax import patches
+from taljax.interfaces import XY, YAW
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,17 +82,17 @@ class BCPolicy:
         c = self.config
         n_l, n_w = c.look_shape
         res_l = c.look_length / (n_l - 1)
-        cy, sy = jnp.cos(pose[5]), jnp.sin(pose[5])
-        ahead = pose[:2] + c.look_ahead * jnp.stack([cy, sy]) - center
+        cy, sy = jnp.cos(pose[YAW]), jnp.sin(pose[YAW])
+        ahead = pose[XY] + c.look_ahead * jnp.stack([cy, sy]) - center
         # A heading-aligned grid over the look-ahead window, sampled bilinearly.
         a = (jnp.arange(n_l) - (n_l - 1) / 2) * res_l
         b = (jnp.arange(n_w) - (n_w - 1) / 2) * (c.look_width / (n_w - 1))
         xq = ahead[0] + cy * a[:, None] - sy * b[None, :]
         yq = ahead[1] + sy * a[:, None] + cy * b[None, :]
         look = patches.map_height(heights, c.resolution, jnp.stack([xq, yq], -1))
-        ground = patches.map_height(heights, c.resolution, pose[:2] - center)
+        ground = patches.map_height(heights, c.resolution, pose[XY] - center)
         rel = ((look - ground) / c.height_scale).reshape(-1)
-        d = goal - pose[:2]
+        d = goal - pose[XY]
         gx, gy = cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1]
         dist = jnp.sqrt(gx * gx + gy * gy) + 1e-6
         state = jnp.stack([pose[3], pose[4], prev_delta[0] * 10.0, prev_delta[5] * 10.0])

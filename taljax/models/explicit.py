@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from taljax import patches
+from taljax.interfaces import POSE, PREV, X, Y, YAW
 from taljax.models import tal
 from taljax.models.base import advance
 
@@ -97,10 +98,10 @@ class ExplicitPatch:
 
     def patch(self, ctx, pose):
         """Footprint patch ``[n_l, n_w]`` (metres above the map centre cell) at a world pose ``[6]``."""
-        pm = jnp.stack([pose[0] - ctx["center"][0], pose[1] - ctx["center"][1], pose[5]])
+        pm = jnp.stack([pose[X] - ctx["center"][0], pose[Y] - ctx["center"][1], pose[YAW]])
         return patches.extract_patch(ctx["heights"], self.config.patch_geometry, pm) - ctx["ref"]
 
     def step(self, variables, ctx, x, u):
-        pose, prev = x[:6], x[6:]
+        pose, prev = x[POSE], x[PREV]
         d_n = self.predict_normalised(variables, self.patch(ctx, pose)[None], prev[None], u[None])[0]
         return advance(pose, tal.to_increment(variables, d_n, pose, prev))

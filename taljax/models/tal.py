@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from taljax.interfaces import POSE, PREV, X, Y, YAW
 from taljax.models.base import advance, initial_state  # noqa: F401  (initial_state: re-exported)
 
 PRESETS = ("reference", "fast")
@@ -395,8 +396,8 @@ class TAL:
 
     def step(self, variables, ctx, x, u):
         """One 0.1 s step: state ``x`` ``[12]`` (pose, last increment), control ``u`` ``[2]`` -> ``[12]``."""
-        pose, prev = x[:6], x[6:]
-        pm = jnp.stack([pose[0] - ctx["center"][0], pose[1] - ctx["center"][1], pose[5]])
+        pose, prev = x[POSE], x[PREV]
+        pm = jnp.stack([pose[X] - ctx["center"][0], pose[Y] - ctx["center"][1], pose[YAW]])
         if self.config.folded:
             h = self._apply(variables, "e_ta_hidden", self.query(pm)[None])[0]
             pre = h @ ctx["M"] + ctx["c"]

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from taljax import geometry, patches
+from taljax.interfaces import POSE, XY, YAW, Z
 from taljax.models.base import DT, advance
 from taljax.robot import VehicleParams
 
@@ -193,14 +194,14 @@ class WMVCT:
         return {"center": jnp.asarray(center, jnp.float32), "heights": jnp.asarray(heights, jnp.float32)}
 
     def step(self, variables, ctx, x, u):
-        pose = x[:6]
+        pose = x[POSE]
         g = variables["gains"]
         dx, dy, dyaw = arc_increment(g, jnp.clip(u, -1.0, 1.0))
-        c, s = jnp.cos(pose[5]), jnp.sin(pose[5])
-        xy = pose[:2] + jnp.stack([c * dx - s * dy, s * dx + c * dy]) - ctx["center"]
-        yaw = pose[5] + dyaw
+        c, s = jnp.cos(pose[YAW]), jnp.sin(pose[YAW])
+        xy = pose[XY] + jnp.stack([c * dx - s * dy, s * dx + c * dy]) - ctx["center"]
+        yaw = pose[YAW] + dyaw
         z = patches.map_height(ctx["heights"], self.config.resolution, xy) + g["ride"]
         patch = patches.extract_patch(ctx["heights"], self.config.patch_geometry, jnp.stack([xy[0], xy[1], yaw]))
         roll, pitch = self.attitude(variables, patch)
-        delta = jnp.stack([dx, dy, z - pose[2], roll, pitch, dyaw])
+        delta = jnp.stack([dx, dy, z - pose[Z], roll, pitch, dyaw])
         return advance(pose, delta)

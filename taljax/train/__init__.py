@@ -22,11 +22,12 @@ from taljax.train.config import (BASELINES, DEFAULT_EPOCHS, DOFS, RESUME_MAY_CHA
                                  NonFiniteLoss, TrainConfig, TrainError)
 
 _LAZY = {
-    "taljax.train.losses": ("ROLLOUT_SCALE", "TrainState", "baseline_step", "embed_maps", "huber", "rollout_errors",
-                            "rollout_loss", "rollout_states", "stage1_loss", "stage2_loss", "train_step"),
+    "taljax.train.losses": ("ROLLOUT_SCALE", "TrainState", "baseline_step", "bc_loss", "embed_maps", "explicit_loss",
+                            "huber", "rollout_errors", "rollout_loss", "rollout_states", "stage1_loss", "stage2_loss",
+                            "train_step", "wmvct_loss"),
     "taljax.train.batches": ("PatchBatch", "TransitionBatch", "bc_examples", "epoch_order", "mean_train_patch",
                              "patch_groups", "residual_stats", "residual_target", "rollout_batch", "stage1_batch",
-                             "stage2_batch", "transition_inputs"),
+                             "stage2_batch", "transition_inputs", "explicit_arrays", "wmvct_arrays"),
     "taljax.train.runs": ("CHECKPOINT", "METRICS", "RUN_FILES", "check_output", "recorded_config",
                           "resume_differences"),
     "taljax.train.loop": ("Run", "Task", "fit"),

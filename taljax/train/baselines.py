@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -24,41 +24,78 @@ from taljax import evaluation
 from taljax.dataset import Dataset
 from taljax.models import bc, explicit, tal, wmvct
 from taljax.train import batches as B
-from taljax.train import loop, runs
+from taljax.train import losses, loop, runs
 from taljax.train.config import BASELINES, BaselineConfig, TrainError
-from taljax.train.losses import baseline_step
 
 
-def _model(kind: str, ds: Dataset):
-    dc = ds.config
-    shape = tuple(ds.manifest["patch_geometry"]["shape"])
-    if kind == "wmvct":
-        return wmvct.WMVCT(wmvct.WMVCTConfig(dc.map_cells, dc.map_length, shape))
-    if kind == "bc":
-        return bc.BCPolicy(bc.BCConfig(dc.map_cells, dc.map_length))
-    return explicit.ExplicitPatch(explicit.ExplicitConfig(dc.map_cells, dc.map_length, shape))
+def _shape(ds: Dataset) -> tuple[int, int]:
+    return tuple(ds.manifest["patch_geometry"]["shape"])
 
 
-def _fixed_variables(kind: str, model, ds: Dataset, inp: dict, seed: int) -> tuple[dict, dict]:
-    """``(variables, meta)``: the initial variables with the closed-form parts fitted."""
-    variables = jax.tree_util.tree_map(jnp.asarray, model.init(jax.random.PRNGKey(seed)))
-    meta: dict[str, Any] = {}
-    if kind == "wmvct":
-        gains = wmvct.fit_ackermann(inp["pose"], inp["pose_next"], inp["control"])
-        gains["ride"] = float(np.mean(inp["pose_next"][:, 2] - inp["ground_next"]))
-        rel = inp["patch_next"] - inp["patch_next"].mean(axis=(1, 2), keepdims=True)
-        variables["gains"] = {k: jnp.float32(v) for k, v in gains.items()}
-        variables["norm"] = {"patch_scale": jnp.float32(max(float(rel.std()), 1e-4))}
-        meta["gains"] = gains
-    elif kind == "explicit":
-        variables["norm"] = {**tal.norm_from_stats(ds.stats), **B.residual_stats(ds.train)}
-    return jax.tree_util.tree_map(jnp.asarray, variables), meta
+def _transitions(model, ds: Dataset) -> dict:
+    res = ds.config.map_length / ds.config.map_cells
+    return B.transition_inputs(ds.train, res, _shape(ds))
 
 
-def _bc_eval(model, examples, variables):
-    ex = examples()
-    err = np.abs(np.asarray(model.apply(variables, jnp.asarray(ex["features"]))) - ex["control"])
-    return {"examples": int(len(err)), "mae": {"throttle": float(err[:, 0].mean()), "steering": float(err[:, 1].mean())}}
+def _wmvct_fixed(variables: dict, ds: Dataset, inp: dict) -> tuple[dict, dict]:
+    gains = wmvct.fit_ackermann(inp["pose"], inp["pose_next"], inp["control"])
+    gains["ride"] = float(np.mean(inp["pose_next"][:, 2] - inp["ground_next"]))
+    rel = inp["patch_next"] - inp["patch_next"].mean(axis=(1, 2), keepdims=True)
+    variables["gains"] = {k: jnp.float32(v) for k, v in gains.items()}
+    variables["norm"] = {"patch_scale": jnp.float32(max(float(rel.std()), 1e-4))}
+    return variables, {"gains": gains}
+
+
+def _explicit_fixed(variables: dict, ds: Dataset, inp: dict) -> tuple[dict, dict]:
+    variables["norm"] = {**tal.norm_from_stats(ds.stats), **B.residual_stats(ds.train)}
+    return variables, {}
+
+
+def _bc_eval(model, ds: Dataset):
+    examples = functools.cache(lambda: B.bc_examples(model, ds.test))
+
+    def evaluate(variables):
+        ex = examples()
+        err = np.abs(np.asarray(model.apply(variables, jnp.asarray(ex["features"]))) - ex["control"])
+        return {"examples": int(len(err)),
+                "mae": {"throttle": float(err[:, 0].mean()), "steering": float(err[:, 1].mean())}}
+    return evaluate
+
+
+def _one_step_eval(model, ds: Dataset):
+    return functools.partial(evaluation.one_step_mae, model, view=ds.test, floor=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineSpec:
+    """How one baseline trains: ``build(ds)`` its model for the data set's geometry,
+    ``inputs(model, ds)`` its train-split inputs, ``fixed(variables, ds, inputs)`` the
+    closed-form parts fitted before training (-> variables, meta), ``arrays(inputs, norm)``
+    the examples, ``loss`` (:mod:`taljax.train.losses`) and ``evaluate(model, ds)`` the
+    test metrics as a function of the variables."""
+
+    build: Callable[[Dataset], Any]
+    inputs: Callable[[Any, Dataset], dict]
+    fixed: Callable[[dict, Dataset, dict], tuple[dict, dict]]
+    arrays: Callable[[dict, Any], dict]
+    loss: Callable
+    evaluate: Callable[[Any, Dataset], Callable[[dict], dict]]
+
+
+SPECS: dict[str, BaselineSpec] = {
+    "wmvct": BaselineSpec(
+        lambda ds: wmvct.WMVCT(wmvct.WMVCTConfig(ds.config.map_cells, ds.config.map_length, _shape(ds))),
+        _transitions, _wmvct_fixed, B.wmvct_arrays, losses.wmvct_loss, _one_step_eval),
+    "explicit": BaselineSpec(
+        lambda ds: explicit.ExplicitPatch(explicit.ExplicitConfig(ds.config.map_cells, ds.config.map_length,
+                                                                  _shape(ds))),
+        _transitions, _explicit_fixed, B.explicit_arrays, losses.explicit_loss, _one_step_eval),
+    "bc": BaselineSpec(
+        lambda ds: bc.BCPolicy(bc.BCConfig(ds.config.map_cells, ds.config.map_length)),
+        lambda model, ds: B.bc_examples(model, ds.train), lambda v, ds, inp: (v, {}), lambda inp, norm: inp,
+        losses.bc_loss, _bc_eval),
+}
+assert tuple(SPECS) == BASELINES
 
 
 def _join(frozen, state):
@@ -106,25 +143,23 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
     mesh = loop.mesh(devices)
     cfg.validate(mesh.devices.size)
     ds = Dataset.load(data)
-    model = _model(kind, ds)
-    res = ds.config.map_length / ds.config.map_cells
-    shape = tuple(ds.manifest["patch_geometry"]["shape"])
-    inp = B.bc_examples(model, ds.train) if kind == "bc" else B.transition_inputs(ds.train, res, shape)
+    spec = SPECS[kind]
+    model = spec.build(ds)
+    inp = spec.inputs(model, ds)
     provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
                   "transitions_train": len(ds.train)}
-    variables, meta = _fixed_variables(kind, model, ds, inp, cfg.seed)
+    variables = jax.tree_util.tree_map(jnp.asarray, model.init(jax.random.PRNGKey(cfg.seed)))
+    variables, meta = spec.fixed(variables, ds, inp)
+    variables = jax.tree_util.tree_map(jnp.asarray, variables)
     train_state = None
     if resume:
         start = _resumed(kind, out, cfg, provenance)
         variables, meta, train_state = start.variables, start.meta, start.train_state
-    arrays = inp if kind == "bc" else B.baseline_arrays(model, inp, variables["norm"])
-    if kind == "bc":
-        evaluate = functools.partial(_bc_eval, model, functools.cache(lambda: B.bc_examples(model, ds.test)))
-    else:
-        evaluate = functools.partial(evaluation.one_step_mae, model, view=ds.test, floor=False)
+    arrays = spec.arrays(inp, variables.get("norm"))
     fixed = {k: v for k, v in variables.items() if k != "params"}
-    task = loop.Task(step=baseline_step, model=model, frozen=fixed, n_items=len(next(iter(arrays.values()))),
-                     batch=lambda sel: {k: v[sel] for k, v in arrays.items()}, evaluate=evaluate, join=_join)
+    task = loop.Task(step=functools.partial(losses.baseline_step, loss=spec.loss), model=model, frozen=fixed,
+                     n_items=len(next(iter(arrays.values()))), batch=lambda sel: {k: v[sel] for k, v in arrays.items()}, evaluate=spec.evaluate(model, ds),
+                     join=_join)
     state, step0 = loop.start_state(variables["params"], {}, train_state)
     run = loop.Run(out, cfg, model.config, {**meta, "stage": kind}, provenance, key="test", stage=kind,
                    label=f"train {kind}", resume=resume, overwrite=overwrite)

@@ -4,7 +4,8 @@
 * :class:`TransitionBatch` (stage 2): one transition per row, the map by index into the
   frozen embeddings;
 * rollout batches (stage 2, K > 1): dicts of K-step sequences (:func:`rollout_batch`);
-* baseline inputs (:func:`transition_inputs`, :func:`bc_examples`, :func:`baseline_arrays`).
+* baseline inputs (:func:`transition_inputs`, :func:`bc_examples`, :func:`wmvct_arrays`,
+  :func:`explicit_arrays`).
 
 Batch order is a pure function of ``(seed, epoch)`` (:func:`epoch_order`), so a resumed run
 sees exactly the batches of one that never stopped.
@@ -20,6 +21,7 @@ import numpy as np
 
 from taljax import geometry
 from taljax.dataset import Dataset, DatasetView, pad_rows
+from taljax.interfaces import ATTITUDE, PLANAR
 from taljax.train.config import TrainError
 
 
@@ -120,7 +122,7 @@ def stage2_batch(view: DatasetView, idx: np.ndarray, norm) -> TransitionBatch:
     t = view.transition_arrays(idx)
     prev = geometry.heading_delta(t["pose_prev"], t["pose"])
     target = _normalised_residual(t["pose"], t["pose_next"], prev, norm)
-    return TransitionBatch(t["map_index"].astype(np.int32), t["pose_map"][:, [0, 1, 5]].astype(np.float32),
+    return TransitionBatch(t["map_index"].astype(np.int32), t["pose_map"][:, PLANAR].astype(np.float32),
                            prev.astype(np.float32), t["control"].astype(np.float32), target.astype(np.float32))
 
 
@@ -199,10 +201,16 @@ def bc_examples(model, view: DatasetView, chunk: int = 2048) -> dict[str, np.nda
     return {"features": np.concatenate(out), "control": np.asarray(a["tick_control"][starts], np.float32)}
 
 
-def baseline_arrays(model, inp: dict, norm) -> dict[str, np.ndarray]:
-    """Training inputs and targets for a WMVCT or explicit-patch model from :func:`transition_inputs`."""
-    if model.name == "wmvct":
-        return {"patch": inp["patch_next"].astype(np.float32), "target": inp["pose_next"][:, 3:5].astype(np.float32)}
+def wmvct_arrays(inp: dict, norm) -> dict[str, np.ndarray]:
+    """WMVCT's attitude examples from :func:`transition_inputs`: the patch at the next pose
+    ``[N, n_l, n_w]`` (m) -> its roll and pitch ``[N, 2]`` (rad)."""
+    return {"patch": inp["patch_next"].astype(np.float32), "target": inp["pose_next"][:, ATTITUDE].astype(np.float32)}
+
+
+def explicit_arrays(inp: dict, norm) -> dict[str, np.ndarray]:
+    """The explicit-patch model's examples from :func:`transition_inputs`: the patch at the
+    pose relative to the map's centre cell, the last increment, the command -> the
+    residual normalised by ``norm``."""
     prev = geometry.heading_delta(inp["pose_prev"], inp["pose"])
     target = _normalised_residual(inp["pose"], inp["pose_next"], prev, norm)
     return {"patch": (inp["patch_now"] - inp["ref"][:, None, None]).astype(np.float32),

@@ -6,7 +6,7 @@
   ``rollout_steps`` K > 1, Huber of the pose errors after every step of K-step open-loop
   rollouts, scaled by :data:`ROLLOUT_SCALE`.
 * Baselines: the attitude MSE (WMVCT), the command MSE (behaviour cloning) or the residual
-  Huber (explicit patch), each model's :meth:`loss`-free form chosen by its name here.
+  Huber (explicit patch), passed to :func:`baseline_step` by the baseline's registry entry.
 
 Every step has one signature, ``step(state, frozen, batch, aux, model, cfg, total_steps)
 -> (state, metrics)``, so :func:`taljax.train.loop.fit` drives all of them.
@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from taljax import optim
+from taljax.interfaces import ANGLES, POSE, PREV, X, XYZ, Y, YAW
 from taljax.models import base, tal
 from taljax.train.batches import PatchBatch, TransitionBatch
 
@@ -78,8 +79,8 @@ def rollout_states(model: tal.TAL, variables, z_m, center, x0, controls):
     fixed for the whole rollout. The same arithmetic as :meth:`TAL.step` (unfolded, so it
     can be differentiated with respect to the map branch that the fold absorbs)."""
     def f(x, u):
-        pose, prev = x[:, :6], x[:, 6:]
-        pm = jnp.stack([pose[:, 0] - center[:, 0], pose[:, 1] - center[:, 1], pose[:, 5]], axis=-1)
+        pose, prev = x[:, POSE], x[:, PREV]
+        pm = jnp.stack([pose[:, X] - center[:, 0], pose[:, Y] - center[:, 1], pose[:, YAW]], axis=-1)
         d_n = model.predict_normalised(variables, z_m, pm, prev, u)
         xn = jax.vmap(base.advance)(pose, tal.to_increment(variables, d_n, pose, prev))
         return xn, xn
@@ -90,8 +91,9 @@ def rollout_states(model: tal.TAL, variables, z_m, center, x0, controls):
 def rollout_errors(states, poses):
     """Pose errors ``[B, K, 6]`` of rollout states ``[B, K, 12]`` against true poses
     ``[B, K, 6]``; angles wrapped smoothly (``atan2``), so the loss has gradients everywhere."""
-    e = states[..., :6] - poses
-    return jnp.concatenate([e[..., :3], jnp.arctan2(jnp.sin(e[..., 3:]), jnp.cos(e[..., 3:]))], axis=-1)
+    e = states[..., POSE] - poses
+    a = e[..., ANGLES]
+    return jnp.concatenate([e[..., XYZ], jnp.arctan2(jnp.sin(a), jnp.cos(a))], axis=-1)
 
 
 def rollout_loss(model: tal.TAL, frozen, train_params, z_all, batch):
@@ -132,24 +134,30 @@ def train_step(state: TrainState, frozen, batch, z_all, model: tal.TAL, cfg, tot
     return TrainState(params, opt, batch_stats), {"loss": loss, "grad_norm": gnorm, "lr": lr}
 
 
-def baseline_loss(model, params, variables, batch: dict):
-    """The loss of a baseline's learned part, ``variables`` its fixed (untrained) entries."""
-    v = {**variables, "params": params}
-    if model.name == "bc":
-        return jnp.mean(jnp.square(model.apply(v, batch["features"]) - batch["control"]))
-    if model.name == "wmvct":
-        roll, pitch = model.attitude(v, batch["patch"])
-        return jnp.mean(jnp.square(roll - batch["target"][:, 0]) + jnp.square(pitch - batch["target"][:, 1]))
-    pred = model.predict_normalised(v, batch["patch"], batch["prev"], batch["control"])
+def wmvct_loss(model, params, fixed, batch: dict):
+    """WMVCT's attitude MLP: MSE of roll and pitch (rad) from the patch at the next pose."""
+    roll, pitch = model.attitude({**fixed, "params": params}, batch["patch"])
+    return jnp.mean(jnp.square(roll - batch["target"][:, 0]) + jnp.square(pitch - batch["target"][:, 1]))
+
+
+def explicit_loss(model, params, fixed, batch: dict):
+    """The explicit-patch model: Huber of the normalised residual, as TAL's stage 2."""
+    pred = model.predict_normalised({**fixed, "params": params}, batch["patch"], batch["prev"], batch["control"])
     return jnp.mean(huber(pred - batch["target"]))
 
 
-@functools.partial(jax.jit, static_argnames=("model", "cfg", "total_steps"))
-def baseline_step(state: TrainState, frozen, batch, aux, model, cfg, total_steps: int):
-    """One optimisation step of a baseline (``state.params``: all its params; ``aux`` unused)."""
-    loss, grads = jax.value_and_grad(lambda p: baseline_loss(model, p, frozen, batch))(state.params)
+def bc_loss(model, params, fixed, batch: dict):
+    """Behaviour cloning: MSE of the recorded command from the hindsight-goal features."""
+    return jnp.mean(jnp.square(model.apply({**fixed, "params": params}, batch["features"]) - batch["control"]))
+
+
+@functools.partial(jax.jit, static_argnames=("model", "cfg", "total_steps", "loss"))
+def baseline_step(state: TrainState, frozen, batch, aux, model, cfg, total_steps: int, loss=explicit_loss):
+    """One optimisation step of a baseline: ``loss(model, params, frozen, batch)`` (one of
+    the above) on ``state.params``, all its params (``aux`` unused)."""
+    value, grads = jax.value_and_grad(lambda p: loss(model, p, frozen, batch))(state.params)
     params, opt, gnorm, lr = _descend(grads, state.opt, state.params, cfg, total_steps)
-    return TrainState(params, opt, state.batch_stats), {"loss": loss, "grad_norm": gnorm, "lr": lr}
+    return TrainState(params, opt, state.batch_stats), {"loss": value, "grad_norm": gnorm, "lr": lr}
 
 
 @functools.partial(jax.jit, static_argnames=("model",))
