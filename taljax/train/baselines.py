@@ -158,8 +158,8 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
     arrays = spec.arrays(inp, variables.get("norm"))
     fixed = {k: v for k, v in variables.items() if k != "params"}
     task = loop.Task(step=functools.partial(losses.baseline_step, loss=spec.loss), model=model, frozen=fixed,
-                     n_items=len(next(iter(arrays.values()))), batch=lambda sel: {k: v[sel] for k, v in arrays.items()}, evaluate=spec.evaluate(model, ds),
-                     join=_join)
+                     n_items=len(next(iter(arrays.values()))), batch=lambda sel: {k: v[sel] for k, v in arrays.items()},
+                     evaluate=spec.evaluate(model, ds), join=_join)
     state, step0 = loop.start_state(variables["params"], {}, train_state)
     run = loop.Run(out, cfg, model.config, {**meta, "stage": kind}, provenance, key="test", stage=kind,
                    label=f"train {kind}", resume=resume, overwrite=overwrite)

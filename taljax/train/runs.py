@@ -166,7 +166,8 @@ def short(key: str, v) -> str:
 def resume_differences(meta: dict, cfg: TrainConfig, provenance: dict, preset: str | None = None,
                        run_preset: str | None = None, tal_run: str | None = None) -> list[tuple[str, Any, Any]]:
     """``[(setting, recorded, asked)]`` where a resume asks other than the run had (its
-    checkpoint's ``meta``, and ``run_preset`` its model's preset): every field of ``cfg`` but :data:`RESUME_MAY_CHANGE`, the data (path, sources' sha256, split sizes),
+    checkpoint's ``meta``, and ``run_preset`` its model's preset): every field of ``cfg``
+    but :data:`RESUME_MAY_CHANGE`, the data (path, sources' sha256, split sizes),
     ``preset`` (stage 1) and the stage-1 checkpoint ``tal_run``, where given and recorded."""
     rec = config_of(type(cfg), meta.get("train_config") or {})
     diff = [(f.name, getattr(rec, f.name), getattr(cfg, f.name)) for f in dataclasses.fields(cfg)
