@@ -48,6 +48,7 @@ from taljax import geometry
 from taljax import terrain as T
 from taljax._fs import atomic_file
 from taljax.journal import TrialJournal, checkpoint_file, run_key  # noqa: F401 (TrialJournal: this module's API)
+from taljax.interfaces import PITCH, ROLL, X, XY, XYZ, Y
 from taljax.sim.driver import Monitor, MonitorConfig
 from taljax.sim.perception import ElevationMapper, MapConfig
 from taljax.sim.world import Simulator
@@ -204,12 +205,8 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         p = sim.state().pose
         prev = poses[-2] if len(poses) > 1 else p
         obs = NavObservation(sim.time - t0, p, geometry.heading_delta(prev, poses[-1]), clock["emap"], goal)
-        c0 = timer()
-        u = np.asarray(planner.act(obs), float)
-        dt_plan = timer() - c0
+        u, dt_plan = _act(planner, obs, timer, plans if cfg.record_plans else None)
         compute.append(dt_plan)
-        if cfg.record_plans and hasattr(getattr(planner, "last_plan", None), "chosen"):
-            plans.append(np.asarray(planner.last_plan.chosen)[:, :3])
         if callback is not None:
             try:
                 callback(sim.time - t0, p, planner, dt_plan)
@@ -243,6 +240,19 @@ def _compute_rates(compute: list[float], cfg: TrialConfig) -> dict[str, Any]:
             "control_hz": (float(min(1.0 / TICK, 1.0 / max(eff, 1e-9))) if cfg.mode == "realtime" else 1.0 / TICK)}
 
 
+def _act(planner, obs, timer, plans: list | None):
+    """The planner's command ``[2]`` and its compute time (s); MPPI's chosen path ``[H, 3]``
+    appended to ``plans`` where given."""
+    from taljax.mppi import PlanInfo
+
+    c0 = timer()
+    u = np.asarray(planner.act(obs), float)
+    dt_plan = timer() - c0
+    if plans is not None and isinstance(planner.last_plan, PlanInfo):
+        plans.append(np.asarray(planner.last_plan.chosen)[:, XYZ])
+    return u, dt_plan
+
+
 def _start_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig, start, goal):
     """The robot placed at ``start``, the mapper's first map, the planner compiled and
     warmed up outside the clock (compile time is not planning time), the monitor reset."""
@@ -271,10 +281,10 @@ def judge(sim: Simulator, monitor: Monitor, t: float, p: np.ndarray, goal: np.nd
         return "rollover", "simulation diverged"
     if ev is not None:
         return ev, ""
-    if math.hypot(p[0] - goal[0], p[1] - goal[1]) <= cfg.goal_tolerance:
+    if math.hypot(p[X] - goal[0], p[Y] - goal[1]) <= cfg.goal_tolerance:
         return "success", ""
     if not sim.in_bounds(0.3):
-        tumbling = max(abs(p[3]), abs(p[4])) > cfg.monitor.rollover_angle
+        tumbling = max(abs(p[ROLL]), abs(p[PITCH])) > cfg.monitor.rollover_angle
         return ("rollover" if tumbling else "timeout"), "left the terrain" + (" tumbling" if tumbling else "")
     if t >= cfg.time_limit_s - 0.5 * sim.timestep:
         return "timeout", "time limit"
@@ -292,14 +302,14 @@ def trial_record(seed: int, outcome: str, reason: str, times, poses, start, goal
 
     P = np.asarray(poses)
     goal = np.asarray(goal, float)
-    seg = np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1)
-    roll, pitch = np.abs(P[:, 3]), np.abs(P[:, 4])
+    seg = np.linalg.norm(np.diff(P[:, XY], axis=0), axis=1)
+    roll, pitch = np.abs(P[:, ROLL]), np.abs(P[:, PITCH])
     return {"seed": int(seed), "outcome": outcome, "reason": reason, "time_s": float(times[-1]),
-            "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, :2] - goal))),
+            "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, XY] - goal))),
             "roll_mean": float(roll.mean()), "roll_max": float(roll.max()), "pitch_mean": float(pitch.mean()),
             "pitch_max": float(pitch.max()), "plans": int(plans), "compute_ms_median": num(compute_ms_median),
             "planning_hz": num(planning_hz), "control_hz": num(control_hz),
-            "start": np.asarray(start, float).tolist(), "goal": goal.tolist(), "path": P[:, :3].round(4).tolist()}
+            "start": np.asarray(start, float).tolist(), "goal": goal.tolist(), "path": P[:, XYZ].round(4).tolist()}
 
 
 # ---------------------------------------------------------------------------------------
@@ -345,7 +355,7 @@ def _trial_job(name, checkpoint, mppi_kw, terrain, cfg, goal, record, seed):
     key = (name, ck_key, tuple(sorted(mppi_kw.items())))
     if _WORKER.get("key") != key:
         ck = executor.land(checkpoint) if isinstance(checkpoint, executor.FileBlob) else checkpoint
-        _WORKER["planner"] = planners.make(name, ck, dataclasses.replace(planners.NAV_MPPI, **mppi_kw))
+        _WORKER["planner"] = planners.PlannerFactory(name, ck, tuple(sorted(mppi_kw.items())))()
         _WORKER["key"] = key
     if isinstance(terrain, executor.FileBlob):
         terrain = executor.land(terrain)
