@@ -58,17 +58,11 @@ def _start_state(pose_prev: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 def one_step(model, variables, view: DatasetView, batch: int = 512) -> tuple[np.ndarray, np.ndarray]:
     """Predicted and true next poses ``[N, 6]`` for every transition of ``view``."""
-    a = view.ds.arrays
     preds, trues = [], []
-    for k in range(0, len(view), batch):
-        idx = view.transitions[k:k + batch]
-        t = view.transition_arrays(idx)
-        n = len(idx)
-        mi = t["map_index"]
-        heights = view.ds.maps_at(mi)
+    for t, heights, centers in view.transition_chunks(batch):
+        n = len(heights)
         x = _start_state(t["pose_prev"], t["pose"])
-        out = step_batch(model, variables, jnp.asarray(pad_rows(heights, batch)),
-                         jnp.asarray(pad_rows(np.asarray(a["map_center"][mi], np.float32), batch)),
+        out = step_batch(model, variables, jnp.asarray(pad_rows(heights, batch)), jnp.asarray(pad_rows(centers, batch)),
                          jnp.asarray(pad_rows(x, batch)), jnp.asarray(pad_rows(t["control"].astype(np.float32), batch)))
         preds.append(np.asarray(out)[:n, POSE])
         trues.append(t["pose_next"])

@@ -104,13 +104,20 @@ def test_two_processes_train_as_one_process_with_two_devices(tiny_data, tmp_path
     assert any(not np.allclose(a, b) for a, b in zip(shipped, _params(str(tmp_path / "p0"))))
 
 
-def test_unreachable_coordinator_is_one_line_within_30s(tmp_path):
-    p = _train(tmp_path / "data", tmp_path / "x", "--coordinator", f"127.0.0.1:{_free_port()}",
-               "--num-processes", "2", "--process-id", "1")
-    _out, err = p.communicate(timeout=30)
-    assert p.returncode == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "cannot reach process 0" in lines[0], err
+def test_unreachable_coordinator_is_one_line_within_30s(tmp_path, capsys, monkeypatch):
+    """In this process, with the wait cut to a second (the command's own is PROBE_TIMEOUT_S):
+    the probe runs before JAX's distributed client, so nothing of JAX is left half set up."""
+    from taljax import distributed
+    from taljax.cli import main
+
+    assert distributed.PROBE_TIMEOUT_S <= 25.0          # the command's bound, with start-up, under 30 s
+    monkeypatch.setattr(distributed, "PROBE_TIMEOUT_S", 1.0)
+    code = main(["train", "kd", "--data", str(tmp_path / "data"), "--tal", SHIPPED_TAL, "--out", str(tmp_path / "x"),
+                 "--no-progress", *STEPS, "--coordinator", f"127.0.0.1:{_free_port()}", "--num-processes", "2",
+                 "--process-id", "1"])
+    assert code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "cannot reach process 0" in lines[0], lines
     assert not (tmp_path / "x").exists()
 
 

@@ -51,7 +51,7 @@ def _interrupted(command: str | None, args) -> int:
     what = "nothing written"
     for g in _GROUPS:
         what = _group(g).INTERRUPTED.get(command, what)
-    what = (what(args) if args is not None else "nothing written") if callable(what) else what
+    what = what(args) if callable(what) else what     # args None: the interrupt came before parsing ended
     print(f"taljax: interrupted ({_interrupt.received() or 'SIGINT'}); {what}", file=sys.stderr)
     return 130
 

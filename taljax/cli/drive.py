@@ -73,7 +73,7 @@ def add_parsers(sub) -> None:
 
 INTERRUPTED = {
     "navigate": lambda a: (f"no trials written to {a.json}; those finished are kept in {_journal(a.json)} "
-                           f"(the same command resumes)" if a.json else
+                           f"(the same command resumes)" if a is not None and a.json else
                            "no trials written (with --json the finished ones are kept to resume)"),
     "demo": "episode stopped",
     "view": "stopped",

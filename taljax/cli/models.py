@@ -89,7 +89,8 @@ def add_parsers(sub) -> None:
 
 
 INTERRUPTED = {
-    "train": lambda a: (f"the last complete checkpoint in {a.out} is kept" +
+    # Called with the parsed arguments, or None when the interrupt came before parsing ended.
+    "train": lambda a: "nothing written" if a is None else (f"the last complete checkpoint in {a.out} is kept" +
                         (" (an --overwrite keeps the old run's until the new one's first)" if a.overwrite else
                          " (--resume continues from it)")
                         if os.path.exists(os.path.join(a.out, "checkpoint.msgpack")) else

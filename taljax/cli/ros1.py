@@ -73,7 +73,7 @@ def add_parsers(sub) -> None:
 
 # Only what ends a command with exit 130: a drive node interrupted while it starts (once it
 # runs, Ctrl-C / SIGTERM are its normal end: a final zero command, the report, exit 0).
-INTERRUPTED = {"ros1": lambda a: ("trial stopped; no --json written" if a.ros1_command == "sim"
+INTERRUPTED = {"ros1": lambda a: ("trial stopped; no --json written" if a is not None and a.ros1_command == "sim"
                                   else "stopped while starting; nothing published, nothing written")}
 
 

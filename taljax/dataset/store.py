@@ -141,6 +141,15 @@ class DatasetView:
                 "control": np.asarray(a["tick_control"][i]), "map_index": np.asarray(a["tick_map"][i]),
                 "pose_map": np.asarray(a["tick_pose_map"][i]), "has_prev": has_prev, "tick": i}
 
+    def transition_chunks(self, size: int) -> Iterator[tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]]:
+        """Every transition in order, ``size`` at a time: ``(fields, heights [n, cells, cells],
+        map centres [n, 2])`` (the fields as :meth:`transition_arrays`; the last chunk may be short)."""
+        a = self.ds.arrays
+        for k in range(0, len(self), size):
+            t = self.transition_arrays(self.transitions[k:k + size])
+            mi = t["map_index"]
+            yield t, self.ds.maps_at(mi), np.asarray(a["map_center"][mi], np.float32)
+
     def patch_arrays(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         a = self.ds.arrays
         return {"map_index": np.asarray(a["patch_map"][idx]), "pose": np.asarray(a["patch_pose"][idx]),

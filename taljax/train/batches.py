@@ -155,16 +155,10 @@ def transition_inputs(view: DatasetView, resolution: float, patch_shape, chunk: 
     geom = patches.PatchGeometry.of_shape(resolution, patch_shape)
     cut = jax.jit(jax.vmap(lambda h, p: patches.extract_patch(h, geom, p)))
     ground = jax.jit(jax.vmap(lambda h, xy: patches.map_height(h, resolution, xy)))
-    a = view.ds.arrays
     out: dict[str, list] = {k: [] for k in ("patch_now", "patch_next", "ref", "ground_next", "pose_prev", "pose",
                                             "pose_next", "control")}
-    for k in range(0, len(view), chunk):
-        idx = view.transitions[k:k + chunk]
-        t = view.transition_arrays(idx)
-        n = len(idx)
-        mi = t["map_index"]
-        h = view.ds.maps_at(mi)
-        c = np.asarray(a["map_center"][mi], np.float32)
+    for t, h, c in view.transition_chunks(chunk):
+        n = len(h)
         now, nxt = _map_frame(t["pose"], c), _map_frame(t["pose_next"], c)
         hp = jnp.asarray(pad_rows(h, chunk))
         out["patch_now"].append(np.asarray(cut(hp, jnp.asarray(pad_rows(now, chunk))))[:n])
