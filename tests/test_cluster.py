@@ -9,7 +9,7 @@ must run."""
 
 from __future__ import annotations
 
-import _thread
+import contextlib
 import hashlib
 import json
 import os
@@ -127,20 +127,25 @@ def test_a_task_killed_mid_run_is_retried(cluster, local_bags, tmp_path):
 
 
 @needs_ray
-def test_interrupted_ray_recording_resumes_without_redoing_bags(cluster, local_bags, tmp_path):
-    """Ctrl-C (KeyboardInterrupt in the driver) once the first bag is written: the tasks
-    are cancelled, nothing partial is left; the rerun records only the missing bags."""
+def test_interrupted_ray_recording_resumes_without_redoing_bags(cluster, local_bags, tmp_path, monkeypatch):
+    """Ctrl-C (KeyboardInterrupt in the driver) right after the first bag is written: the
+    tasks are cancelled, nothing partial is left; the rerun records only the missing bags.
+    The interrupt is raised where the driver commits that bag (a timer thread's could come
+    too late, once every bag was in)."""
     out = tmp_path / "bags"
     os.makedirs(out)
+    real = record.atomic_file
 
-    def interrupt_after_first_bag():
-        while not [f for f in os.listdir(out) if f.endswith(".mcap") and not f.startswith(".")]:
-            time.sleep(0.02)
-        _thread.interrupt_main()
+    @contextlib.contextmanager
+    def commit_then_interrupt(path, mode="wb"):
+        with real(path, mode) as f:
+            yield f
+        raise KeyboardInterrupt
 
-    threading.Thread(target=interrupt_after_first_bag, daemon=True).start()
+    monkeypatch.setattr(record, "atomic_file", commit_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         record.record(SPECS, str(out), ray="auto", show_progress=False)
+    monkeypatch.setattr(record, "atomic_file", real)
     kept = _digests(out)
     assert 1 <= len(kept) < len(SPECS)
     assert not [f for f in os.listdir(out) if f.startswith(".")]
