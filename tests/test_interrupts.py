@@ -167,3 +167,20 @@ def test_sigterm_ends_a_command_like_sigint(small_data, old_dataset):
     _check_interrupted(code, err, "an existing --out is unchanged")
     assert err.strip().splitlines()[-1].startswith("taljax: interrupted (SIGTERM)")
     assert _tree_digest(old_dataset) == before
+
+
+def test_every_command_names_what_an_interrupt_before_parsing_kept(capsys, monkeypatch):
+    """Before the arguments are parsed (args None) each command's line is one that needs
+    none of them: a message that reads them would raise and lose the exit code."""
+    from taljax import _interrupt, cli
+
+    # end() ignores SIGINT and SIGTERM from then on: right for a command, not for pytest
+    # (and every subprocess after it would inherit the ignored signals).
+    monkeypatch.setattr(_interrupt, "end", lambda: None)
+
+    for command in ("simulate", "dataset", "bag", "train", "model", "navigate", "demo", "view", "ros1", None):
+        assert cli._interrupted(command, None) == 130
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("taljax: interrupted (SIG"), (command, lines)
+    cli._interrupted("ros1", None)
+    assert "stopped while starting" in capsys.readouterr().err
