@@ -8,6 +8,9 @@ per step, 400 samples x 20 steps, lambda 0.1, sigma (0.2, 0.5), controls in [-1,
 * ``pytorch_mppi`` (``pip install '.[peers]'``: torch CPU and pytorch-mppi): the step as a
   torch module (:class:`TorchTALStep`, the same arithmetic layer by layer; tested against
   :meth:`taljax.models.tal.TAL.step` to 1e-5), eager.
+* ``taljax`` on the peers' workload (:func:`taljax_same_workload`): :func:`taljax.mppi.plan`
+  with the fold given (:class:`Prefolded`: no map embedding) and the simple cost, so that
+  the three differ only in how the planner runs the same network.
 * ``jax_mppi`` (from a source checkout: its PyPI release builds a CUDA extension; give
   ``--jax-mppi-src DIR/src``; it needs ``jaxtyping`` and ``chex``): its ``command`` jitted
   with the step and cost static.
@@ -15,6 +18,7 @@ per step, 400 samples x 20 steps, lambda 0.1, sigma (0.2, 0.5), controls in [-1,
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import sys
 
@@ -114,3 +118,46 @@ def jax_mppi_command(model, variables, ctx, samples: int = 400, horizon: int = 2
                            lambda_=LAMBDA, u_min=jnp.array([-1.0, -1.0]), u_max=jnp.array([1.0, 1.0]),
                            key=jax.random.PRNGKey(0))
     return jax.jit(functools.partial(jm.command, cfg, dynamics=dynamics, running_cost=simple_cost_jax)), state
+
+
+@dataclasses.dataclass(frozen=True)
+class Prefolded:
+    """A TAL model whose map context is given, not embedded: ``variables = {"inner": the
+    model's variables, "ctx": its embed_map of the map}`` (the peers' workload)."""
+
+    inner: object
+    name = "tal"
+
+    @property
+    def config(self):
+        return self.inner.config
+
+    def embed_map(self, variables, heights, center):
+        return variables["ctx"]
+
+    def step(self, variables, ctx, x, u):
+        return self.inner.step(variables["inner"], ctx, x, u)
+
+    def rollout_inputs(self, variables, ctx, controls):
+        return self.inner.rollout_inputs(variables["inner"], ctx, controls)
+
+    def step_batch(self, aux, x, inputs_t):
+        return self.inner.step_batch(aux, x, inputs_t)
+
+
+def _simple_running(config, x, u, obs):
+    return simple_cost_jax(x, u)
+
+
+def _no_terminal(config, x, obs):
+    return jnp.float32(0.0)
+
+
+def taljax_same_workload(model, variables, ctx, samples: int = 400, horizon: int = 20):
+    """``(config, model, variables)`` for :func:`taljax.mppi.plan` doing what the peers do:
+    the fold given, the simple cost, the peers' lambda and sigma."""
+    from taljax import mppi
+
+    cfg = mppi.MPPIConfig(samples=samples, horizon=horizon, temperature=LAMBDA, noise_sigma=SIGMA,
+                          running_cost=_simple_running, terminal_cost=_no_terminal)
+    return cfg, Prefolded(model), {"inner": variables, "ctx": ctx}

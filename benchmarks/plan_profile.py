@@ -7,8 +7,11 @@ Pieces (400 samples x 20 steps unless ``--samples`` / ``--horizon``, default cos
   same arguments and doing nothing (the per-call cost of passing them).
 * ``embed_map`` (map CNN and fold), and its two parts: the CNN alone and the fold alone.
 * ``noise``: drawing the ``[K, H, 2]`` normals.
-* ``rollout``: the ``vmap``-over-samples ``scan``-over-steps model rollout without costs;
-  ``rollout + cost``: with the running and terminal cost, as the planner runs it.
+* ``rollout (vmap of step)``: the ``vmap``-over-samples ``scan``-over-steps rollout of
+  ``model.step`` without costs; ``rollout (batched step)``: the planner's rollout, one
+  ``scan`` of TAL fast's batched step (:mod:`taljax.models.tal_rollout`: the control
+  branch for all steps at once, fused heads); ``rollout + cost``: with the running and
+  terminal cost, as the planner runs it.
 * ``chosen``: the one-sample rollout of the updated sequence (what the view draws).
 * Per layer of the step, each in a ``scan`` of ``H`` steps whose input is carried from
   step to step (so XLA cannot hoist it out of the loop): attention hidden layer (4 -> 64,
@@ -39,7 +42,7 @@ from _util import write_json  # noqa: E402
 
 from taljax import checkpoint as ckpt  # noqa: E402
 from taljax import mppi  # noqa: E402
-from taljax.models import tal  # noqa: E402
+from taljax.models import base, tal  # noqa: E402
 
 
 def timeit(f, *args, repeats: int = 30, budget_s: float = 3.0) -> float:
@@ -119,11 +122,12 @@ def main(argv=None) -> int:
             return jax.lax.scan(lambda x, u: (model.step(v, ctx, x, u),) * 2, obs.state, seq)[1]
         return jax.vmap(one)(controls)
 
-    row("rollout", timeit(jax.jit(rollout), v, ctx, controls))
+    row("rollout (vmap of step)", timeit(jax.jit(rollout), v, ctx, controls))
+    batched = jax.jit(lambda v, ctx, controls: base.batched_rollout(model, v, ctx, obs.state, controls))
+    row("rollout (batched step)", timeit(batched, v, ctx, controls))
     rc = jax.jit(lambda v, ctx, controls: mppi._rollout_costs(cfg, model, v, ctx, obs, controls, d0))
     row("rollout + cost", timeit(rc, v, ctx, controls))
-    chosen = jax.jit(lambda v, ctx, seq: jax.lax.scan(lambda x, u: (model.step(v, ctx, x, u),) * 2,
-                                                       obs.state, seq)[1])
+    chosen = jax.jit(lambda v, ctx, seq: base.batched_rollout(model, v, ctx, obs.state, seq[None]))
     row("chosen (1 sample)", timeit(chosen, v, ctx, controls[0]))
 
     # Per layer, carried through h steps at [k, ...].

@@ -173,7 +173,8 @@ def batched(model, variables, sizes=(1, 4, 16, 64), rng=None, budget_s: float = 
 
 def peers(model, variables, jax_mppi_src: str | None, rounds: int = 100) -> list[dict]:
     """taljax's plan (TAL fast, default cost, map embedded every plan) against the peers
-    driving the same network (no map, simple cost), interleaved call by call (see _peers)."""
+    driving the same network (no map, simple cost), interleaved call by call (see _peers);
+    also taljax's plan on the peers' workload (the fold given, the simple cost)."""
     import _peers
 
     cfg = mppi.MPPIConfig()
@@ -182,6 +183,9 @@ def peers(model, variables, jax_mppi_src: str | None, rounds: int = 100) -> list
     ctx = jax.jit(model.embed_map)(variables, obs.heights, obs.center)
     state = mppi.init_state(cfg, jax.random.PRNGKey(0))
     calls = {"taljax plan": lambda: mppi.plan(cfg, model, variables, state, obs)}
+    s_cfg, s_model, s_vars = _peers.taljax_same_workload(model, variables, ctx)
+    s_state = mppi.init_state(s_cfg, jax.random.PRNGKey(0))
+    calls["taljax, peers' workload"] = lambda: mppi.plan(s_cfg, s_model, s_vars, s_state, obs)
     try:
         cmd, st = _peers.jax_mppi_command(model, variables, ctx, src=jax_mppi_src)
         calls["jax_mppi command"] = lambda: cmd(st, obs.state)
@@ -205,9 +209,10 @@ def peers(model, variables, jax_mppi_src: str | None, rounds: int = 100) -> list
             ts[n].append(time.perf_counter() - t)
     rows = [{"planner": n, **_percentiles(x)} for n, x in ts.items()]
     ours = rows[0]["ms"]
+    rows[1]["note"] = "taljax's plan with the fold given and the simple cost: what the peers compute"
     for r in rows:
         r["ratio_to_taljax"] = r["ms"] / ours
-        print(f"{r['planner']:<22}{r['ms']:>9.2f} ms  p90 {r['ms_p90']:>7.2f}  p99 {r['ms_p99']:>7.2f}  "
+        print(f"{r['planner']:<26}{r['ms']:>9.2f} ms  p90 {r['ms_p90']:>7.2f}  p99 {r['ms_p99']:>7.2f}  "
               f"{r['ratio_to_taljax']:>5.2f}x taljax's time", flush=True)
     return rows
 

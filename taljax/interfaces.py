@@ -13,7 +13,7 @@ these types without loading another.
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 # The model state x [..., 12]: slices and indices.
 STATE_DIM = 12
@@ -47,6 +47,24 @@ class Model(Protocol):
     def step(self, variables: dict, ctx: dict, x, u):
         """One 0.1 s step of one sample: state ``x [12]``, control ``u [2]`` (throttle,
         steering in [-1, 1]) -> the next state ``[12]``."""
+
+
+@runtime_checkable
+class BatchedRollout(Protocol):
+    """Optional, for a model whose rollout of all samples is faster than ``vmap`` of its
+    :meth:`Model.step` (:func:`taljax.models.base.batched_rollout` falls back to that):
+
+    * ``rollout_inputs(variables, ctx, controls [K, H, 2]) -> (aux, inputs)``: once per
+      plan, ``aux`` a pytree of arrays for every step (weights fused for this map) and
+      ``inputs`` a pytree whose leaves lead with ``[H, K]`` (what each step needs of its
+      control, computed for all steps at once);
+    * ``step_batch(aux, x [K, 12], inputs_t) -> [K, 12]``: one step of all samples.
+
+    The states must be those of :meth:`Model.step` (to float32 round-off)."""
+
+    def rollout_inputs(self, variables: dict, ctx: dict, controls) -> tuple: ...
+
+    def step_batch(self, aux, x, inputs_t): ...
 
 
 class Policy(Protocol):

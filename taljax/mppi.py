@@ -6,8 +6,10 @@ static (frozen, hashable), everything that changes per call (map, robot state, g
 nominal sequence, key, even the model's variables) is traced, so new maps, states and
 goals never recompile. Inside: unknown cells filled (below), the map embedding once
 (``model.embed_map``, for TAL ``fast`` the exact fold of :mod:`taljax.models.tal`), then
-``iterations`` rounds of sample -> ``vmap``-over-samples ``lax.scan``-over-steps rollout ->
-cost -> weights -> update.
+``iterations`` rounds of sample -> rollout (one ``lax.scan`` over steps of all samples at
+once: the model's batched step, :class:`taljax.interfaces.BatchedRollout`, where it has one,
+else ``vmap`` of its ``step``; for TAL ``fast`` the control branch runs for every step
+before the loop) -> cost -> weights -> update.
 
 Nothing fails silently:
 
@@ -80,7 +82,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from taljax.interfaces import PITCH, POSE, ROLL, XY, YAW
-from taljax.models.base import initial_state
+from taljax.models.base import batched_rollout, initial_state, rollout_inputs, step_batch
 from taljax.patches import map_height
 from taljax.robot import VehicleParams
 
@@ -319,19 +321,26 @@ def _smooth(u, width: int):
 
 
 def _rollout_costs(config, model, variables, ctx, obs, controls, d0):
-    """States ``[K, H, 12]`` and total costs ``[K]`` of control sequences ``[K, H, 2]``."""
+    """States ``[K, H, 12]`` and total costs ``[K]`` of control sequences ``[K, H, 2]``.
+
+    One ``lax.scan`` over the steps of all samples at once (:func:`taljax.models.base.step_batch`:
+    the model's batched step where it has one, else ``vmap`` of its step), the running
+    cost of each step inside the loop (after it, on the whole ``[K, H]`` trajectory, the
+    cost's map look-ups ran at half the speed)."""
     run = config.running_cost or functools.partial(default_running_cost, d0=d0)
     term = config.terminal_cost or functools.partial(default_terminal_cost, d0=d0)
+    run_k = jax.vmap(lambda x, u: run(config, x, u, obs))
+    aux, inputs = rollout_inputs(model, variables, ctx, controls)
+    x0 = _shard_samples(jnp.broadcast_to(obs.state, (controls.shape[0],) + obs.state.shape))
 
-    def one(seq):
-        def f(x, u):
-            xn = model.step(variables, ctx, x, u)
-            return xn, (xn, run(config, xn, u, obs))
+    def f(x, step_in):
+        inp, u = step_in
+        xn = step_batch(model, aux, x, inp)
+        return xn, (xn, run_k(xn, u))
 
-        x_last, (xs, cs) = jax.lax.scan(f, obs.state, seq, unroll=config.unroll)
-        return xs, jnp.sum(cs) + term(config, x_last, obs)
-
-    return jax.vmap(one)(controls)
+    x_last, (xs, cs) = jax.lax.scan(f, x0, (inputs, jnp.swapaxes(controls, 0, 1)), unroll=config.unroll)
+    costs = jnp.sum(cs, axis=0) + jax.vmap(lambda x: term(config, x, obs))(x_last)
+    return jnp.swapaxes(xs, 0, 1), costs
 
 
 @functools.lru_cache(maxsize=64)
@@ -460,10 +469,7 @@ def _plan_one(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: 
                                                            length=config.iterations)
     xs, v, costs, w, n_finite = xs[-1], v[-1], costs[-1], w[-1], n_finite[-1]
 
-    def traj(seq):
-        return jax.lax.scan(lambda x, u: (model.step(variables, ctx, x, u),) * 2, obs.state, seq)[1][:, POSE]
-
-    chosen = traj(new)
+    chosen = batched_rollout(model, variables, ctx, obs.state, new[None])[0, :, POSE]
     fill = new[-1:] if config.tail == "repeat" else jnp.zeros((1, 2), new.dtype)
     shifted = jnp.concatenate([new[1:], fill])
     info = PlanInfo(rollouts=xs[:, :, :6], controls=v, costs=costs, weights=w, nominal=xs[0, :, :6],

@@ -14,6 +14,10 @@ from taljax.models import tal as T
 FOLD_TOL = 1e-5
 # float32 network arithmetic.
 F32_TOL = 1e-5
+# The batched rollout regroups the same products (fused heads, folded normalisation) and
+# 20 steps compound the round-off: states (metres, radians) agree to a few float32 ulps of
+# their magnitude (below 1) per step.
+ROLLOUT_TOL = 1e-5
 
 
 def _conv(cin, cout, k):
@@ -137,6 +141,33 @@ def test_fast_fold_is_exact():
     d = m.predict_normalised(v, jnp.broadcast_to(z_m, (n,) + z_m.shape[1:]), pm, xs[:, 6:], us)
     unfolded = T.to_increment(v, d, xs[:, :6], xs[:, 6:])
     assert np.abs(np.asarray(folded[:, 6:]) - np.asarray(unfolded)).max() < FOLD_TOL
+
+
+@pytest.mark.parametrize("preset", T.PRESETS)
+def test_batched_rollout_is_the_rollout_of_the_step(preset):
+    """TAL's batched rollout (control branch for all steps at once, fused heads; ``fast``
+    only, ``reference`` falls back to vmap of its step) gives the states of
+    :func:`taljax.models.base.rollout` of :meth:`TAL.step` for every sample."""
+    from taljax.interfaces import BatchedRollout
+    from taljax.models import base
+
+    m = T.TAL(T.preset(preset))
+    assert isinstance(m, BatchedRollout)
+    v = _drawn(m, seed=4)
+    v["norm"] = {**v["norm"], "state_mean": jnp.full(6, 0.01), "state_std": jnp.full(6, 0.3),
+                 "control_mean": jnp.array([0.2, 0.0]), "control_std": jnp.array([0.4, 0.6]),
+                 "delta_mean": jnp.full(6, 0.002), "delta_std": jnp.full(6, 0.02)}
+    rng = np.random.default_rng(5)
+    ctx = jax.jit(m.embed_map)(v, jnp.asarray(0.2 * rng.standard_normal((64, 64)), jnp.float32),
+                               jnp.array([0.3, -0.2]))
+    k, h = (64, 20) if preset == "fast" else (4, 3)     # reference: 14 M multiply-adds a step
+    x0 = jnp.asarray([0.2, -0.1, 0.05, 0.04, -0.02, 0.7, 0.01, 0.0, 0.0, 0.04, -0.02, 0.01], jnp.float32)
+    us = jnp.asarray(rng.uniform(-1, 1, (k, h, 2)), jnp.float32)
+    batched = jax.jit(lambda v, c, u: base.batched_rollout(m, v, c, x0, u))(v, ctx, us)
+    single = jax.jit(jax.vmap(lambda v, c, u: base.rollout(m, v, c, x0, u), in_axes=(None, None, 0)))(v, ctx, us)
+    assert batched.shape == (k, h, 12)
+    assert np.abs(np.asarray(batched) - np.asarray(single)).max() < ROLLOUT_TOL
+    assert np.abs(np.asarray(single[:, -1, :2] - x0[:2])).max() > 0.01   # the robot moved: a real check
 
 
 def test_step_integrates_the_increment_in_the_heading_frame(initialised):

@@ -24,6 +24,9 @@ GOAL = np.array([0.3, -0.2])
 OPT_TOL = 0.04
 # Two devices reduce the sample axis in another order: float32 round-off only.
 DEVICE_TOL = 1e-5
+# TAL fast's batched rollout regroups its products: costs of order 100 agree to float32
+# round-off (relative 1e-6), compounded over 20 steps.
+BATCHED_COST_RTOL = 1e-5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,6 +164,53 @@ def test_new_maps_states_and_goals_do_not_recompile():
         assert np.all(np.isfinite(np.asarray(u))) and int(info.finite) == SMALL_TAL.samples
     assert mppi._plan._cache_size() == before
     assert info.rollouts.shape == (32, 6, 6) and info.chosen.shape == (6, 6)
+
+
+@pytest.mark.parametrize("name", ["tal_fast", "kinematic"])
+def test_rollout_costs_are_those_of_each_sample_rolled_out_alone(name):
+    """The planner's rollout (one scan over steps of all samples, through the model's
+    batched step where it has one) gives, per sample, the states and the summed default
+    cost of the per-sample formulation: a scan of ``model.step`` and the running cost, and
+    the terminal cost on the last state. Bitwise for a model without a batched step."""
+    from taljax import models
+
+    if name == "kinematic":
+        model = models.kinematic()
+        variables = model.init()
+    else:
+        c = ckpt.load(ckpt.default_path("tal_fast"))
+        model, variables = c.model, c.variables
+    cfg = mppi.MPPIConfig(samples=64)
+    rng = np.random.default_rng(3)
+    obs = mppi.observation(rng.normal(0, 0.05, (64, 64)), [0.1, -0.1], [0.1, 0.0, 0.05, 0.0, 0.0, 0.5], [1.2, 0.4])
+    controls = jnp.asarray(rng.uniform(-1, 1, (64, cfg.horizon, 2)), jnp.float32)
+    d0 = jnp.float32(1.2)
+
+    def each(variables, obs, controls):
+        ctx = model.embed_map(variables, obs.heights, obs.center)
+
+        def one(seq):
+            def f(x, u):
+                xn = model.step(variables, ctx, x, u)
+                return xn, (xn, mppi.default_running_cost(cfg, xn, u, obs, d0))
+
+            x_last, (xs, cs) = jax.lax.scan(f, obs.state, seq)
+            return xs, jnp.sum(cs) + mppi.default_terminal_cost(cfg, x_last, obs, d0)
+
+        return jax.vmap(one)(controls)
+
+    def planner(variables, obs, controls):
+        ctx = model.embed_map(variables, obs.heights, obs.center)
+        return mppi._rollout_costs(cfg, model, variables, ctx, obs, controls, d0)
+
+    (xs0, c0), (xs1, c1) = jax.jit(each)(variables, obs, controls), jax.jit(planner)(variables, obs, controls)
+    assert xs1.shape == (64, cfg.horizon, 12) and c1.shape == (64,)
+    if name == "kinematic":
+        np.testing.assert_array_equal(np.asarray(xs1), np.asarray(xs0))
+        np.testing.assert_array_equal(np.asarray(c1), np.asarray(c0))
+    else:
+        np.testing.assert_allclose(np.asarray(c1), np.asarray(c0), rtol=BATCHED_COST_RTOL)
+        assert np.abs(np.asarray(xs1) - np.asarray(xs0)).max() < DEVICE_TOL
 
 
 def test_the_plan_is_one_xla_program():

@@ -46,7 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from taljax.interfaces import POSE, PREV, X, Y, YAW
-from taljax.models.base import advance, initial_state  # noqa: F401  (initial_state: re-exported)
+from taljax.models import tal_rollout
+from taljax.models.base import advance, generic_inputs, generic_step, initial_state  # noqa: F401
 
 PRESETS = ("reference", "fast")
 EMBED = (6, 6, 160)     # z_m and the attention weights
@@ -384,14 +385,17 @@ class TAL:
         bm = p["map_dense1"]["bias"]
         # pre[k] = sum_{p, d} wm[p, d, k] (sum_c wf[c, d] a[p, c] z[p, c] + bf[d]) + bm[k] over cells p,
         # and a = h @ w2 + b2. Contract over c first, then (p, d): 2 x 21 M multiply-adds,
-        # half of forming the map-specific [5760, 128] matrix first.
+        # half of forming the map-specific [5760, 128] matrix first; both as plain
+        # row-major products ([F * 36, 160] @ [160, 64], [F, 2304] @ [2304, 128]), which
+        # run about a fifth faster than the same einsums with their transposes.
         n_f = w2.shape[0]
-        zc = z_m.reshape(-1, EMBED[2])                                     # [36, 160]
-        wm_p = wm.reshape(zc.shape[0], TERRAIN[2], -1)                     # [36, 64, 128]
-        a_w = jnp.einsum("fpc,cd->fpd", w2.reshape(n_f, *zc.shape) * zc, wf)   # [F, 36, 64]
-        a_b = (b2.reshape(zc.shape) * zc) @ wf                             # [36, 64]
-        ctx["M"] = jnp.einsum("fpd,pdk->fk", a_w, wm_p)                    # [F, 128]
-        ctx["c"] = jnp.einsum("pd,pdk->k", a_b + bf, wm_p) + bm            # [128]
+        n_p = int(np.prod(EMBED[:2]))
+        zc = z_m.reshape(n_p, EMBED[2])                                     # [36, 160]
+        wm_p = wm.reshape(n_p * TERRAIN[2], -1)                            # [36 * 64, 128]
+        a_w = ((w2.reshape(n_f, n_p, EMBED[2]) * zc).reshape(n_f * n_p, EMBED[2]) @ wf)   # [F * 36, 64]
+        a_b = (b2.reshape(zc.shape) * zc) @ wf + bf                        # [36, 64]
+        ctx["M"] = a_w.reshape(n_f, -1) @ wm_p                             # [F, 128]
+        ctx["c"] = a_b.reshape(-1) @ wm_p + bm                             # [128]
         return ctx
 
     def step(self, variables, ctx, x, u):
@@ -405,6 +409,21 @@ class TAL:
         else:
             d_n = self.predict_normalised(variables, ctx["z_m"][None], pm[None], prev[None], u[None])[0]
         return advance(pose, to_increment(variables, d_n, pose, prev))
+
+    # -- the batched rollout (taljax.interfaces.BatchedRollout)
+    def rollout_inputs(self, variables, ctx, controls):
+        """Once per plan, controls ``[K, H, 2]`` -> ``(aux, inputs [H, K, ...])``: ``fast``
+        fuses its layers (:mod:`taljax.models.tal_rollout`), ``reference`` steps by ``vmap``."""
+        if not self.config.folded:
+            return generic_inputs(variables, ctx, controls)
+        return (tal_rollout.fused_weights(self.config, variables, ctx),
+                tal_rollout.control_inputs(self.config, variables, controls))
+
+    def step_batch(self, aux, x, inputs_t):
+        """One step of all samples, ``x [K, 12]`` -> ``[K, 12]`` (see :meth:`rollout_inputs`)."""
+        if not self.config.folded:
+            return generic_step(self, aux, x, inputs_t)
+        return tal_rollout.step_batch(self, aux, x, inputs_t)
 
 
 def to_increment(variables, d_n, pose, prev):
