@@ -143,24 +143,6 @@ def test_fast_fold_is_exact():
     assert np.abs(np.asarray(folded[:, 6:]) - np.asarray(unfolded)).max() < FOLD_TOL
 
 
-@pytest.mark.parametrize("k", [3, 4, 5])
-def test_single_channel_conv_is_flax_conv(k):
-    """The encoder's first layer (shifted multiply-adds) is ``nn.Conv``'s SAME stride-1
-    convolution: the same parameters from the same key, the same outputs (odd and even
-    kernels, whose SAME padding is uneven)."""
-    import flax.linen as nn
-
-    ours, theirs = T.SingleChannelConv(8, k), nn.Conv(8, (k, k), padding="SAME")
-    x = jnp.asarray(np.random.default_rng(k).normal(size=(2, 17, 17, 1)), jnp.float32)
-    v_ours, v_theirs = ours.init(jax.random.PRNGKey(7), x), theirs.init(jax.random.PRNGKey(7), x)
-    for name in ("kernel", "bias"):
-        np.testing.assert_array_equal(v_ours["params"][name], v_theirs["params"][name])
-    v = {"params": {"kernel": v_theirs["params"]["kernel"], "bias": jnp.linspace(-0.5, 0.5, 8)}}
-    a, b = ours.apply(v, x), theirs.apply(v, x)
-    assert a.shape == b.shape == (2, 17, 17, 8)
-    assert np.abs(np.asarray(a) - np.asarray(b)).max() < F32_TOL
-
-
 @pytest.mark.parametrize("preset", T.PRESETS)
 def test_batched_rollout_is_the_rollout_of_the_step(preset):
     """TAL's batched rollout (control branch for all steps at once, fused heads; ``fast``

@@ -119,30 +119,6 @@ def encoder_plan(cfg: TALConfig) -> list[tuple[int, int, int, str]]:
     return plan
 
 
-class SingleChannelConv(nn.Module):
-    """A stride-1 SAME convolution of a one-channel map, ``[B, n, n, 1]`` -> ``[B, n, n, F]``:
-    :class:`flax.linen.Conv`'s parameters and initialisers, computed as ``k * k`` shifted
-    multiply-adds that XLA fuses with what follows (a convolution with one input channel
-    ran at a few GFLOP/s, 0.39 ms of the encoder's first layer against 0.15)."""
-
-    features: int
-    kernel_size: int
-
-    @nn.compact
-    def __call__(self, x):
-        k = self.kernel_size
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, self.features))
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        n_i, n_j = x.shape[-3], x.shape[-2]
-        lo = (k - 1) // 2                   # SAME: XLA's padding, the extra cell after
-        xp = jnp.pad(x[..., 0], [(0, 0)] * (x.ndim - 3) + [(lo, k - 1 - lo)] * 2)
-        out = bias
-        for di in range(k):
-            for dj in range(k):
-                out = out + xp[..., di:di + n_i, dj:dj + n_j, None] * kernel[di, dj, 0]
-        return out
-
-
 class MapEncoder(nn.Module):
     """``e_m``: ``[B, n, n, 1]`` -> ``[B, 6, 6, 160]``."""
 
@@ -152,10 +128,7 @@ class MapEncoder(nn.Module):
     def __call__(self, x, train: bool = False):
         plan = encoder_plan(self.config)
         for i, (f, k, s, pad) in enumerate(plan):
-            if i == 0:   # the map: one channel, stride 1, SAME (encoder_plan)
-                x = SingleChannelConv(f, k, name="conv1")(x)
-            else:
-                x = nn.Conv(f, (k, k), strides=(s, s), padding=pad, name=f"conv{i + 1}")(x)
+            x = nn.Conv(f, (k, k), strides=(s, s), padding=pad, name=f"conv{i + 1}")(x)
             if i < len(plan) - 1:
                 x = nn.leaky_relu(x)
             if i < 2:  # BatchNorm after the first two layers, as the reference
