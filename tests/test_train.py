@@ -71,6 +71,28 @@ def test_stage2_trains_only_the_heads(data, stage1):
     assert set(s2["mae"]) == set(train.DOFS) and s2["transitions"] > 0
 
 
+def test_stage2_with_a_narrower_map_branch(data, stage1, tmp_path):
+    """``map_branch``: fresh stage-2 layers of that width on the frozen stage 1, a checkpoint
+    that loads with the narrower config and plans; refused for stage 1 and with resume."""
+    out1, _ = stage1
+    r = train.train(str(data / "data"), str(tmp_path / "lean"), "kd", tal_run=out1, cfg=SMALL2, show_progress=False,
+                    map_branch=24)
+    a, b = ckpt.load(os.path.join(out1, "checkpoint.msgpack")), ckpt.load(r["checkpoint"])
+    assert b.config.map_branch == (24, a.config.map_branch[1]) and b.meta["map_branch"] == 24
+    assert b.variables["params"]["map_dense1"]["kernel"].shape == (int(np.prod(tal.TERRAIN)), 24)
+    assert b.variables["params"]["map_branch"]["dense2"]["kernel"].shape == (24, a.config.map_branch[1])
+    for name in tal.STAGE1:
+        for x, y in zip(jax.tree_util.tree_leaves(a.variables["params"][name]),
+                        jax.tree_util.tree_leaves(b.variables["params"][name])):
+            np.testing.assert_array_equal(x, y)
+    assert b.model.embed_map(b.variables, np.zeros((64, 64), np.float32), np.zeros(2))["M"].shape == (64, 24)
+    with pytest.raises(train.TrainError, match="stage kd only"):
+        train.train(str(data / "data"), str(tmp_path / "s1"), "tal", cfg=SMALL1, show_progress=False, map_branch=24)
+    with pytest.raises(train.TrainError, match="not with --resume"):
+        train.train(str(data / "data"), str(tmp_path / "lean"), "kd", tal_run=out1, cfg=SMALL2, resume=True,
+                    show_progress=False, map_branch=24)
+
+
 def test_resume_continues_exactly(data, tmp_path):
     straight = str(tmp_path / "straight")
     train.train(str(data / "data"), straight, "tal", cfg=SMALL1, show_progress=False)

@@ -45,6 +45,9 @@ def add_parsers(sub) -> None:
                            help="stage-1 run directory or checkpoint (a stage-2 one: fine-tune its heads)")
             t.add_argument("--rollout-steps", type=c.count, default=None,
                            help="loss on K-step open-loop rollouts (default 1: the paper's one-step loss)")
+            t.add_argument("--map-branch", type=c.number(int, 1, inclusive=True, high=4096), default=None, metavar="N",
+                           help="fresh stage-2 layers with an N-wide map branch (the presets' is 128; narrower "
+                                "plans faster) instead of --tal's; not with --resume")
         # Settings default to None ("not given"): a new run fills in the defaults below, a
         # --resume keeps the run's own and refuses one given that differs.
         t.add_argument("--epochs", type=c.count, default=None,
@@ -234,7 +237,7 @@ def _train(args) -> int:
         r = train.train(args.data, args.out, stage=stage, preset=getattr(args, "preset", None),
                         tal_run=getattr(args, "tal", None), cfg=cfg, resume=args.resume,
                         show_progress=not args.no_progress, devices=args.devices, init=getattr(args, "init", None),
-                        overwrite=args.overwrite)
+                        overwrite=args.overwrite, map_branch=getattr(args, "map_branch", None))
     except (train.TrainError, ValueError) as e:
         return c.fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
     from taljax import distributed

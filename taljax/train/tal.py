@@ -31,7 +31,10 @@ from taljax.train.config import TrainConfig, TrainError
 from taljax.train.losses import embed_maps
 
 
-def _check_call(data, out, stage, tal_run, init, resume, overwrite) -> None:
+def _check_call(data, out, stage, tal_run, init, resume, overwrite, map_branch=None) -> None:
+    if map_branch is not None and (stage != "kd" or resume):
+        raise TrainError("map_branch starts fresh stage-2 layers: stage kd only, and not with --resume "
+                         "(a resumed run keeps its own)")
     if init is not None and (stage != "tal" or resume):
         raise TrainError("init starts a new stage-1 run; stage kd starts from --tal, and --resume from --out")
     if resume and overwrite:
@@ -59,7 +62,17 @@ def _resumed(out, stage, cfg, provenance, preset, tal_run):
     return start.config, start.variables, start.meta, start.train_state
 
 
-def _start(ds: Dataset, out, stage, cfg, provenance, preset, tal_run, init, resume):
+def _fresh_stage2(config: tal.TALConfig, variables, width: int, seed: int):
+    """``config`` with a ``width``-wide map branch and ``variables`` with fresh stage-2
+    layers for it (drawn as :meth:`TAL.init` draws them from ``seed``), stage 1's kept."""
+    config = dataclasses.replace(config, map_branch=(width, config.map_branch[1]))
+    config.validate()
+    fresh = tal.TAL(config).init(jax.random.PRNGKey(seed))["params"]
+    params = {**variables["params"], **{k: fresh[k] for k in tal.STAGE2}}
+    return config, {**variables, "params": params}
+
+
+def _start(ds: Dataset, out, stage, cfg, provenance, preset, tal_run, init, resume, map_branch=None):
     """``(model config, variables, meta, train_state or None)`` this call starts from."""
     if resume:
         return _resumed(out, stage, cfg, provenance, preset, tal_run)
@@ -74,7 +87,11 @@ def _start(ds: Dataset, out, stage, cfg, provenance, preset, tal_run, init, resu
         # stays the one the frozen encoder was trained with.
         norm = {**tal.norm_from_stats(ds.stats), **B.residual_stats(ds.train),
                 "map_scale": jnp.asarray(start.variables["norm"]["map_scale"])}
-        return start.config, {**start.variables, "norm": norm}, meta, None
+        config, variables = start.config, {**start.variables, "norm": norm}
+        if map_branch is not None:
+            config, variables = _fresh_stage2(config, variables, map_branch, cfg.seed)
+            meta["map_branch"] = map_branch
+        return config, variables, meta, None
     if init is not None:
         start = ckpt.load(init, model="tal")
         meta = {"init": {"checkpoint": os.path.abspath(init), "stage1": start.meta.get("stage1"),
@@ -137,7 +154,8 @@ def _task(model: tal.TAL, variables, ds: Dataset, cfg: TrainConfig) -> loop.Task
 
 def train(data: str, out: str, stage: str = "tal", preset: str | None = None, tal_run: str | None = None,
           cfg: TrainConfig | None = None, resume: bool = False, show_progress: bool = True,
-          devices: int | None = None, init: str | None = None, overwrite: bool = False) -> dict:
+          devices: int | None = None, init: str | None = None, overwrite: bool = False,
+          map_branch: int | None = None) -> dict:
     """Train one stage; writes ``out/checkpoint.msgpack`` and ``out/metrics.json``; returns the metrics.
 
     Stage ``kd`` starts from the stage-1 checkpoint in ``tal_run`` (from a stage-2 one, its
@@ -145,6 +163,9 @@ def train(data: str, out: str, stage: str = "tal", preset: str | None = None, ta
     "fast"), or with ``init`` (a TAL run or checkpoint) from that model's weights, preset and
     normalisation, with a fresh optimiser and schedule: more training of a finished run.
     ``devices``: train on the first N of ``jax.devices()`` (default: all of them).
+    ``map_branch`` (stage ``kd`` only): start fresh stage-2 layers whose map branch is that
+    wide (``TALConfig.map_branch[0]``, 128 in the presets) instead of ``tal_run``'s; stage 1
+    stays frozen as it is. A narrower branch is a cheaper planning step.
 
     Outputs (:func:`taljax.train.runs.check_output`): ``out`` must not be or contain an
     input (``tal_run``, ``init``, ``data``), and must not already hold a run, unless
@@ -160,7 +181,7 @@ def train(data: str, out: str, stage: str = "tal", preset: str | None = None, ta
     1, if given) and ``tal_run`` (stage 2, if given and recorded) must be the run's; else a
     :class:`TrainError` lists what differs.
     """
-    _check_call(data, out, stage, tal_run, init, resume, overwrite)
+    _check_call(data, out, stage, tal_run, init, resume, overwrite, map_branch)
     if cfg is None:
         cfg = dataclasses.replace(runs.recorded_config(out), max_steps=None) if resume else TrainConfig(stage=stage)
     cfg = dataclasses.replace(cfg, stage=stage)
@@ -169,7 +190,8 @@ def train(data: str, out: str, stage: str = "tal", preset: str | None = None, ta
     ds = Dataset.load(data)
     provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
                   "transitions_train": len(ds.train), "patches_train": int(len(ds.train.patches))}
-    config, variables, meta, train_state = _start(ds, out, stage, cfg, provenance, preset, tal_run, init, resume)
+    config, variables, meta, train_state = _start(ds, out, stage, cfg, provenance, preset, tal_run, init, resume,
+                                                  map_branch)
     try:
         ckpt.check_dataset(config, ds.manifest)
     except ckpt.CheckpointError as e:
