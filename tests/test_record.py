@@ -1,4 +1,4 @@
-"""Recording: 10 minutes of driving on rocks (no NaN, tyres on the surface, events present),
+"""Recording: 10 minutes of driving on rocks (two 5-minute bags; no NaN, tyres on the surface, events present),
 determinism, orientation of recorded maps, interruption safety, resumption, and the CLI."""
 
 import dataclasses
@@ -25,53 +25,61 @@ MAP_NOISE_SIGMAS = 5.0
 
 @pytest.fixture(scope="module")
 def ten_minutes_on_rocks(tmp_path_factory):
-    spec = record.plan("rocks", 10.0, seed=11, bag_minutes=10.0)[0]
-    path = str(tmp_path_factory.mktemp("rocks") / "rocks.mcap")
-    stats = record.record_bag(spec, path)
-    return spec, path, stats, bag.read_bag(path)
+    """10 minutes of driving on rocks as two 5-minute bags (two layouts), recorded side by
+    side on the two cores: ``[(spec, path, stats, bag data)]``."""
+    specs = record.plan("rocks", 10.0, seed=11, bag_minutes=5.0)
+    out = tmp_path_factory.mktemp("rocks")
+    manifest = record.record(specs, str(out), jobs=2, show_progress=False)
+    stats = {e["spec"]["name"]: e["stats"] for e in manifest["bags"]}
+    return [(s, str(out / f"{s.name}.mcap"), stats[s.name], bag.read_bag(str(out / f"{s.name}.mcap")))
+            for s in specs]
 
 
 def test_ten_minutes_random_driving_on_rocks_is_sound(ten_minutes_on_rocks):
-    spec, path, stats, d = ten_minutes_on_rocks
-    assert stats["numerical"] == 0
-    assert np.isfinite(d.odom_position).all() and np.isfinite(d.odom_quat).all()
-    assert np.isfinite(d.odom_linear).all() and np.isfinite(d.odom_angular).all()
-    assert stats["max_penetration_m"] < MAX_PENETRATION_M
-    assert stats["distance_m"] > 60  # it drove, not parked
+    assert sum(spec.duration_s for spec, *_ in ten_minutes_on_rocks) == 600.0
+    for _spec, _path, stats, d in ten_minutes_on_rocks:
+        assert stats["numerical"] == 0
+        assert np.isfinite(d.odom_position).all() and np.isfinite(d.odom_quat).all()
+        assert np.isfinite(d.odom_linear).all() and np.isfinite(d.odom_angular).all()
+        assert stats["max_penetration_m"] < MAX_PENETRATION_M
+    assert sum(stats["distance_m"] for _, _, stats, _ in ten_minutes_on_rocks) > 60  # it drove, not parked
 
 
 def test_data_contains_rollovers_and_stuck_events(ten_minutes_on_rocks):
-    _, _, stats, d = ten_minutes_on_rocks
-    kinds = [e["event"] for _, e in d.events]
-    assert kinds.count("rollover") == stats["rollover"] > 0
-    assert kinds.count("stuck") == stats["stuck"] > 0
-    assert kinds.count("reset") == stats["resets"]
+    total = {"rollover": 0, "stuck": 0}
+    for _, _, stats, d in ten_minutes_on_rocks:
+        kinds = [e["event"] for _, e in d.events]
+        assert kinds.count("rollover") == stats["rollover"]
+        assert kinds.count("stuck") == stats["stuck"]
+        assert kinds.count("reset") == stats["resets"]
+        total = {k: n + stats[k] for k, n in total.items()}
+    assert total["rollover"] > 0 and total["stuck"] > 0, total
 
 
 def test_topic_rates(ten_minutes_on_rocks):
-    spec, path, _, d = ten_minutes_on_rocks
-    assert len(d.cmd_t) == spec.duration_s * 10                 # 10 Hz control
-    assert len(d.map_t) == spec.duration_s * spec.map.rate_hz   # 5 Hz maps
-    dt = np.diff(d.odom_t)
-    assert np.median(dt) == pytest.approx(1 / spec.odom_rate_hz)  # 50 Hz >= 20 Hz
-    assert (dt >= 0).all()                                       # time never goes back
+    for spec, _path, _, d in ten_minutes_on_rocks:
+        assert len(d.cmd_t) == spec.duration_s * 10                 # 10 Hz control
+        assert len(d.map_t) == spec.duration_s * spec.map.rate_hz   # 5 Hz maps
+        dt = np.diff(d.odom_t)
+        assert np.median(dt) == pytest.approx(1 / spec.odom_rate_hz)  # 50 Hz >= 20 Hz
+        assert (dt >= 0).all()                                       # time never goes back
 
 
 def test_recorded_terrain_and_maps_match_the_ground_truth(ten_minutes_on_rocks):
-    spec, _, _, d = ten_minutes_on_rocks
-    truth = record.make_terrain(spec)
-    assert np.array_equal(d.terrain.heights, truth.heights)      # exact round trip
-    assert d.terrain.origin == pytest.approx(truth.origin)
-    # Every known map cell is the true terrain at that cell, within sensor noise:
-    # this pins the map's orientation and placement on an asymmetric rock field.
-    n = d.maps.shape[1]
-    offs = (np.arange(n) - (n - 1) / 2) * d.map_resolution
-    for k in range(0, len(d.maps), 97):
-        X = d.map_center[k, 0] + offs[:, None]
-        Y = d.map_center[k, 1] + offs[None, :]
-        known = np.isfinite(d.maps[k])
-        err = np.abs(d.maps[k] - truth.height_at(X, Y))[known]
-        assert known.sum() > 50 and err.max() < MAP_NOISE_SIGMAS * spec.map.noise_std
+    for spec, _, _, d in ten_minutes_on_rocks:
+        truth = record.make_terrain(spec)
+        assert np.array_equal(d.terrain.heights, truth.heights)      # exact round trip
+        assert d.terrain.origin == pytest.approx(truth.origin)
+        # Every known map cell is the true terrain at that cell, within sensor noise:
+        # this pins the map's orientation and placement on an asymmetric rock field.
+        n = d.maps.shape[1]
+        offs = (np.arange(n) - (n - 1) / 2) * d.map_resolution
+        for k in range(0, len(d.maps), 97):
+            X = d.map_center[k, 0] + offs[:, None]
+            Y = d.map_center[k, 1] + offs[None, :]
+            known = np.isfinite(d.maps[k])
+            err = np.abs(d.maps[k] - truth.height_at(X, Y))[known]
+            assert known.sum() > 50 and err.max() < MAP_NOISE_SIGMAS * spec.map.noise_std
 
 
 def test_ramp_map_orientation_through_a_bag(tmp_path):
