@@ -232,16 +232,19 @@ def _changed(a, b) -> float:
     return _changed_px(a, b) / (a.shape[0] * a.shape[1])
 
 
-def _settle(browser, path, done):
+def _settle(browser, path, done, still=True):
     """Screenshot to ``path`` until ``done(pixels)`` holds for two screenshots in a row that
-    agree to ``STILL_PX`` (the frame is drawn and still), or ``SETTLE_S``; returns the last."""
+    agree to ``STILL_PX`` (the frame is drawn and still), or ``SETTLE_S``; returns the last.
+    ``still=False``: a frame that moves on its own (a playing recording, never still twice):
+    the first screenshot for which ``done`` holds."""
     t_end = time.monotonic() + SETTLE_S
     prev = None
     time.sleep(0.5)
     while True:
         browser.screenshot(path)
         px = _pixels(path)
-        if done(px) and prev is not None and _changed_px(px, prev) <= STILL_PX or time.monotonic() > t_end:
+        settled = not still or prev is not None and _changed_px(px, prev) <= STILL_PX
+        if done(px) and settled or time.monotonic() > t_end:
             return px
         prev = px
         time.sleep(0.5)
@@ -270,6 +273,13 @@ def _cost_coloured(px):
     """The rollouts' ramp (green - yellow - red) as lit lines render it: bright, warm."""
     m = np.maximum(px[..., 0], px[..., 1])
     return (m >= 190) & (m - px[..., 2] >= 55)
+
+
+def _recording_drawn(px, blank) -> bool:
+    """A recording's frame with everything the test asks of it: the terrain, the chased
+    robot and the rollouts' colours."""
+    return (_changed(px, blank) > 0.3 and _share(_violet(px)) >= ROBOT_SHARE
+            and _share(_cost_coloured(px)) >= RECORD_ROLLOUT_SHARE)
 
 
 def _step_to(v, th, steps):
@@ -322,7 +332,7 @@ def test_browser_default_view_plots_timeline_and_recording(tmp_path):
         scrub = _settle(browser, a["scrub"], lambda px: _changed_px(px, end) > SCRUB_PX)
         browser.call("Page.navigate", url=rec_path.as_uri())
         blank = np.full_like(empty, 255)
-        record = _settle(browser, a["record"], lambda px: _changed(px, blank) > 0.3 and _share(_violet(px)) > 0.005)
+        record = _settle(browser, a["record"], lambda px: _recording_drawn(px, blank), still=False)
     finally:
         browser.close()
         v.close()
