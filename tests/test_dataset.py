@@ -224,10 +224,17 @@ def small_recording(tmp_path_factory):
     return d
 
 
-def test_split_has_no_leakage_and_is_seeded(small_recording, tmp_path):
+@pytest.fixture(scope="module")
+def small_split(small_recording, tmp_path_factory):
+    """The recording built once with 10 s blocks (the split the tests below inspect)."""
+    out = tmp_path_factory.mktemp("split") / "a"
+    D.build([str(small_recording / "bags")], str(out), cfg=D.DatasetConfig(block_s=10.0), show_progress=False)
+    return out
+
+
+def test_split_has_no_leakage_and_is_seeded(small_recording, small_split, tmp_path):
     cfg = D.DatasetConfig(block_s=10.0)
-    D.build([str(small_recording / "bags")], str(tmp_path / "a"), cfg=cfg, show_progress=False)
-    ds = D.Dataset.load(str(tmp_path / "a"))
+    ds = D.Dataset.load(str(small_split))
     a = ds.arrays
     tr_t = np.asarray(a["trans_tick"])[ds.train.transitions]
     te_t = np.asarray(a["trans_tick"])[ds.test.transitions]
@@ -256,16 +263,15 @@ def test_split_has_no_leakage_and_is_seeded(small_recording, tmp_path):
     assert np.allclose(ds.stats["delta"]["mean"], d.mean(axis=0), atol=1e-9)
 
 
-def test_new_terrain_kinds_leave_the_others_split_alone(small_recording, tmp_path):
+def test_new_terrain_kinds_leave_the_others_split_alone(small_recording, small_split, tmp_path):
     """Adding course bags to a data set (``paper`` + ``courses``) keeps every rock and
     planar transition on its side of the split, so test errors stay comparable."""
     cfg = D.DatasetConfig(block_s=10.0)
     specs = record.plan("tricky", 1.0, seed=0, bag_minutes=1.0)
     record.record(specs, str(tmp_path / "courses"), jobs=1, show_progress=False)
-    D.build([str(small_recording / "bags")], str(tmp_path / "a"), cfg=cfg, show_progress=False)
     D.build([str(small_recording / "bags"), str(tmp_path / "courses")], str(tmp_path / "b"), cfg=cfg,
             show_progress=False)
-    a, b = D.Dataset.load(str(tmp_path / "a")), D.Dataset.load(str(tmp_path / "b"))
+    a, b = D.Dataset.load(str(small_split)), D.Dataset.load(str(tmp_path / "b"))
     assert b.manifest["kinds"] == ["planar", "rocks", "tricky"]
     for split in ("train", "test"):
         for kind in ("rocks", "planar"):
