@@ -255,7 +255,7 @@ def test_navigation_experiment_rejects_bad_input(tmp_path, capsys):
     assert not (tmp_path / "o").exists()                     # nothing written
 
 
-def test_cli(tmp_path):
+def test_cli(tmp_path, capsys):
     exe = [sys.executable, "-m", "taljax", "navigate"]
     out = tmp_path / "nav.json"
     r = subprocess.run(exe + ["--planner", "rb", "--trials", "2", "--time-limit", "5", "--jobs", "1", "--no-progress",
@@ -267,10 +267,13 @@ def test_cli(tmp_path):
     assert all(t["outcome"] in navigate.OUTCOMES for t in res["trials"])
     bad = tmp_path / "bad.npz"
     bad.write_text("not a terrain")
+    # Bad input in this process: the command's own checks, before any trial.
+    from taljax.cli import main
+
     for args, msg in ((["--terrain", str(bad)], "cannot load the terrain"), (["--goal", "99", "0"], "outside the terrain")):
-        r = subprocess.run(exe + ["--planner", "rb", "--trials", "1"] + args, capture_output=True, text=True,
-                           timeout=60)
-        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1
+        code = main(["navigate", "--planner", "rb", "--trials", "1"] + args)
+        err = capsys.readouterr().err
+        assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_cli_navigate_resumes_from_the_trials_kept_beside_json(tmp_path, capsys):

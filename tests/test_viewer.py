@@ -5,7 +5,6 @@ import os
 import pathlib
 import shutil
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -176,24 +175,27 @@ def test_record_path_bad_input_exits_before_the_episode(tmp_path, monkeypatch, c
         ro.chmod(0o700)
 
 
-def test_view_bad_input(tmp_path):
-    exe = [sys.executable, "-m", "taljax", "view"]
+def test_view_bad_input(tmp_path, capsys):
+    # In this process: the commands' own checks, before any view is served.
+    from taljax.cli import main
+
+    def refused(argv):
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        return err
+
     bad = tmp_path / "t.npz"
     bad.write_text("nope")
-    r = subprocess.run(exe + ["--terrain", str(bad)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "cannot load the terrain" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "cannot load the terrain" in refused(["view", "--terrain", str(bad)])
     from taljax.bag import BagWriter
 
     path = tmp_path / "nomaps.mcap"
     with BagWriter(str(path)) as w:
         w.event(0.0, {"event": "start"})
-    r = subprocess.run(exe + ["--bag", str(path)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    r = subprocess.run(exe + ["--bag", str(tmp_path / "missing.mcap")], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "no such bag" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = subprocess.run([sys.executable, "-m", "taljax", "demo", "--planner", "nope"], capture_output=True, text=True,
-                       timeout=60)
-    assert r.returncode == 2 and "unknown demo planner" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    refused(["view", "--bag", str(path)])
+    assert "no such bag" in refused(["view", "--bag", str(tmp_path / "missing.mcap")])
+    assert "unknown demo planner" in refused(["demo", "--planner", "nope"])
 
 
 def _pixels(path):
