@@ -5,7 +5,6 @@ import os
 import pathlib
 import shutil
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -176,24 +175,27 @@ def test_record_path_bad_input_exits_before_the_episode(tmp_path, monkeypatch, c
         ro.chmod(0o700)
 
 
-def test_view_bad_input(tmp_path):
-    exe = [sys.executable, "-m", "taljax", "view"]
+def test_view_bad_input(tmp_path, capsys):
+    # In this process: the commands' own checks, before any view is served.
+    from taljax.cli import main
+
+    def refused(argv):
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        return err
+
     bad = tmp_path / "t.npz"
     bad.write_text("nope")
-    r = subprocess.run(exe + ["--terrain", str(bad)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "cannot load the terrain" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "cannot load the terrain" in refused(["view", "--terrain", str(bad)])
     from taljax.bag import BagWriter
 
     path = tmp_path / "nomaps.mcap"
     with BagWriter(str(path)) as w:
         w.event(0.0, {"event": "start"})
-    r = subprocess.run(exe + ["--bag", str(path)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    r = subprocess.run(exe + ["--bag", str(tmp_path / "missing.mcap")], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "no such bag" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = subprocess.run([sys.executable, "-m", "taljax", "demo", "--planner", "nope"], capture_output=True, text=True,
-                       timeout=60)
-    assert r.returncode == 2 and "unknown demo planner" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    refused(["view", "--bag", str(path)])
+    assert "no such bag" in refused(["view", "--bag", str(tmp_path / "missing.mcap")])
+    assert "unknown demo planner" in refused(["demo", "--planner", "nope"])
 
 
 def _pixels(path):
@@ -232,16 +234,19 @@ def _changed(a, b) -> float:
     return _changed_px(a, b) / (a.shape[0] * a.shape[1])
 
 
-def _settle(browser, path, done):
+def _settle(browser, path, done, still=True):
     """Screenshot to ``path`` until ``done(pixels)`` holds for two screenshots in a row that
-    agree to ``STILL_PX`` (the frame is drawn and still), or ``SETTLE_S``; returns the last."""
+    agree to ``STILL_PX`` (the frame is drawn and still), or ``SETTLE_S``; returns the last.
+    ``still=False``: a frame that moves on its own (a playing recording, never still twice):
+    the first screenshot for which ``done`` holds."""
     t_end = time.monotonic() + SETTLE_S
     prev = None
     time.sleep(0.5)
     while True:
         browser.screenshot(path)
         px = _pixels(path)
-        if done(px) and prev is not None and _changed_px(px, prev) <= STILL_PX or time.monotonic() > t_end:
+        settled = not still or prev is not None and _changed_px(px, prev) <= STILL_PX
+        if done(px) and settled or time.monotonic() > t_end:
             return px
         prev = px
         time.sleep(0.5)
@@ -270,6 +275,13 @@ def _cost_coloured(px):
     """The rollouts' ramp (green - yellow - red) as lit lines render it: bright, warm."""
     m = np.maximum(px[..., 0], px[..., 1])
     return (m >= 190) & (m - px[..., 2] >= 55)
+
+
+def _recording_drawn(px, blank) -> bool:
+    """A recording's frame with everything the test asks of it: the terrain, the chased
+    robot and the rollouts' colours."""
+    return (_changed(px, blank) > 0.3 and _share(_violet(px)) >= ROBOT_SHARE
+            and _share(_cost_coloured(px)) >= RECORD_ROLLOUT_SHARE)
 
 
 def _step_to(v, th, steps):
@@ -322,7 +334,7 @@ def test_browser_default_view_plots_timeline_and_recording(tmp_path):
         scrub = _settle(browser, a["scrub"], lambda px: _changed_px(px, end) > SCRUB_PX)
         browser.call("Page.navigate", url=rec_path.as_uri())
         blank = np.full_like(empty, 255)
-        record = _settle(browser, a["record"], lambda px: _changed(px, blank) > 0.3 and _share(_violet(px)) > 0.005)
+        record = _settle(browser, a["record"], lambda px: _recording_drawn(px, blank), still=False)
     finally:
         browser.close()
         v.close()
