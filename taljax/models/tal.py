@@ -285,8 +285,9 @@ class TAL:
         return _modules(self.config)
 
     # -- variables
-    def init(self, key: jax.Array) -> dict[str, Any]:
-        """Fresh variables ``{"params", "batch_stats", "norm"}``."""
+    def init(self, key: jax.Array, only: tuple[str, ...] | None = None) -> dict[str, Any]:
+        """Fresh variables ``{"params", "batch_stats", "norm"}``; with ``only`` (component
+        names, e.g. :data:`STAGE2`) those components alone, drawn as the full init draws them."""
         c = self.config
         mods = self.modules
         keys = dict(zip(mods, jax.random.split(key, len(mods))))
@@ -298,6 +299,8 @@ class TAL:
                  "heads": (jnp.zeros((1, c.map_branch[1])), jnp.zeros((1, 6)), jnp.zeros((1, 2)))}
         params, batch_stats = {}, {}
         for name, mod in mods.items():
+            if only is not None and name not in only:
+                continue
             v = mod.init(keys[name], *dummy[name])
             params[name] = v["params"]
             if "batch_stats" in v:

@@ -62,12 +62,20 @@ def _resumed(out, stage, cfg, provenance, preset, tal_run):
     return start.config, start.variables, start.meta, start.train_state
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _init(config: tal.TALConfig, key):
+    """Fresh TAL variables as one compiled program: bitwise what ``TAL(config).init(key)``
+    gives op by op, without its ~215 small compiles (a fresh process's start: 22 s op by op,
+    11 s compiled, on 2 loaded cores)."""
+    return tal.TAL(config).init(key)
+
+
 def _fresh_stage2(config: tal.TALConfig, variables, width: int, seed: int):
     """``config`` with a ``width``-wide map branch and ``variables`` with fresh stage-2
     layers for it (drawn as :meth:`TAL.init` draws them from ``seed``), stage 1's kept."""
     config = dataclasses.replace(config, map_branch=(width, config.map_branch[1]))
     config.validate()
-    fresh = tal.TAL(config).init(jax.random.PRNGKey(seed))["params"]
+    fresh = tal.TAL(config).init(jax.random.PRNGKey(seed), only=tal.STAGE2)["params"]   # dense layers: quick
     params = {**variables["params"], **{k: fresh[k] for k in tal.STAGE2}}
     return config, {**variables, "params": params}
 
@@ -99,7 +107,7 @@ def _start(ds: Dataset, out, stage, cfg, provenance, preset, tal_run, init, resu
         return start.config, start.variables, meta, None
     config = tal.preset(preset or "fast", map_cells=ds.config.map_cells, map_length=ds.config.map_length,
                         patch_shape=tuple(ds.manifest["patch_geometry"]["shape"]))
-    variables = tal.TAL(config).init(jax.random.PRNGKey(cfg.seed))
+    variables = _init(config, jax.random.PRNGKey(cfg.seed))
     variables["norm"] = tal.norm_from_stats(ds.stats)
     return config, variables, {}, None
 
