@@ -24,8 +24,11 @@ SCRIPT = textwrap.dedent("""
 
 
 def _run(arg, env=None):
+    # Without any cache JAX would take from the environment (the test session sets one,
+    # see conftest): only what the command turns on.
+    base = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE"))}
     r = subprocess.run([sys.executable, "-c", SCRIPT, arg], capture_output=True, text=True, timeout=300,
-                       env={**os.environ, **(env or {})})
+                       env={**base, **(env or {})})
     assert r.returncode == 0, r.stderr
     where, counts = r.stdout.split("\n")[:2]
     return where, tuple(int(c) for c in counts.split())
