@@ -17,8 +17,8 @@ XLA_CACHE_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_
 def subprocess_compilation_cache(tmp_path_factory):
     """Every JAX process a test starts (a training run, the distributed workers, a CLI)
     shares one compilation cache, new for each test session: a TAL model's initialisation
-    alone is about 200 small compiles, the same in every process that builds the model.
-    Zero seconds: those compiles take 0.2 s each. This process's JAX is imported first, so
+    (one program, ~10 s to compile) and its training step are the same in every process
+    that trains the model. Zero seconds: op-by-op compiles take 0.2 s each. This process's JAX is imported first, so
     it keeps its configuration; test_cache, which counts JAX's cache events, removes these."""
     import jax  # noqa: F401  (read its configuration before the variables below exist)
 
