@@ -71,7 +71,7 @@ def test_stage2_trains_only_the_heads(data, stage1):
     assert set(s2["mae"]) == set(train.DOFS) and s2["transitions"] > 0
 
 
-def test_stage2_with_a_narrower_map_branch(data, stage1, tmp_path):
+def test_stage2_with_a_narrower_map_branch(data, stage1, tmp_path, capsys):
     """``map_branch``: fresh stage-2 layers of that width on the frozen stage 1, a checkpoint
     that loads with the narrower config and plans; refused for stage 1 and with resume."""
     out1, _ = stage1
@@ -91,6 +91,13 @@ def test_stage2_with_a_narrower_map_branch(data, stage1, tmp_path):
     with pytest.raises(train.TrainError, match="not with --resume"):
         train.train(str(data / "data"), str(tmp_path / "lean"), "kd", tal_run=out1, cfg=SMALL2, resume=True,
                     show_progress=False, map_branch=24)
+    from taljax import cli
+
+    with pytest.raises(SystemExit) as e:       # the CLI's bound, before any work
+        cli.main(["train", "kd", "--data", str(data / "data"), "--tal", out1, "--out", str(tmp_path / "z"),
+                  "--map-branch", "0"])
+    assert e.value.code == 2 and "--map-branch: must be in [1, 4096]" in capsys.readouterr().err
+    assert not (tmp_path / "z").exists()
 
 
 def test_resume_continues_exactly(data, tmp_path):

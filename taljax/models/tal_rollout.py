@@ -26,15 +26,21 @@ from taljax.interfaces import POSE, PREV, X, Y, YAW
 from taljax.models.base import advance
 
 
+def _first_head_layer(config, heads):
+    """Both heads' first layers as one: kernel rows for the map, state and control
+    features ``([16, 32], [16, 32], [16, 32])`` and the bias ``[32]`` (motion, then attitude)."""
+    w1 = jnp.concatenate([heads["motion1"]["kernel"], heads["attitude1"]["kernel"]], axis=1)
+    b1 = jnp.concatenate([heads["motion1"]["bias"], heads["attitude1"]["bias"]])
+    n_m, n_s = config.map_branch[1], config.state_branch[1]
+    return (w1[:n_m], w1[n_m:n_m + n_s], w1[n_m + n_s:]), b1
+
+
 def fused_weights(config, variables, ctx) -> dict:
     """Once per plan: the weights a batched step uses, from ``variables`` and the map's
     folded ``ctx`` (:meth:`~taljax.models.tal.TAL.embed_map`)."""
     p, nm = variables["params"], variables["norm"]
     hd = p["heads"]
-    n_m, n_s = config.map_branch[1], config.state_branch[1]
-    w1 = jnp.concatenate([hd["motion1"]["kernel"], hd["attitude1"]["kernel"]], axis=1)   # [48, 2 * hidden]
-    b1 = jnp.concatenate([hd["motion1"]["bias"], hd["attitude1"]["bias"]])
-    w1_m, w1_s = w1[:n_m], w1[n_m:n_m + n_s]
+    (w1_m, w1_s, _), b1 = _first_head_layer(config, hd)
     mb, s2 = p["map_branch"]["dense2"], hd["state2"]
     # Second layers: block-diagonal, columns [dx, dy, dz, roll, pitch, dyaw] (Heads' order).
     m2, a2 = hd["motion2"], hd["attitude2"]
@@ -58,8 +64,7 @@ def control_inputs(config, variables, controls):
     step: controls ``[K, H, 2]`` -> ``[H, K, 2 * hidden]``."""
     p, nm = variables["params"], variables["norm"]
     hd = p["heads"]
-    n_m, n_s = config.map_branch[1], config.state_branch[1]
-    w1_a = jnp.concatenate([hd["motion1"]["kernel"], hd["attitude1"]["kernel"]], axis=1)[n_m + n_s:]
+    (_, _, w1_a), _ = _first_head_layer(config, hd)
     c1, c2 = hd["control1"], hd["control2"]
     u = (jnp.swapaxes(controls, 0, 1) - nm["control_mean"]) / nm["control_std"]
     return jnp.tanh(u @ c1["kernel"] + c1["bias"]) @ (c2["kernel"] @ w1_a) + c2["bias"] @ w1_a
