@@ -1,5 +1,5 @@
 """Shared fixtures: one small recording and data set for every test that trains or evaluates,
-and one persistent compilation cache for the JAX processes the tests start."""
+and one persistent compilation cache for the test workers and the JAX processes they start."""
 
 import os
 
@@ -13,18 +13,49 @@ from taljax import record
 XLA_CACHE_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
 
 
-@pytest.fixture(scope="session", autouse=True)
-def subprocess_compilation_cache(tmp_path_factory):
-    """Every JAX process a test starts (a training run, the distributed workers, a CLI)
-    shares one compilation cache, new for each test session: a TAL model's initialisation
-    (one program, ~10 s to compile) and its training step are the same in every process
-    that trains the model. Zero seconds: op-by-op compiles take 0.2 s each. This process's JAX is imported first, so
-    it keeps its configuration; test_cache, which counts JAX's cache events, removes these."""
-    import jax  # noqa: F401  (read its configuration before the variables below exist)
+# The test files that take longest (30-70 s each with two workers), first: each file runs
+# on one worker (pyproject's --dist loadfile), so a long one collected last would keep one
+# worker busy alone at the end. The rest keep their (alphabetical) order.
+SLOW_FIRST = ("test_viewer.py", "test_distributed.py", "test_train.py", "test_ros1.py", "test_baselines.py",
+              "test_record.py", "test_dataset.py", "test_interrupts.py", "test_cluster.py")
 
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda it: rank.get(it.path.name, len(SLOW_FIRST)))   # stable: a file stays together
+
+
+# The shortest compile this test process writes to the shared cache: the programs other
+# processes compile again (a TAL model's initialisation, ~10 s; training steps; planners,
+# 1-3 s), not the op-by-op compiles of eager code (~0.1 s each), whose writes would cost
+# more than they save.
+MAIN_MIN_COMPILE_S = 1.0
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_compilation_cache(tmp_path_factory):
+    """One persistent compilation cache, new for each test session, shared by both test
+    workers and every JAX process a test starts (a training run, the distributed workers,
+    a CLI): a TAL model's initialisation and its training step are the same programs in
+    every process that trains the model. Subprocesses write every compile (zero seconds:
+    op-by-op compiles take 0.2 s each in a fresh process); test_cache, which counts JAX's
+    cache events, removes these variables for its own."""
+    import jax
+    from jax._src import compilation_cache   # the decision to use a cache is taken once per process
+
+    base = tmp_path_factory.getbasetemp()
+    d = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "xla"
+    d.mkdir(exist_ok=True)
     saved = {k: os.environ.get(k) for k in XLA_CACHE_ENV}
-    os.environ.update(dict(zip(XLA_CACHE_ENV, (str(tmp_path_factory.mktemp("xla")), "0"))))
+    os.environ.update(dict(zip(XLA_CACHE_ENV, (str(d), "0"))))
+    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    jax.config.update("jax_compilation_cache_dir", str(d))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MAIN_MIN_COMPILE_S)
+    compilation_cache.reset_cache()
     yield
+    jax.config.update("jax_compilation_cache_dir", before[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+    compilation_cache.reset_cache()
     for k, v in saved.items():
         if v is None:
             os.environ.pop(k, None)

@@ -229,6 +229,21 @@ def test_a_baseline_resumes_exactly(baselines, small_data, tmp_path):
         assert np.array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_compiled_init_is_the_op_by_op_init():
+    """Training starts from ``loop.init_variables``: one compiled program whose values are
+    bitwise those of the model's op-by-op ``init`` (here the behaviour-cloning policy, whose
+    op-by-op init is quick; the same holds for every model and TAL preset)."""
+    from taljax.models import bc
+    from taljax.train import loop
+
+    m = bc.BCPolicy(bc.BCConfig(64, 2.88))
+    key = jax.random.PRNGKey(11)
+    eager, compiled = m.init(key), loop.init_variables(m, key)
+    assert jax.tree_util.tree_structure(eager) == jax.tree_util.tree_structure(compiled)
+    for a, b in zip(jax.tree_util.tree_leaves(eager), jax.tree_util.tree_leaves(compiled)):
+        assert a.dtype == b.dtype and np.array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_baseline_training_rejects_an_unknown_kind(small_data, tmp_path):
     with pytest.raises(train.TrainError, match="unknown baseline"):
         train.train_baseline("nope", str(small_data / "data"), str(tmp_path / "x"))

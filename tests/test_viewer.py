@@ -206,6 +206,7 @@ def _pixels(path):
 
 PIXEL_DIFF = 30         # of 255 per channel: well above PNG noise, below any drawn object
 STILL_PX = 20           # pixels two screenshots of a paused, fully drawn frame may differ by (cursor, AA)
+SHOT_GAP_S = 0.25      # between screenshots: about one swiftshader frame of the 1280 x 800 page
 SETTLE_S = 30.0         # the longest a frame may take to settle before the test gives up
 WAIT_S = 120.0          # the longest the episode may take to reach a paused tick (first compile included)
 STEPS = 15              # ticks stepped through before the screenshots: 1.6 s driven, up to speed
@@ -241,7 +242,7 @@ def _settle(browser, path, done, still=True):
     the first screenshot for which ``done`` holds."""
     t_end = time.monotonic() + SETTLE_S
     prev = None
-    time.sleep(0.5)
+    time.sleep(SHOT_GAP_S)
     while True:
         browser.screenshot(path)
         px = _pixels(path)
@@ -249,7 +250,7 @@ def _settle(browser, path, done, still=True):
         if done(px) and settled or time.monotonic() > t_end:
             return px
         prev = px
-        time.sleep(0.5)
+        time.sleep(SHOT_GAP_S)
 
 
 def _wait(cond, what: str) -> None:

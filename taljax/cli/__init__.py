@@ -101,7 +101,12 @@ def entry() -> None:
         import atexit
 
         # The exit handlers (multiprocessing's: semaphores, the resource tracker) still run;
-        # what is skipped is the interpreter's own teardown.
+        # what is skipped is the interpreter's own teardown, and JAX's exit handler, which
+        # is part of it: it destroys the backend under whatever XLA still runs (exit -11
+        # once, after the message, with two test workers loading the cores).
+        api = sys.modules.get("jax._src.api")
+        if api is not None and hasattr(api, "clean_up"):
+            atexit.unregister(api.clean_up)
         atexit._run_exitfuncs()
         sys.stdout.flush()
         sys.stderr.flush()

@@ -148,7 +148,7 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
     inp = spec.inputs(model, ds)
     provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
                   "transitions_train": len(ds.train)}
-    variables = jax.tree_util.tree_map(jnp.asarray, model.init(jax.random.PRNGKey(cfg.seed)))
+    variables = loop.init_variables(model, jax.random.PRNGKey(cfg.seed))
     variables, meta = spec.fixed(variables, ds, inp)
     variables = jax.tree_util.tree_map(jnp.asarray, variables)
     train_state = None

@@ -13,6 +13,7 @@ epoch)`` (:func:`taljax.train.batches.epoch_order`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import time
@@ -84,6 +85,16 @@ def mesh(devices: int | None = None) -> Mesh:
     if not 1 <= n <= len(avail):
         raise TrainError(f"cannot train on {n} device(s): {len(avail)} visible")
     return Mesh(np.array(avail[:n]), ("data",))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def init_variables(model, key: jax.Array) -> dict:
+    """``model.init(key)`` as one compiled program: bitwise the op-by-op initialisation's
+    values (the same threefry draws and initialiser arithmetic), without its hundred or
+    more small compiles, each of which costs a fresh process ~0.1 s (TAL: 22 s op by op,
+    11 s compiled; the explicit-patch baseline 6 s against 1). ``model`` is a frozen,
+    hashable model object: the static argument."""
+    return model.init(key)
 
 
 def start_state(params: dict, batch_stats: dict, train_state: dict | None = None) -> tuple[TrainState, int]:

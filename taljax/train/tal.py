@@ -62,14 +62,6 @@ def _resumed(out, stage, cfg, provenance, preset, tal_run):
     return start.config, start.variables, start.meta, start.train_state
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _init(config: tal.TALConfig, key):
-    """Fresh TAL variables as one compiled program: bitwise what ``TAL(config).init(key)``
-    gives op by op, without its ~215 small compiles (a fresh process's start: 22 s op by op,
-    11 s compiled, on 2 loaded cores)."""
-    return tal.TAL(config).init(key)
-
-
 def _fresh_stage2(config: tal.TALConfig, variables, width: int, seed: int):
     """``config`` with a ``width``-wide map branch and ``variables`` with fresh stage-2
     layers for it (drawn as :meth:`TAL.init` draws them from ``seed``), stage 1's kept."""
@@ -107,7 +99,7 @@ def _start(ds: Dataset, out, stage, cfg, provenance, preset, tal_run, init, resu
         return start.config, start.variables, meta, None
     config = tal.preset(preset or "fast", map_cells=ds.config.map_cells, map_length=ds.config.map_length,
                         patch_shape=tuple(ds.manifest["patch_geometry"]["shape"]))
-    variables = _init(config, jax.random.PRNGKey(cfg.seed))
+    variables = loop.init_variables(tal.TAL(config), jax.random.PRNGKey(cfg.seed))
     variables["norm"] = tal.norm_from_stats(ds.stats)
     return config, variables, {}, None
 
