@@ -18,7 +18,8 @@ planning-frequency-versus-fidelity sweep in realtime mode.
    from the test seeds) for each floor.
 4. Realtime sweep: TAL fast, TAL reference (with ``--reference``) and WMVCT with the
    measured planning time multiplied by each ``--scales`` value (a slower onboard
-   computer); the simulation does not wait.
+   computer); the simulation does not wait. Locally these trials run one at a time
+   (whatever ``--jobs``): their outcome follows the planning time they measure.
 
 Writes ``navigation.json``, ``navigation.md`` and PNG plots (trajectories over the first
 layout of each set, success against compute scale) to ``--out``. ``--report JSON`` runs no
@@ -310,9 +311,12 @@ def main(argv=None) -> int:
                     continue
                 res["realtime"][name] = {}
                 for sc in scales:
+                    # One trial at a time on this machine: a realtime trial's outcome follows its
+                    # measured planning time, which a second trial on the other core inflated
+                    # (TAL fast at x10: 4.0 Hz and 1/5 with two at once, 7.8 Hz and 5/5 alone).
                     r = N.run_trials(name, args.sweep_trials, args.seed, N.TrialConfig(mode="realtime", compute_scale=sc),
-                                     checkpoint=args.reference if name == "tal_reference" else None, jobs=args.jobs,
-                                     ray=args.ray, journal=journal)
+                                     checkpoint=args.reference if name == "tal_reference" else None,
+                                     jobs=args.jobs if args.ray else 1, ray=args.ray, journal=journal)
                     res["realtime"][name][f"{sc:g}"] = _strip(r)
                     print(f"realtime {name} x{sc:g}: {r['successes']}/{r['n_trials']}, {r['planning_hz_median']:.2f} Hz",
                           flush=True)
