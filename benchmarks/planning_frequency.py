@@ -173,7 +173,7 @@ def batched(model, variables, sizes=(1, 4, 16, 64), rng=None, budget_s: float = 
 
 def peers(model, variables, jax_mppi_src: str | None, rounds: int = 100) -> list[dict]:
     """taljax's plan (TAL fast, default cost, map embedded every plan) against the peers
-    driving the same network (no map, simple cost), interleaved call by call (see _peers);
+    driving the same network (no map, simple cost), interleaved call by call in an order that rotates every round (see _peers);
     also taljax's plan on the peers' workload (the fold given, the simple cost)."""
     import _peers
 
@@ -202,10 +202,14 @@ def peers(model, variables, jax_mppi_src: str | None, rounds: int = 100) -> list
     for f in calls.values():
         jax.block_until_ready(f())
     ts = {n: [] for n in calls}
-    for _ in range(rounds):
-        for n, f in calls.items():
+    names = list(calls)
+    for r in range(rounds):
+        # The order rotates every round, so that each planner follows each other equally
+        # often: right after pytorch_mppi, whose OpenMP threads spin on for a while after a
+        # call, a plan took 13.6 ms against 11.5 ms after a JAX call (same process, same minute).
+        for n in names[r % len(names):] + names[:r % len(names)]:
             t = time.perf_counter()
-            jax.block_until_ready(f())
+            jax.block_until_ready(calls[n]())
             ts[n].append(time.perf_counter() - t)
     rows = [{"planner": n, **_percentiles(x)} for n, x in ts.items()]
     ours = rows[0]["ms"]
