@@ -92,7 +92,8 @@ def init_variables(model, key: jax.Array) -> dict:
     """``model.init(key)`` as one compiled program: bitwise the op-by-op initialisation's
     values (the same threefry draws and initialiser arithmetic), without its hundred or
     more small compiles, each of which costs a fresh process ~0.1 s (TAL: 22 s op by op,
-    11 s compiled; the explicit-patch baseline 6 s against 1). ``model`` is a frozen,
+    11 s compiled; the explicit-patch baseline's 6 s op by op, and its whole test fixture's
+    training 8.2 s before, 3.8 s after). ``model`` is a frozen,
     hashable model object: the static argument."""
     return model.init(key)
 
