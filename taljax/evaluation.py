@@ -9,9 +9,9 @@
 * :func:`one_step_mae`, :func:`open_loop_mae`: the test metrics training reports (mean
   absolute errors per DoF), and :func:`patch_reconstruction`: TAL stage 1's patch RMSE.
 
-The jit boundaries are :func:`step_batch`, :func:`rollout_batch` and
-:func:`reconstruct_batch`; batches are padded to a fixed size on the host, so an
-evaluation compiles once per model.
+The jit boundaries are :func:`step_batch` (and TAL's :func:`step_batch_embedded`),
+:func:`rollout_batch` and :func:`reconstruct_batch`; batches are padded to a fixed size on
+the host, so an evaluation compiles once per model.
 """
 
 from __future__ import annotations
@@ -51,19 +51,41 @@ def rollout_batch(model, variables, heights, centers, x0, controls):
     return jax.vmap(base.rollout, in_axes=(None, None, 0, 0, 0))(model, variables, ctx, x0, controls)
 
 
+@functools.partial(jax.jit, static_argnames=("model",))
+def step_batch_embedded(model: tal.TAL, variables, embeddings, map_index, centers, x, u):
+    """:func:`step_batch` for TAL from precomputed map embeddings: ``embeddings [M, 6, 6,
+    160]`` (:meth:`TAL.map_embedding` of every map of a data set), ``map_index [B]`` into
+    them; each step unfolded (:meth:`TAL.context`)."""
+    ctx = jax.vmap(model.context)(embeddings[map_index], centers)
+    return jax.vmap(model.step, in_axes=(None, 0, 0, 0))(variables, ctx, x, u)
+
+
 def _start_state(pose_prev: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """Model states ``[B, 12]``: pose and the increment that led to it."""
     return np.concatenate([pose, geometry.heading_delta(pose_prev, pose)], axis=-1).astype(np.float32)
 
 
-def one_step(model, variables, view: DatasetView, batch: int = 512) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted and true next poses ``[N, 6]`` for every transition of ``view``."""
+def one_step(model, variables, view: DatasetView, batch: int = 512,
+             embeddings=None) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted and true next poses ``[N, 6]`` for every transition of ``view``.
+
+    ``embeddings`` (TAL only): the frozen map embeddings of every map of ``view``'s data set
+    (``[M, 6, 6, 160]``, stage 2's, :func:`step_batch_embedded`): no map encoder and no fold
+    per transition. Stage 2 evaluates every epoch so: 0.3 s for 7 600 test transitions
+    against 15 s through ``embed_map``, whose fold (42 M multiply-adds a map, for TAL fast)
+    pays off only over a plan's thousands of steps. The same predictions to float32
+    round-off (the fold is exact algebra, ``tests/test_models.py``)."""
     preds, trues = [], []
     for t, heights, centers in view.transition_chunks(batch):
         n = len(heights)
-        x = _start_state(t["pose_prev"], t["pose"])
-        out = step_batch(model, variables, jnp.asarray(pad_rows(heights, batch)), jnp.asarray(pad_rows(centers, batch)),
-                         jnp.asarray(pad_rows(x, batch)), jnp.asarray(pad_rows(t["control"].astype(np.float32), batch)))
+        x = jnp.asarray(pad_rows(_start_state(t["pose_prev"], t["pose"]), batch))
+        u = jnp.asarray(pad_rows(t["control"].astype(np.float32), batch))
+        if embeddings is None:
+            out = step_batch(model, variables, jnp.asarray(pad_rows(heights, batch)),
+                             jnp.asarray(pad_rows(centers, batch)), x, u)
+        else:
+            out = step_batch_embedded(model, variables, embeddings, jnp.asarray(pad_rows(t["map_index"], batch)),
+                                      jnp.asarray(pad_rows(centers, batch)), x, u)
         preds.append(np.asarray(out)[:n, POSE])
         trues.append(t["pose_next"])
     return np.concatenate(preds).astype(np.float64), np.concatenate(trues).astype(np.float64)
@@ -110,10 +132,11 @@ def _mae(err: np.ndarray) -> dict[str, float]:
     return {d: float(err[..., i].mean()) for i, d in enumerate(DOFS)}
 
 
-def one_step_mae(model, variables, view: DatasetView, floor: bool = True) -> dict:
+def one_step_mae(model, variables, view: DatasetView, floor: bool = True, embeddings=None) -> dict:
     """One-step mean absolute error per DoF (m, rad) on ``view``: ``{"transitions", "mae"}``
-    and, with ``floor``, ``"mae_constant_velocity"`` (:class:`taljax.models.base.ConstantVelocity`)."""
-    pred, true = one_step(model, variables, view)
+    and, with ``floor``, ``"mae_constant_velocity"`` (:class:`taljax.models.base.ConstantVelocity`).
+    ``embeddings``: see :func:`one_step`."""
+    pred, true = one_step(model, variables, view, embeddings=embeddings)
     err = pose_errors(pred, true)
     out = {"transitions": int(len(err)), "mae": _mae(err)}
     if floor:

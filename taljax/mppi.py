@@ -448,7 +448,9 @@ def _plan_one(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: 
         nominal, key = carry
         key, sub = jax.random.split(key)
         eps = jax.random.normal(sub, (k_, h, 2)) * sigma
-        eps = eps.at[0].set(0.0)                               # sample 0: the nominal itself
+        # Sample 0: the nominal itself. A select (fused into the draw) where ``.at[0].set``
+        # was a scatter over the whole [K, H, 2] array (~0.1 ms a plan); the same values.
+        eps = jnp.where(jnp.arange(k_)[:, None, None] == 0, 0.0, eps)
         base = jnp.where(is_pure, 0.0, nominal[None])
         v = _shard_samples(jnp.clip(base + eps, lo, hi))
         xs, costs = _rollout_costs(config, model, variables, ctx, obs, v, d0)

@@ -47,3 +47,28 @@ def test_beats_constant_velocity_on_unseen_data(fresh):
     assert ev["transitions"] > 1000
     for dof in ("x", "y", "yaw"):
         assert ev["mae"][dof] < ev["mae_constant_velocity"][dof], (dof, ev)
+
+
+# The fold is exact algebra; the two paths differ by float32 round-off in products of
+# thousands of terms: poses (metres, radians, order 1) to a few 1e-6.
+PATHS_TOL = 1e-5
+
+
+def test_one_step_from_embeddings_is_the_planner_step(fresh):
+    """Stage 2's per-epoch test metric steps unfolded from the run's frozen map embeddings
+    (TAL.context); it must predict what the planner's folded embed_map path predicts."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    c = ckpt.load_default()
+    heights = np.asarray(fresh.arrays["map_heights"], np.float32)
+    emb = jnp.concatenate([c.model.map_embedding(c.variables, jnp.asarray(heights[k:k + 128]))[0]
+                           for k in range(0, len(heights), 128)])
+    view = fresh.view("all")
+    folded, true = evaluation.one_step(c.model, c.variables, view)
+    unfolded, true2 = evaluation.one_step(c.model, c.variables, view, embeddings=emb)
+    assert np.array_equal(true, true2) and len(true) > 1000
+    assert np.abs(folded - unfolded).max() < PATHS_TOL
+    a = evaluation.one_step_mae(c.model, c.variables, view, floor=False)
+    b = evaluation.one_step_mae(c.model, c.variables, view, floor=False, embeddings=emb)
+    assert all(abs(a["mae"][d] - b["mae"][d]) < 1e-3 * a["mae"][d] for d in train.DOFS)

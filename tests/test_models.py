@@ -215,3 +215,54 @@ def test_cli_model_info(capsys):
     assert out["params"] == _expected_counts("fast")
     assert cli.main(["model", "info", "huge"]) == 2
     assert "huge: not a preset (reference, fast) nor a checkpoint" in capsys.readouterr().err
+
+
+# The map encoder's first layer is written as a matrix product (T.SingleChannelConv) for
+# speed; it must be the library convolution's values.
+# Nine products summed: a few float32 ulps of values of order 1 on any backend.
+CONV_TOL = 1e-6
+
+
+@pytest.mark.parametrize("n, k, batch", [(64, 3, (1,)), (33, 3, (7,)), (20, 4, (2, 3)), (16, 5, ())])
+def test_single_channel_conv_is_the_convolution(n, k, batch):
+    """Same parameters (names, shapes, initial values) as nn.Conv and, on XLA:CPU, the same
+    bits: both compute each output as one sequential fused multiply-add chain over the taps.
+    On CPU a difference here means the navigation results (closed loops amplify round-off)
+    would need regenerating: the test is that alarm."""
+    import flax.linen as nn
+
+    ref = nn.Conv(8, (k, k), padding="SAME")
+    new = T.SingleChannelConv(8, k)
+    x = jnp.asarray(np.random.default_rng(n).normal(size=batch + (n, n, 1)), jnp.float32)
+    key = jax.random.PRNGKey(k)
+    v_ref, v_new = ref.init(key, x), new.init(key, x)
+    assert jax.tree_util.tree_structure(v_ref) == jax.tree_util.tree_structure(v_new)
+    for a, b in zip(jax.tree_util.tree_leaves(v_ref), jax.tree_util.tree_leaves(v_new)):
+        assert a.shape == b.shape and bool(jnp.all(a == b))
+    v = {"params": {"kernel": v_ref["params"]["kernel"], "bias": jnp.linspace(-0.5, 0.5, 8)}}
+    y_ref = np.asarray(jax.jit(ref.apply)(v, x))
+    y_new = np.asarray(jax.jit(new.apply)(v, x))
+    assert y_new.shape == y_ref.shape == batch + (n, n, 8)
+    assert np.abs(y_new - y_ref).max() < CONV_TOL
+    if jax.default_backend() == "cpu":
+        assert np.array_equal(y_new, y_ref), "no longer bitwise nn.Conv's values on this XLA:CPU"
+
+
+def test_unfolded_context_steps_as_the_folded_one():
+    """TAL.context (the embedding kept, nothing folded) is the same model for fast: one
+    step and the planner's batched rollout (which falls back to vmap of the step)."""
+    from taljax.models import base
+
+    m = T.TAL(T.preset("fast"))
+    v = _drawn(m, seed=5)
+    rng = np.random.default_rng(5)
+    h = jnp.asarray(0.3 * rng.standard_normal((64, 64)), jnp.float32)
+    center = jnp.array([0.2, 0.1])
+    folded = jax.jit(m.embed_map)(v, h, center)
+    unfolded = m.context(m.map_embedding(v, h[None])[0][0], center)
+    assert "M" in folded and set(unfolded) == {"center", "z_m"}
+    x0 = T.initial_state(jnp.array([0.3, 0.0, 0.05, 0.02, -0.01, 0.4]))
+    controls = jnp.asarray(rng.uniform(-1, 1, (3, 5, 2)), jnp.float32)
+    a = jax.jit(lambda c: base.batched_rollout(m, v, c, x0, controls))(folded)
+    b = jax.jit(lambda c: base.batched_rollout(m, v, c, x0, controls))(unfolded)
+    assert np.abs(np.asarray(a) - np.asarray(b)).max() < ROLLOUT_TOL

@@ -100,6 +100,37 @@ def test_stage2_with_a_narrower_map_branch(data, stage1, tmp_path, capsys):
     assert not (tmp_path / "z").exists()
 
 
+def test_pruned_map_branch_keeps_the_strongest_units(data, stage1, tmp_path):
+    """``prune``: the map branch cut to the units with the largest input-column x output-row
+    norms, their weights exactly, the heads and stage 1 untouched; full width is the identity."""
+    from taljax.train import tal as TT
+
+    c = ckpt.load(os.path.join(stage1[0], "checkpoint.msgpack"))
+    p = c.variables["params"]
+    n0 = c.config.map_branch[0]
+    w1, w2 = np.asarray(p["map_dense1"]["kernel"]), np.asarray(p["map_branch"]["dense2"]["kernel"])
+    score = np.linalg.norm(w1, axis=0) * np.linalg.norm(w2, axis=1)
+    cfg, v = TT._pruned_stage2(c.config, c.variables, 5)
+    keep = np.flatnonzero(score >= np.sort(score)[-5])
+    assert cfg.map_branch == (5, c.config.map_branch[1]) and len(keep) == 5
+    np.testing.assert_array_equal(v["params"]["map_dense1"]["kernel"], w1[:, keep])
+    np.testing.assert_array_equal(v["params"]["map_dense1"]["bias"], np.asarray(p["map_dense1"]["bias"])[keep])
+    np.testing.assert_array_equal(v["params"]["map_branch"]["dense2"]["kernel"], w2[keep])
+    assert v["params"]["heads"] is p["heads"] and v["params"]["e_m"] is p["e_m"]
+    _, full = TT._pruned_stage2(c.config, c.variables, n0)
+    for x, y in zip(jax.tree_util.tree_leaves(full["params"]), jax.tree_util.tree_leaves(p)):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(train.TrainError, match=f"must be 1 to {n0}"):
+        TT._pruned_stage2(c.config, c.variables, n0 + 1)
+    with pytest.raises(train.TrainError, match="give --map-branch"):
+        train.train(str(data / "data"), str(tmp_path / "p"), "kd", tal_run=stage1[0], cfg=SMALL2,
+                    show_progress=False, prune=True)
+    r = train.train(str(data / "data"), str(tmp_path / "p"), "kd", tal_run=stage1[0], cfg=SMALL2,
+                    show_progress=False, map_branch=5, prune=True)
+    b = ckpt.load(r["checkpoint"])
+    assert b.meta["map_branch_init"] == "pruned" and b.config.map_branch[0] == 5
+
+
 def test_resume_continues_exactly(data, tmp_path):
     straight = str(tmp_path / "straight")
     train.train(str(data / "data"), straight, "tal", cfg=SMALL1, show_progress=False)

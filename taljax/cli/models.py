@@ -48,6 +48,9 @@ def add_parsers(sub) -> None:
             t.add_argument("--map-branch", type=c.number(int, 1, inclusive=True, high=4096), default=None, metavar="N",
                            help="fresh stage-2 layers with an N-wide map branch (the presets' is 128; narrower "
                                 "plans faster) instead of --tal's; not with --resume")
+            t.add_argument("--prune", action="store_true",
+                           help="with --map-branch: start from --tal's own stage-2 layers, its map branch cut to "
+                                "its N most important units, instead of fresh layers")
         # Settings default to None ("not given"): a new run fills in the defaults below, a
         # --resume keeps the run's own and refuses one given that differs.
         t.add_argument("--epochs", type=c.count, default=None,
@@ -237,7 +240,8 @@ def _train(args) -> int:
         r = train.train(args.data, args.out, stage=stage, preset=getattr(args, "preset", None),
                         tal_run=getattr(args, "tal", None), cfg=cfg, resume=args.resume,
                         show_progress=not args.no_progress, devices=args.devices, init=getattr(args, "init", None),
-                        overwrite=args.overwrite, map_branch=getattr(args, "map_branch", None))
+                        overwrite=args.overwrite, map_branch=getattr(args, "map_branch", None),
+                        prune=getattr(args, "prune", False))
     except (train.TrainError, ValueError) as e:
         return c.fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
     from taljax import distributed

@@ -31,7 +31,9 @@ from taljax.train.config import TrainConfig, TrainError
 from taljax.train.losses import embed_maps
 
 
-def _check_call(data, out, stage, tal_run, init, resume, overwrite, map_branch=None) -> None:
+def _check_call(data, out, stage, tal_run, init, resume, overwrite, map_branch=None, prune=False) -> None:
+    if prune and map_branch is None:
+        raise TrainError("prune cuts --tal's map branch to the width --map-branch gives: give --map-branch")
     if map_branch is not None and (stage != "kd" or resume):
         raise TrainError("map_branch starts fresh stage-2 layers: stage kd only, and not with --resume "
                          "(a resumed run keeps its own)")
@@ -72,7 +74,28 @@ def _fresh_stage2(config: tal.TALConfig, variables, width: int, seed: int):
     return config, {**variables, "params": params}
 
 
-def _start(ds: Dataset, out, stage, cfg, provenance, preset, tal_run, init, resume, map_branch=None):
+def _pruned_stage2(config: tal.TALConfig, variables, width: int):
+    """``config`` with a ``width``-wide map branch and ``variables``' own stage-2 layers with
+    the map branch cut to its ``width`` most important hidden units: those with the largest
+    product of their input column's and output row's norms (a unit's reach from the terrain
+    representation to the heads), kept in their order with their weights and biases; the
+    heads, and stage 1, as they are."""
+    p = variables["params"]
+    w1, b1 = np.asarray(p["map_dense1"]["kernel"]), np.asarray(p["map_dense1"]["bias"])   # [2304, N0], [N0]
+    w2 = np.asarray(p["map_branch"]["dense2"]["kernel"])                                 # [N0, 16]
+    if not 1 <= width <= w1.shape[1]:
+        raise TrainError(f"prune keeps units of the {w1.shape[1]}-wide map branch of --tal: "
+                         f"--map-branch must be 1 to {w1.shape[1]}, got {width}")
+    score = np.linalg.norm(w1, axis=0) * np.linalg.norm(w2, axis=1)
+    keep = np.sort(np.argsort(-score, kind="stable")[:width])
+    config = dataclasses.replace(config, map_branch=(width, config.map_branch[1]))
+    config.validate()
+    params = {**p, "map_dense1": {"kernel": jnp.asarray(w1[:, keep]), "bias": jnp.asarray(b1[keep])},
+              "map_branch": {"dense2": {"kernel": jnp.asarray(w2[keep]), "bias": p["map_branch"]["dense2"]["bias"]}}}
+    return config, {**variables, "params": params}
+
+
+def _start(ds: Dataset, out, stage, cfg, provenance, preset, tal_run, init, resume, map_branch=None, prune=False):
     """``(model config, variables, meta, train_state or None)`` this call starts from."""
     if resume:
         return _resumed(out, stage, cfg, provenance, preset, tal_run)
@@ -89,8 +112,10 @@ def _start(ds: Dataset, out, stage, cfg, provenance, preset, tal_run, init, resu
                 "map_scale": jnp.asarray(start.variables["norm"]["map_scale"])}
         config, variables = start.config, {**start.variables, "norm": norm}
         if map_branch is not None:
-            config, variables = _fresh_stage2(config, variables, map_branch, cfg.seed)
+            config, variables = (_pruned_stage2(config, variables, map_branch) if prune
+                                 else _fresh_stage2(config, variables, map_branch, cfg.seed))
             meta["map_branch"] = map_branch
+            meta["map_branch_init"] = "pruned" if prune else "fresh"
         return config, variables, meta, None
     if init is not None:
         start = ckpt.load(init, model="tal")
@@ -115,8 +140,9 @@ def _stage1_eval(model, ds: Dataset, mean_patch, variables, batch_maps: int = 32
     return evaluation.patch_reconstruction(model, variables, parts, mean_patch(), batch_maps)
 
 
-def _stage2_eval(model, ds: Dataset, k: int, variables):
-    ev = evaluation.one_step_mae(model, variables, ds.test)
+def _stage2_eval(model, ds: Dataset, k: int, embeddings, variables):
+    # From the run's frozen embeddings (the same every epoch: stage 2 trains no e_m).
+    ev = evaluation.one_step_mae(model, variables, ds.test, embeddings=embeddings())
     if k > 1:
         ev["rollout"] = evaluation.open_loop_mae(model, variables, ds.test, k)
     return ev
@@ -141,8 +167,8 @@ def _task(model: tal.TAL, variables, ds: Dataset, cfg: TrainConfig) -> loop.Task
         mean_patch = functools.cache(lambda: B.mean_train_patch(ds))
         return loop.Task(n_items=len(groups), batch=lambda sel: B.stage1_batch(ds, groups[sel]),
                          evaluate=functools.partial(_stage1_eval, model, ds, mean_patch), **common)
-    evaluate = functools.partial(_stage2_eval, model, ds, cfg.rollout_steps)
-    aux = functools.partial(_all_embeddings, model, variables, ds)
+    aux = functools.cache(functools.partial(_all_embeddings, model, variables, ds))   # made once a run
+    evaluate = functools.partial(_stage2_eval, model, ds, cfg.rollout_steps, aux)
     if cfg.rollout_steps > 1:
         starts = ds.train.sequence_starts(cfg.rollout_steps)
         return loop.Task(n_items=len(starts), batch=lambda sel: B.rollout_batch(ds, starts[sel], cfg.rollout_steps),
@@ -155,7 +181,7 @@ def _task(model: tal.TAL, variables, ds: Dataset, cfg: TrainConfig) -> loop.Task
 def train(data: str, out: str, stage: str = "tal", preset: str | None = None, tal_run: str | None = None,
           cfg: TrainConfig | None = None, resume: bool = False, show_progress: bool = True,
           devices: int | None = None, init: str | None = None, overwrite: bool = False,
-          map_branch: int | None = None) -> dict:
+          map_branch: int | None = None, prune: bool = False) -> dict:
     """Train one stage; writes ``out/checkpoint.msgpack`` and ``out/metrics.json``; returns the metrics.
 
     Stage ``kd`` starts from the stage-1 checkpoint in ``tal_run`` (from a stage-2 one, its
@@ -165,7 +191,9 @@ def train(data: str, out: str, stage: str = "tal", preset: str | None = None, ta
     ``devices``: train on the first N of ``jax.devices()`` (default: all of them).
     ``map_branch`` (stage ``kd`` only): start fresh stage-2 layers whose map branch is that
     wide (``TALConfig.map_branch[0]``, 128 in the presets) instead of ``tal_run``'s; stage 1
-    stays frozen as it is. A narrower branch is a cheaper planning step.
+    stays frozen as it is. A narrower branch is a cheaper planning step. With ``prune``,
+    ``tal_run``'s own stage-2 layers are kept instead, the map branch cut to its
+    ``map_branch`` most important units (:func:`_pruned_stage2`): trained heads to start from.
 
     Outputs (:func:`taljax.train.runs.check_output`): ``out`` must not be or contain an
     input (``tal_run``, ``init``, ``data``), and must not already hold a run, unless
@@ -181,7 +209,7 @@ def train(data: str, out: str, stage: str = "tal", preset: str | None = None, ta
     1, if given) and ``tal_run`` (stage 2, if given and recorded) must be the run's; else a
     :class:`TrainError` lists what differs.
     """
-    _check_call(data, out, stage, tal_run, init, resume, overwrite, map_branch)
+    _check_call(data, out, stage, tal_run, init, resume, overwrite, map_branch, prune)
     if cfg is None:
         cfg = dataclasses.replace(runs.recorded_config(out), max_steps=None) if resume else TrainConfig(stage=stage)
     cfg = dataclasses.replace(cfg, stage=stage)
@@ -191,7 +219,7 @@ def train(data: str, out: str, stage: str = "tal", preset: str | None = None, ta
     provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
                   "transitions_train": len(ds.train), "patches_train": int(len(ds.train.patches))}
     config, variables, meta, train_state = _start(ds, out, stage, cfg, provenance, preset, tal_run, init, resume,
-                                                  map_branch)
+                                                  map_branch, prune)
     try:
         ckpt.check_dataset(config, ds.manifest)
     except ckpt.CheckpointError as e:
