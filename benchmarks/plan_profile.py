@@ -13,6 +13,10 @@ Pieces (400 samples x 20 steps unless ``--samples`` / ``--horizon``, default cos
   branch for all steps at once, fused heads); ``rollout + cost``: with the running and
   terminal cost, as the planner runs it.
 * ``chosen``: the one-sample rollout of the updated sequence (what the view draws).
+* ``--ops``: the compiled plan itself, op by op: XLA:CPU's profiler (``jax.profiler``'s
+  trace) times every operation the program runs (its fusions, library calls and loops),
+  per plan, each with the JAX source it came from; loops are listed but not summed (their
+  bodies' ops are). This is where a plan's time goes, inside the one XLA program.
 * Per layer of the step, each in a ``scan`` of ``H`` steps whose input is carried from
   step to step (so XLA cannot hoist it out of the loop): attention hidden layer (4 -> 64,
   LayerNorm, sigmoid), the folded ``64 -> 128`` product, the map branch, the state and
@@ -22,15 +26,21 @@ Pieces (400 samples x 20 steps unless ``--samples`` / ``--horizon``, default cos
 Each is the median of repeated calls after compilation, with ``block_until_ready``;
 FLOPs from XLA's cost analysis where it counts them (loop-free pieces).
 
-    python benchmarks/plan_profile.py [--samples K] [--horizon H] [--json FILE]
+    python benchmarks/plan_profile.py [--samples K] [--horizon H] [--ops N] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import glob
+import gzip
+import json
 import os
+import re
 import statistics
 import sys
+import tempfile
 import time
 
 import jax
@@ -71,10 +81,50 @@ def carried(layer, x0, h):
     return jax.jit(run)
 
 
+_INSTR = re.compile(r'^\s*(?:ROOT )?%([\w.\-]+) = ')
+_SOURCE = re.compile(r'metadata=\{op_name="([^"]*)"')
+
+
+def op_profile(compiled, args, plans: int = 50) -> list[dict]:
+    """Per operation of the ``compiled`` program (``jax.jit(...).lower(...).compile()``):
+    microseconds per call of ``compiled(*args)``, calls per call (a loop body's ops run once
+    per iteration) and the JAX source (its op_name without the ``jit(...)/`` prefixes),
+    from XLA's own trace of ``plans`` calls; longest first."""
+    names = {}
+    for line in compiled.as_text().splitlines():
+        m = _INSTR.match(line)
+        if m:
+            src = _SOURCE.search(line)
+            names[m.group(1)] = src.group(1) if src else ""
+    for _ in range(5):
+        jax.block_until_ready(compiled(*args))
+    with tempfile.TemporaryDirectory() as d:
+        jax.profiler.start_trace(d, create_perfetto_trace=True)
+        for _ in range(plans):
+            jax.block_until_ready(compiled(*args))
+        jax.profiler.stop_trace()
+        (trace,) = glob.glob(os.path.join(d, "**", "perfetto_trace.json.gz"), recursive=True)
+        with gzip.open(trace) as f:
+            events = json.load(f)["traceEvents"]
+    spent, calls = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and e.get("name") in names:
+            spent[e["name"]] += e["dur"]
+            calls[e["name"]] += 1
+    rows = []
+    for name, us in spent.most_common():
+        src = re.sub(r"(jit\([^)]*\)/|closed_call/|while/body/|vmap\(\)/)", "", names[name]) or name
+        rows.append({"op": name, "us": us / plans, "calls": calls[name] / plans, "source": src,
+                     "loop": name.startswith("while")})
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=400)
     ap.add_argument("--horizon", type=int, default=20)
+    ap.add_argument("--ops", type=int, default=25, metavar="N",
+                    help="also list the compiled plan's N longest operations (0: skip)")
     ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "plan_profile.json"))
     args = ap.parse_args(argv)
     k, h = args.samples, args.horizon
@@ -169,9 +219,19 @@ def main(argv=None) -> int:
         return x + 1e-9 * cs[:, None]
     row("  running cost", timeit(carried(cost, x12, h), x12) / h, note="per step")
 
+    ops = []
+    if args.ops:
+        compiled = jax.jit(lambda v, s, o: mppi._plan(cfg, model, v, s, o)).lower(v, state, obs).compile()
+        ops = op_profile(compiled, (v, state, obs))
+        leaf = sum(r["us"] for r in ops if not r["loop"])
+        # Tracing adds its own cost to every op: read the shares, not the sum against "plan".
+        print(f"\nThe compiled plan, op by op (XLA's trace, us per plan, tracing included; {leaf / 1e3:.2f} ms "
+              f"in its ops, loops not summed):")
+        for r in ops[:args.ops]:
+            print(f"{r['us']:9.1f} us  x{r['calls']:<4g} {r['op']:<40} {r['source'][-70:]}")
     write_json(args.json, {"samples": k, "horizon": h, "devices": [str(d) for d in jax.devices()],
                            "command": "python benchmarks/plan_profile.py " + " ".join(argv or sys.argv[1:]),
-                           "rows": rows})
+                           "rows": rows, "ops": ops[:60]})
     return 0
 
 

@@ -77,9 +77,13 @@ def _flops(compiled) -> float:
     return float(ca.get("flops", float("nan"))) if ca else float("nan")
 
 
+def embed_flops(model, variables, obs) -> float:
+    """FLOPs of one ``embed_map`` (map encoder and, for TAL fast, the fold), by XLA's count."""
+    return _flops(jax.jit(model.embed_map).lower(variables, obs.heights, obs.center).compile())
+
+
 def plan_flops(model, variables, cfg: mppi.MPPIConfig, obs) -> float:
-    ctx = jax.jit(model.embed_map).lower(variables, obs.heights, obs.center)
-    embed = _flops(ctx.compile())
+    embed = embed_flops(model, variables, obs)
     ctx_v = jax.jit(model.embed_map)(variables, obs.heights, obs.center)
     x = jnp.tile(obs.state, (cfg.samples, 1))
     u = jnp.zeros((cfg.samples, 2))
@@ -125,7 +129,9 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
     temp = getattr(ma, "temp_size_in_bytes", None) if ma is not None else None
     return {"model": name, "samples": samples, "horizon": horizon, "hz": 1.0 / med, "ms": med * 1e3,
             "ms_p90": float(np.percentile(ts, 90)) * 1e3, "ms_p99": float(np.percentile(ts, 99)) * 1e3,
-            "embed_ms": embed_s * 1e3, "embed_share": embed_s / med, "repeats": len(ts), "compile_s": compile_s,
+            "embed_ms": embed_s * 1e3, "embed_share": embed_s / med,
+            "embed_gflops": embed_flops(model, variables, obs) / embed_s / 1e9, "repeats": len(ts),
+            "compile_s": compile_s,
             "gflop_per_plan": flops / 1e9, "achieved_gflops": flops / med / 1e9,
             "xla_temp_mib": temp / 2**20 if temp is not None else None, "peak_rss_mib": mem.peak / 2**20}
 
@@ -273,7 +279,12 @@ def main(argv=None) -> int:
     summary = {"matmul_gflops": [mm_before, mm_after]}
     if "tal_fast" in base and "tal_reference" in base:
         summary["fast_over_reference"] = base["tal_fast"]["hz"] / base["tal_reference"]["hz"]
+    if "tal_fast" in base:
+        summary["fast_embed_over_matmul"] = base["tal_fast"]["embed_gflops"] / max(mm_before, mm_after)
     print(f"\n2048^3 float32 matmul: {mm_before:.1f} / {mm_after:.1f} GFLOP/s (start / end of the run)")
+    if "fast_embed_over_matmul" in summary:
+        print(f"TAL fast's map embedding (CNN and fold): {base['tal_fast']['embed_gflops']:.1f} GFLOP/s, "
+              f"{summary['fast_embed_over_matmul']:.0%} of the faster matmul")
     if "fast_over_reference" in summary:
         print(f"TAL fast plans {summary['fast_over_reference']:.1f}x as often as TAL reference at 400 x 20 "
               f"({base['tal_fast']['hz']:.1f} Hz vs {base['tal_reference']['hz']:.2f} Hz)")
