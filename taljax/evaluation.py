@@ -71,7 +71,7 @@ def one_step(model, variables, view: DatasetView, batch: int = 512,
 
     ``embeddings`` (TAL only): the frozen map embeddings of every map of ``view``'s data set
     (``[M, 6, 6, 160]``, stage 2's, :func:`step_batch_embedded`): no map encoder and no fold
-    per transition. Stage 2 evaluates every epoch so: 0.3 s for 7 600 test transitions
+    per transition. Stage 2 evaluates every epoch so: about 0.4 s for 7 600 test transitions
     against 15 s through ``embed_map``, whose fold (42 M multiply-adds a map, for TAL fast)
     pays off only over a plan's thousands of steps. The same predictions to float32
     round-off (the fold is exact algebra, ``tests/test_models.py``)."""
