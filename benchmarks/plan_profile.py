@@ -221,7 +221,7 @@ def main(argv=None) -> int:
 
     ops = []
     if args.ops:
-        compiled = jax.jit(lambda v, s, o: mppi._plan(cfg, model, v, s, o)).lower(v, state, obs).compile()
+        compiled = mppi._plan.lower(cfg, model, v, state, obs).compile()   # the jit boundary behind plan
         ops = op_profile(compiled, (v, state, obs))
         leaf = sum(r["us"] for r in ops if not r["loop"])
         # Tracing adds its own cost to every op: read the shares, not the sum against "plan".

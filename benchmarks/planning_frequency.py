@@ -82,8 +82,8 @@ def embed_flops(model, variables, obs) -> float:
     return _flops(jax.jit(model.embed_map).lower(variables, obs.heights, obs.center).compile())
 
 
-def plan_flops(model, variables, cfg: mppi.MPPIConfig, obs) -> float:
-    embed = embed_flops(model, variables, obs)
+def plan_flops(model, variables, cfg: mppi.MPPIConfig, obs, embed: float) -> float:
+    """FLOPs per plan, given ``embed``: :func:`embed_flops`."""
     ctx_v = jax.jit(model.embed_map)(variables, obs.heights, obs.center)
     x = jnp.tile(obs.state, (cfg.samples, 1))
     u = jnp.zeros((cfg.samples, 2))
@@ -122,7 +122,8 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
             jax.block_until_ready((u, state, info))
             ts.append(time.perf_counter() - t)
     med = statistics.median(ts)
-    flops = plan_flops(model, variables, cfg, obs)
+    e_flops = embed_flops(model, variables, obs)
+    flops = plan_flops(model, variables, cfg, obs, e_flops)
     embed = jax.jit(model.embed_map)
     embed_s = _median_time(lambda: embed(variables, obs.heights, obs.center))
     ma = compiled.memory_analysis()
@@ -130,7 +131,7 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
     return {"model": name, "samples": samples, "horizon": horizon, "hz": 1.0 / med, "ms": med * 1e3,
             "ms_p90": float(np.percentile(ts, 90)) * 1e3, "ms_p99": float(np.percentile(ts, 99)) * 1e3,
             "embed_ms": embed_s * 1e3, "embed_share": embed_s / med,
-            "embed_gflops": embed_flops(model, variables, obs) / embed_s / 1e9, "repeats": len(ts),
+            "embed_gflops": e_flops / embed_s / 1e9, "repeats": len(ts),
             "compile_s": compile_s,
             "gflop_per_plan": flops / 1e9, "achieved_gflops": flops / med / 1e9,
             "xla_temp_mib": temp / 2**20 if temp is not None else None, "peak_rss_mib": mem.peak / 2**20}
