@@ -18,7 +18,8 @@ Pieces (400 samples x 20 steps unless ``--samples`` / ``--horizon``, default cos
   per plan, each with the JAX source it came from; loops are listed but not summed (their
   bodies' ops are). This is where a plan's time goes, inside the one XLA program.
 * Per layer of the step, each in a ``scan`` of ``H`` steps whose input is carried from
-  step to step (so XLA cannot hoist it out of the loop): attention hidden layer (4 -> 64,
+  step to step (so XLA cannot hoist it out of the loop; the folded product with the samples
+  last, as the planner runs it, the others as the model's layers, ``[K, features]``): attention hidden layer (4 -> 64,
   LayerNorm, sigmoid), the folded ``64 -> 128`` product, the map branch, the state and
   control branches, the two heads, the pose update (SE(2) increment: sin / cos), and the
   default running cost.
@@ -55,9 +56,14 @@ from taljax import mppi  # noqa: E402
 from taljax.models import base, tal  # noqa: E402
 
 
-def timeit(f, *args, repeats: int = 30, budget_s: float = 3.0) -> float:
-    """Median seconds of ``f(*args)`` (compiled first)."""
-    jax.block_until_ready(f(*args))
+WARMUP = 5
+
+
+def timeit(f, *args, repeats: int = 50, budget_s: float = 3.0) -> float:
+    """Median seconds of ``f(*args)`` (compiled first, then a few untimed calls: right after
+    a compilation the first plans ran up to 40% slower)."""
+    for _ in range(WARMUP):
+        jax.block_until_ready(f(*args))
     ts = []
     t_end = time.perf_counter() + budget_s
     while len(ts) < 5 or (len(ts) < repeats and time.perf_counter() < t_end):
@@ -190,9 +196,9 @@ def main(argv=None) -> int:
         return model._apply(v, "e_ta_hidden", q)[:, :4]
     row("  attention 4->64 LN sigmoid", timeit(carried(att_hidden, q4, h), q4) / h, note="per step")
 
-    def folded(x):
-        return (x @ ctx["M"] + ctx["c"])[:, :64]
-    row("  folded 64->128", timeit(carried(folded, x64, h), x64) / h, 2 * k * 64 * 128, note="per step")
+    def folded(x):    # as the planner's step runs it: samples last, [F, K] -> [128, K]
+        return (jax.lax.dot_general(ctx["M"], x, (((0,), (0,)), ((), ()))) + ctx["c"][:, None])[:64]
+    row("  folded 64->128", timeit(carried(folded, x64.T, h), x64.T) / h, 2 * k * 64 * 128, note="per step")
 
     def branch(x):
         z = model._apply(v, "map_branch", x)

@@ -17,9 +17,10 @@ checkpoint (the cost of a plan does not depend on the values); its scaling rows 
     python benchmarks/planning_frequency.py [--quick] [--json FILE] [--reference CKPT] [--no-peers]
         [--jax-mppi-src CHECKOUT/src]
 
-Also: :func:`taljax.mppi.plan_batch` for 1 to 64 observations at once, and, interleaved
-call by call, TAL fast's plan against jax_mppi and pytorch_mppi driving the same network
-(``benchmarks/_peers.py``; each where installed).
+Also: :func:`taljax.mppi.plan_batch` for 1 to 64 observations at once, TAL fast's plan
+after the machine sat idle between plans (:func:`idle_gaps`), and TAL fast's plan
+against jax_mppi and pytorch_mppi driving the same network (``benchmarks/_peers.py``; each
+where installed), in rotating blocks and interleaved call by call (:func:`peers`).
 
 Prints a table; writes one JSON row per measurement
 (``{"model", "samples", "horizon", "hz", "compile_s", ...}``) to ``--json``
@@ -178,10 +179,51 @@ def batched(model, variables, sizes=(1, 4, 16, 64), rng=None, budget_s: float = 
     return rows
 
 
-def peers(model, variables, jax_mppi_src: str | None, rounds: int = 100) -> list[dict]:
+def idle_gaps(model, variables, gaps_ms=(0, 10, 50, 100), calls: int = 40) -> list[dict]:
+    """TAL fast's 400 x 20 plan after the machine sat idle for each gap (``time.sleep``)
+    and, for 10 ms, after that long of other work on one thread (NumPy): a robot plans
+    once per control tick, not back to back."""
+    cfg = mppi.MPPIConfig()
+    obs = _obs(np.random.default_rng(0))
+    state = mppi.init_state(cfg, jax.random.PRNGKey(0))
+    busy = np.random.default_rng(1).normal(size=(400, 400))
+
+    def plan():
+        return mppi.plan(cfg, model, variables, state, obs)
+
+    for _ in range(5):
+        jax.block_until_ready(plan())
+    rows = []
+    for gap, before in [(g, "idle") for g in gaps_ms] + [(10, "other work")]:
+        ts = []
+        for _ in range(calls):
+            if before == "idle":
+                time.sleep(gap / 1e3)
+            else:
+                t0 = time.perf_counter()
+                while time.perf_counter() - t0 < gap / 1e3:
+                    np.sin(busy)      # one thread (a BLAS product's threads spin on after it)
+            t = time.perf_counter()
+            jax.block_until_ready(plan())
+            ts.append(time.perf_counter() - t)
+        rows.append({"gap_ms": gap, "before": before, **_percentiles(ts)})
+        print(f"after {gap:>4} ms {before:<11}{rows[-1]['ms']:>9.2f} ms  p90 {rows[-1]['ms_p90']:>7.2f}", flush=True)
+    return rows
+
+
+def peers(model, variables, jax_mppi_src: str | None, rounds: int = 20, block: int = 10) -> list[dict]:
     """taljax's plan (TAL fast, default cost, map embedded every plan) against the peers
-    driving the same network (no map, simple cost), interleaved call by call in an order that rotates every round (see _peers);
-    also taljax's plan on the peers' workload (the fold given, the simple cost)."""
+    driving the same network (no map, simple cost, ``_peers``), and taljax's plan on the
+    peers' workload (the fold given, the simple cost).
+
+    Each planner is timed in ``rounds`` blocks of ``block`` calls, after one untimed call,
+    the blocks' order rotating every round (so all share the machine's drift): in use a
+    planner runs alone, and called one after the other they slow each other down, which
+    the ``interleaved`` columns show (each planner called once per turn, the order
+    rotating). After pytorch_mppi its OpenMP threads spin on for a while (a plan took 13.6
+    ms against 11.5 ms after a JAX call, same process, same minute), and even two JAX
+    programs evict each other's data from the caches (TAL fast's plan 8.25 ms interleaved
+    with the other JAX planners against 7.6 ms in blocks)."""
     import _peers
 
     cfg = mppi.MPPIConfig()
@@ -208,23 +250,36 @@ def peers(model, variables, jax_mppi_src: str | None, rounds: int = 100) -> list
         print(f"peers: pytorch_mppi not available ({e}); pip install '.[peers]'")
     for f in calls.values():
         jax.block_until_ready(f())
-    ts = {n: [] for n in calls}
     names = list(calls)
+
+    def timed(n):
+        t = time.perf_counter()
+        jax.block_until_ready(calls[n]())
+        return time.perf_counter() - t
+
+    blocks = {n: [] for n in names}
+    mixed = {n: [] for n in names}
     for r in range(rounds):
-        # The order rotates every round, so that each planner follows each other equally
-        # often: right after pytorch_mppi, whose OpenMP threads spin on for a while after a
-        # call, a plan took 13.6 ms against 11.5 ms after a JAX call (same process, same minute).
-        for n in names[r % len(names):] + names[:r % len(names)]:
-            t = time.perf_counter()
-            jax.block_until_ready(calls[n]())
-            ts[n].append(time.perf_counter() - t)
-    rows = [{"planner": n, **_percentiles(x)} for n, x in ts.items()]
-    ours = rows[0]["ms"]
+        order = names[r % len(names):] + names[:r % len(names)]
+        for n in order:
+            jax.block_until_ready(calls[n]())      # after another planner: untimed
+            blocks[n] += [timed(n) for _ in range(block)]
+        for _ in range(block // 2):
+            for n in order:
+                mixed[n].append(timed(n))
+    rows = []
+    for n in names:
+        mix = _percentiles(mixed[n])
+        rows.append({"planner": n, **_percentiles(blocks[n]), "ms_interleaved": mix["ms"],
+                     "ms_p99_interleaved": mix["ms_p99"]})
+    ours, ours_mix = rows[0]["ms"], rows[0]["ms_interleaved"]
     rows[1]["note"] = "taljax's plan with the fold given and the simple cost: what the peers compute"
     for r in rows:
         r["ratio_to_taljax"] = r["ms"] / ours
+        r["ratio_to_taljax_interleaved"] = r["ms_interleaved"] / ours_mix
         print(f"{r['planner']:<26}{r['ms']:>9.2f} ms  p90 {r['ms_p90']:>7.2f}  p99 {r['ms_p99']:>7.2f}  "
-              f"{r['ratio_to_taljax']:>5.2f}x taljax's time", flush=True)
+              f"{r['ratio_to_taljax']:>5.2f}x taljax's time   interleaved {r['ms_interleaved']:>7.2f} ms "
+              f"({r['ratio_to_taljax_interleaved']:.2f}x)", flush=True)
     return rows
 
 
@@ -268,12 +323,14 @@ def main(argv=None) -> int:
             print(f"{name:<14}{k:>6}{h:>5}{r['hz']:>9.1f}{r['ms']:>9.2f}{r['ms_p90']:>8.2f}{r['ms_p99']:>8.2f}"
                   f"{r['embed_share']:>7.0%}{r['compile_s']:>11.2f}"
                   f"{r['gflop_per_plan']:>12.3f}{r['achieved_gflops']:>9.1f}{temp:>14}", flush=True)
-    batch_rows = peer_rows = []
+    batch_rows = peer_rows = gap_rows = []
     if "tal_fast" in model_set:
         print("\nBatched planning, TAL fast, 400 x 20 per observation:")
         batch_rows = batched(*model_set["tal_fast"], sizes=(1, 4) if args.quick else (1, 4, 16, 64))
+        print("\nTAL fast, 400 x 20, after the machine sat idle (or busy) between plans:")
+        gap_rows = idle_gaps(*model_set["tal_fast"])
         if not args.no_peers:
-            print("\nThe same network in other MPPI libraries (no map, simple cost), 400 x 20, interleaved:")
+            print("\nThe same network in other MPPI libraries (no map, simple cost), 400 x 20, in rotating blocks:")
             peer_rows = peers(*model_set["tal_fast"], args.jax_mppi_src)
     mm_after = matmul_gflops()
     base = {r["model"]: r for r in rows if r["samples"] == 400 and r["horizon"] == 20}
@@ -293,7 +350,8 @@ def main(argv=None) -> int:
                                                                                            jax.devices()],
                        "jax": jax.__version__},
            "command": "python benchmarks/planning_frequency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "summary": summary, "rows": rows, "batched": batch_rows, "peers": peer_rows}
+           "summary": summary, "rows": rows, "batched": batch_rows, "idle_gaps": gap_rows,
+           "peers": peer_rows}
     write_json(args.json, out)
     return 0
 

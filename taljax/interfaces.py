@@ -56,9 +56,10 @@ class BatchedRollout(Protocol):
 
     * ``rollout_inputs(variables, ctx, controls [K, H, 2]) -> (aux, inputs)``: once per
       plan, ``aux`` a pytree of arrays for every step (weights fused for this map) and
-      ``inputs`` a pytree whose leaves lead with ``[H, K]`` (what each step needs of its
+      ``inputs`` a pytree whose leaves lead with ``[H]`` (what each step needs of its
       control, computed for all steps at once);
-    * ``step_batch(aux, x [K, 12], inputs_t) -> [K, 12]``: one step of all samples.
+    * ``step_batch(aux, x [12, K], inputs_t) -> [12, K]``: one step of all samples, the
+      samples as the last axis (:func:`taljax.models.base.samples_axis`).
 
     The states must be those of :meth:`Model.step` (to float32 round-off)."""
 

@@ -8,8 +8,8 @@ goals never recompile. Inside: unknown cells filled (below), the map embedding o
 (``model.embed_map``, for TAL ``fast`` the exact fold of :mod:`taljax.models.tal`), then
 ``iterations`` rounds of sample -> rollout (one ``lax.scan`` over steps of all samples at
 once: the model's batched step, :class:`taljax.interfaces.BatchedRollout`, where it has one,
-else ``vmap`` of its ``step``; for TAL ``fast`` the control branch runs for every step
-before the loop) -> cost -> weights -> update.
+else ``vmap`` of its ``step``; for TAL ``fast`` the samples are the last axis and the
+control branch runs for every step before the loop) -> cost -> weights -> update.
 
 Nothing fails silently:
 
@@ -82,7 +82,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from taljax.interfaces import PITCH, POSE, ROLL, XY, YAW
-from taljax.models.base import batched_rollout, initial_state, rollout_inputs, step_batch
+from taljax.models.base import batch_states, batched_rollout, initial_state, rollout_inputs, samples_axis, step_batch
 from taljax.patches import map_height
 from taljax.robot import VehicleParams
 
@@ -301,14 +301,15 @@ def default_terminal_cost(config: MPPIConfig, x, obs: Observation, d0):
     return config.terminal_weight * jnp.square(jnp.linalg.norm(x[:2] - obs.goal) / d0)
 
 
-def _shard_samples(x):
-    """Shard the leading (sample) axis over all visible devices (a no-op on one)."""
+def _shard_samples(x, axis: int = 0):
+    """Shard the sample axis ``axis`` over all visible devices (a no-op on one)."""
     devs = jax.devices()
-    if len(devs) < 2 or x.shape[0] % len(devs):
+    if len(devs) < 2 or x.shape[axis] % len(devs):
         return x
     mesh = Mesh(np.array(devs), ("samples",))
-    spec = PartitionSpec("samples", *([None] * (x.ndim - 1)))
-    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+    spec = [None] * x.ndim
+    spec[axis] = "samples"
+    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, PartitionSpec(*spec)))
 
 
 def _smooth(u, width: int):
@@ -321,26 +322,28 @@ def _smooth(u, width: int):
 
 
 def _rollout_costs(config, model, variables, ctx, obs, controls, d0):
-    """States ``[K, H, 12]`` and total costs ``[K]`` of control sequences ``[K, H, 2]``.
+    """Poses ``[K, H, 6]`` and total costs ``[K]`` of control sequences ``[K, H, 2]``.
 
     One ``lax.scan`` over the steps of all samples at once (:func:`taljax.models.base.step_batch`:
-    the model's batched step where it has one, else ``vmap`` of its step), the running
-    cost of each step inside the loop (after it, on the whole ``[K, H]`` trajectory, the
-    cost's map look-ups ran at half the speed)."""
+    the model's batched step where it has one, its states ``[12, K]``, else ``vmap`` of its
+    step, ``[K, 12]``: :func:`~taljax.models.base.samples_axis`), the running cost of each
+    step inside the loop, ``vmap`` over the same axis (after it, on the whole ``[K, H]``
+    trajectory, the cost's map look-ups ran at half the speed)."""
     run = config.running_cost or functools.partial(default_running_cost, d0=d0)
     term = config.terminal_cost or functools.partial(default_terminal_cost, d0=d0)
-    run_k = jax.vmap(lambda x, u: run(config, x, u, obs))
+    axis = samples_axis(model)
+    run_k = jax.vmap(lambda x, u: run(config, x, u, obs), in_axes=(axis, 0))
     aux, inputs = rollout_inputs(model, variables, ctx, controls)
-    x0 = _shard_samples(jnp.broadcast_to(obs.state, (controls.shape[0],) + obs.state.shape))
+    x0 = _shard_samples(batch_states(model, obs.state, controls.shape[0]), axis)
 
     def f(x, step_in):
         inp, u = step_in
         xn = step_batch(model, aux, x, inp)
-        return xn, (xn, run_k(xn, u))
+        return xn, (xn[:6] if axis else xn[:, :6], run_k(xn, u))
 
-    x_last, (xs, cs) = jax.lax.scan(f, x0, (inputs, jnp.swapaxes(controls, 0, 1)), unroll=config.unroll)
-    costs = jnp.sum(cs, axis=0) + jax.vmap(lambda x: term(config, x, obs))(x_last)
-    return jnp.swapaxes(xs, 0, 1), costs
+    x_last, (poses, cs) = jax.lax.scan(f, x0, (inputs, jnp.swapaxes(controls, 0, 1)), unroll=config.unroll)
+    costs = jnp.sum(cs, axis=0) + jax.vmap(lambda x: term(config, x, obs), in_axes=axis)(x_last)
+    return (jnp.transpose(poses, (2, 0, 1)) if axis else jnp.swapaxes(poses, 0, 1)), costs
 
 
 @functools.lru_cache(maxsize=64)
@@ -474,6 +477,6 @@ def _plan_one(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: 
     chosen = batched_rollout(model, variables, ctx, obs.state, new[None])[0, :, POSE]
     fill = new[-1:] if config.tail == "repeat" else jnp.zeros((1, 2), new.dtype)
     shifted = jnp.concatenate([new[1:], fill])
-    info = PlanInfo(rollouts=xs[:, :, :6], controls=v, costs=costs, weights=w, nominal=xs[0, :, :6],
+    info = PlanInfo(rollouts=xs, controls=v, costs=costs, weights=w, nominal=xs[0],
                     chosen=chosen, sequence=new, finite=n_finite)
     return new[0], MPPIState(shifted, key), info

@@ -166,6 +166,12 @@ def test_batched_rollout_is_the_rollout_of_the_step(preset):
     batched = jax.jit(lambda v, c, u: base.batched_rollout(m, v, c, x0, u))(v, ctx, us)
     single = jax.jit(jax.vmap(lambda v, c, u: base.rollout(m, v, c, x0, u), in_axes=(None, None, 0)))(v, ctx, us)
     assert batched.shape == (k, h, 12)
+    # Its step takes and gives the samples as the last axis, [12, K] (base.samples_axis).
+    assert base.samples_axis(m) == 1
+    aux, inputs = m.rollout_inputs(v, ctx, us)
+    first = m.step_batch(aux, base.batch_states(m, x0, k), jax.tree_util.tree_map(lambda a: a[0], inputs))
+    assert first.shape == (12, k)
+    np.testing.assert_allclose(np.asarray(first).T, np.asarray(single[:, 0]), atol=ROLLOUT_TOL)
     assert np.abs(np.asarray(batched) - np.asarray(single)).max() < ROLLOUT_TOL
     assert np.abs(np.asarray(single[:, -1, :2] - x0[:2])).max() > 0.01   # the robot moved: a real check
 

@@ -171,8 +171,11 @@ def test_rollout_costs_are_those_of_each_sample_rolled_out_alone(name):
     """The planner's rollout (one scan over steps of all samples, through the model's
     batched step where it has one) gives, per sample, the states and the summed default
     cost of the per-sample formulation: a scan of ``model.step`` and the running cost, and
-    the terminal cost on the last state. Bitwise for a model without a batched step."""
+    the terminal cost on the last state. Bitwise for a model without a batched step.
+    TAL's batched step runs the samples as the last axis (states ``[12, K]``), the
+    ``vmap`` of a step as the first (``[K, 12]``)."""
     from taljax import models
+    from taljax.models import base
 
     if name == "kinematic":
         model = models.kinematic()
@@ -180,6 +183,7 @@ def test_rollout_costs_are_those_of_each_sample_rolled_out_alone(name):
     else:
         c = ckpt.load(ckpt.default_path("tal_fast"))
         model, variables = c.model, c.variables
+    assert base.samples_axis(model) == (0 if name == "kinematic" else 1)
     cfg = mppi.MPPIConfig(samples=64)
     rng = np.random.default_rng(3)
     obs = mppi.observation(rng.normal(0, 0.05, (64, 64)), [0.1, -0.1], [0.1, 0.0, 0.05, 0.0, 0.0, 0.5], [1.2, 0.4])
@@ -204,7 +208,8 @@ def test_rollout_costs_are_those_of_each_sample_rolled_out_alone(name):
         return mppi._rollout_costs(cfg, model, variables, ctx, obs, controls, d0)
 
     (xs0, c0), (xs1, c1) = jax.jit(each)(variables, obs, controls), jax.jit(planner)(variables, obs, controls)
-    assert xs1.shape == (64, cfg.horizon, 12) and c1.shape == (64,)
+    assert xs1.shape == (64, cfg.horizon, 6) and c1.shape == (64,)    # the poses
+    xs0 = xs0[..., :6]
     if name == "kinematic":
         np.testing.assert_array_equal(np.asarray(xs1), np.asarray(xs0))
         np.testing.assert_array_equal(np.asarray(c1), np.asarray(c0))

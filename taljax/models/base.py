@@ -16,9 +16,10 @@ with
   ``lax.scan`` over steps; models never ``jit`` themselves.
 
 Optionally (:class:`taljax.interfaces.BatchedRollout`) a model steps all samples at once
-faster than ``vmap`` of ``step`` does (TAL ``fast``: its control branch for every step at
-once, its heads' layers fused); :func:`rollout_inputs` and :func:`step_batch` use that or
-fall back to ``vmap(step)``.
+faster than ``vmap`` of ``step`` does (TAL ``fast``: the samples as the last axis, its
+control branch for every step at once, its heads' layers fused); :func:`rollout_inputs`
+and :func:`step_batch` use that or fall back to ``vmap(step)``, each in its layout
+(:func:`samples_axis`).
 """
 
 from __future__ import annotations
@@ -78,35 +79,50 @@ def generic_inputs(variables, ctx, controls):
     return (variables, ctx), jnp.swapaxes(controls, 0, 1)
 
 
-def generic_step(model, aux, x, u):
-    """:func:`step_batch` of a model without its own: ``vmap`` of its ``step``."""
+def generic_step(model, aux, x, u, axis: int = 0):
+    """:func:`step_batch` of a model without its own: ``vmap`` of its ``step`` over the
+    samples of ``x`` (``axis`` 0: ``[K, 12]``; 1: ``[12, K]``) and ``u [K, 2]``."""
     variables, ctx = aux
-    return jax.vmap(model.step, in_axes=(None, None, 0, 0))(variables, ctx, x, u)
+    return jax.vmap(model.step, in_axes=(None, None, axis, 0), out_axes=axis)(variables, ctx, x, u)
+
+
+def samples_axis(model) -> int:
+    """The samples' axis of the state batches :func:`step_batch` takes and returns: 1
+    (``[12, K]``) for a :class:`taljax.interfaces.BatchedRollout` model, whose layers run
+    with the samples as the long, contiguous dimension; 0 (``[K, 12]``) for ``vmap`` of
+    ``step`` (the ``[12, K]`` layout made those models' plans up to 5% slower)."""
+    return 1 if isinstance(model, BatchedRollout) else 0
 
 
 def rollout_inputs(model, variables, ctx, controls):
     """Once per plan, for control sequences ``[K, H, 2]``: ``(aux, inputs)``, ``inputs``
-    leading with ``[H, K]`` (:class:`taljax.interfaces.BatchedRollout`)."""
+    leading with ``[H]`` (:class:`taljax.interfaces.BatchedRollout`)."""
     if isinstance(model, BatchedRollout):
         return model.rollout_inputs(variables, ctx, controls)
     return generic_inputs(variables, ctx, controls)
 
 
 def step_batch(model, aux, x, inputs_t):
-    """One step of all samples: ``x [K, 12]`` and this step's ``inputs`` -> ``[K, 12]``."""
+    """One step of all samples: states ``x`` (``[K, 12]``, or ``[12, K]`` where
+    :func:`samples_axis` is 1) and this step's ``inputs`` -> the next states, same layout."""
     if isinstance(model, BatchedRollout):
         return model.step_batch(aux, x, inputs_t)
     return generic_step(model, aux, x, inputs_t)
+
+
+def batch_states(model, x0, k: int):
+    """``x0 [12]`` as a batch of ``k`` samples in the layout of :func:`samples_axis`."""
+    return jnp.broadcast_to(x0[:, None], x0.shape + (k,)) if samples_axis(model) else jnp.broadcast_to(x0, (k,) + x0.shape)
 
 
 def batched_rollout(model, variables, ctx, x0, controls):
     """States ``[K, H, 12]`` after each control of ``controls [K, H, 2]``, every sample from
     ``x0 [12]``: :func:`rollout` of each sequence, through :func:`step_batch`."""
     aux, inputs = rollout_inputs(model, variables, ctx, controls)
-    x = jnp.broadcast_to(x0, (controls.shape[0],) + x0.shape)
 
     def f(x, inp):
         xn = step_batch(model, aux, x, inp)
         return xn, xn
 
-    return jnp.swapaxes(jax.lax.scan(f, x, inputs)[1], 0, 1)
+    xs = jax.lax.scan(f, batch_states(model, x0, controls.shape[0]), inputs)[1]     # [H, K, 12] or [H, 12, K]
+    return jnp.transpose(xs, (2, 0, 1)) if samples_axis(model) else jnp.swapaxes(xs, 0, 1)

@@ -457,17 +457,18 @@ class TAL:
 
     # -- the batched rollout (taljax.interfaces.BatchedRollout)
     def rollout_inputs(self, variables, ctx, controls):
-        """Once per plan, controls ``[K, H, 2]`` -> ``(aux, inputs [H, K, ...])``: ``fast``
-        fuses its layers (:mod:`taljax.models.tal_rollout`), ``reference`` steps by ``vmap``."""
+        """Once per plan, controls ``[K, H, 2]`` -> ``(aux, inputs)``, inputs leading with
+        ``[H]``: ``fast`` fuses its layers (:mod:`taljax.models.tal_rollout`), an unfolded
+        ctx (``reference``, :meth:`context`) steps by ``vmap``."""
         if "M" not in ctx:
             return generic_inputs(variables, ctx, controls)
         return (tal_rollout.fused_weights(self.config, variables, ctx),
                 tal_rollout.control_inputs(self.config, variables, controls))
 
     def step_batch(self, aux, x, inputs_t):
-        """One step of all samples, ``x [K, 12]`` -> ``[K, 12]`` (see :meth:`rollout_inputs`)."""
+        """One step of all samples, ``x [12, K]`` -> ``[12, K]`` (see :meth:`rollout_inputs`)."""
         if isinstance(aux, tuple):      # generic_inputs' (variables, ctx): an unfolded ctx
-            return generic_step(self, aux, x, inputs_t)
+            return generic_step(self, aux, x, inputs_t, axis=1)
         return tal_rollout.step_batch(self, aux, x, inputs_t)
 
 

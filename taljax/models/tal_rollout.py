@@ -1,29 +1,35 @@
 """TAL ``fast``'s rollout of all samples at once (:class:`taljax.interfaces.BatchedRollout`).
 
 The same function as :meth:`taljax.models.tal.TAL.step` under ``vmap`` (to float32
-round-off), rearranged by linear algebra so that a step of ``K`` samples runs fewer,
-larger operations:
+round-off), rearranged so that a step of ``K`` samples runs fewer, larger operations:
 
+* **the samples are the last axis**: a state batch is ``[12, K]`` and every layer's
+  activations ``[features, K]``, so each product is ``W^T [out, in] @ [in, K]`` with the
+  long dimension contiguous, the pose's components are rows (no strided columns to gather
+  for the query, the SE(2) update and the cost's probes), and LayerNorm's statistics
+  are sums of rows. On the 2-core development machine a whole 400 x 20 plan ran about 10%
+  faster than with ``[K, features]`` (``benchmarks/plan_profile.py``);
 * the control branch depends on the controls alone, which a plan knows for every step
-  before it starts: it runs once for all ``[K, H]`` (one large product instead of ``H``
+  before it starts: it runs once for all ``[H, K]`` (one large product instead of ``H``
   small ones), together with its share of both heads' first layers;
 * the map and state branches' second layers are linear, and so is the heads' first
-  layer on their outputs: the state branch's is folded into the heads (``[8, 32]``), and
-  both heads' first layers run as one ``[24, 32]`` product;
-* both heads' second layers are one block-diagonal ``[32, 6]`` product, its columns in
-  the output order.
+  layer on their outputs: the state branch's is folded into the heads (``[32, 8]``), and
+  both heads' first layers run as one ``[32, 24]`` product;
+* both heads' second layers are one block-diagonal ``[6, 32]`` product, its rows in the
+  output order.
 
-Per step that leaves the attention encoder's first layer, the folded ``[F, 128]`` product
-(:meth:`~taljax.models.tal.TAL.fold`), the map branch's ``[128, 16]``, the state
+Per step that leaves the attention encoder's first layer, the folded ``[128, F]`` product
+(:meth:`~taljax.models.tal.TAL.fold`), the map branch's ``[16, 128]``, the state
 branch's first layer and the two fused heads' products.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
-from taljax.interfaces import POSE, PREV, X, Y, YAW
-from taljax.models.base import advance
+# flax.linen.LayerNorm's default, which the attention encoder's hidden layer uses.
+LN_EPSILON = 1e-6
 
 
 def _first_head_layer(config, heads):
@@ -35,9 +41,22 @@ def _first_head_layer(config, heads):
     return (w1[:n_m], w1[n_m:n_m + n_s], w1[n_m + n_s:]), b1
 
 
+def _col(b):
+    return b[:, None]
+
+
+def _wt(w, x):
+    """``w^T @ x`` for a kernel ``w [in, out]`` and activations ``x [in, K]`` -> ``[out, K]``:
+    the kernel's first axis contracted as it is stored. XLA:CPU emits this product itself;
+    with the kernel transposed beforehand (``[out, in] @ [in, K]``) it became a library
+    (YNN) call, which for the folded ``[128, 64] @ [64, 400]`` took 80 us a step against 50."""
+    return jax.lax.dot_general(w, x, (((0,), (0,)), ((), ())))
+
+
 def fused_weights(config, variables, ctx) -> dict:
-    """Once per plan: the weights a batched step uses, from ``variables`` and the map's
-    folded ``ctx`` (:meth:`~taljax.models.tal.TAL.embed_map`)."""
+    """Once per plan: the weights a batched step uses (kernels ``[in, out]`` for
+    :func:`_wt`, biases ``[out, 1]``), from ``variables`` and the map's folded ``ctx``
+    (:meth:`~taljax.models.tal.TAL.embed_map`)."""
     p, nm = variables["params"], variables["norm"]
     hd = p["heads"]
     (w1_m, w1_s, _), b1 = _first_head_layer(config, hd)
@@ -50,36 +69,55 @@ def fused_weights(config, variables, ctx) -> dict:
     b2 = jnp.concatenate([m2["bias"][:3], a2["bias"], m2["bias"][3:]])
     # The state branch's input normalisation, folded into its first layer.
     s1 = hd["state1"]
-    ws1 = s1["kernel"] / nm["state_std"][:, None]
+    ws1 = s1["kernel"] / _col(nm["state_std"])
     bs1 = s1["bias"] - (nm["state_mean"] / nm["state_std"]) @ s1["kernel"]
-    return {"center": ctx["center"], "attention": p["e_ta_hidden"], "M": ctx["M"], "c": ctx["c"],
-            "w_map": mb["kernel"], "w_s1": ws1, "b_s1": bs1,
-            "w1": jnp.concatenate([w1_m, s2["kernel"] @ w1_s]),                 # [16 + 8, 2 * hidden]
-            "b1": b1 + mb["bias"] @ w1_m + s2["bias"] @ w1_s, "w2": w2, "b2": b2,
-            "norm": {"delta_mean": nm["delta_mean"], "delta_std": nm["delta_std"]}}
+    att = p["e_ta_hidden"]
+    return {"center": ctx["center"],
+            "w_q": att["dense"]["kernel"], "b_q": _col(att["dense"]["bias"]),              # [4, F]
+            "ln_scale": _col(att["ln"]["scale"]), "ln_bias": _col(att["ln"]["bias"]),
+            "M": ctx["M"], "c": _col(ctx["c"]), "w_map": mb["kernel"],                     # [F, 128], [128, 16]
+            "w_s1": ws1, "b_s1": _col(bs1),                                                # [6, 8]
+            "w1": jnp.concatenate([w1_m, s2["kernel"] @ w1_s]),                            # [16 + 8, 2 * hidden]
+            "b1": _col(b1 + mb["bias"] @ w1_m + s2["bias"] @ w1_s), "w2": w2, "b2": _col(b2),
+            "delta_mean": _col(nm["delta_mean"]), "delta_std": _col(nm["delta_std"])}
 
 
 def control_inputs(config, variables, controls):
     """The control branch and its share of the heads' first layers for every sample and
-    step: controls ``[K, H, 2]`` -> ``[H, K, 2 * hidden]``."""
+    step: controls ``[K, H, 2]`` -> ``[H, 2 * hidden, K]``."""
     p, nm = variables["params"], variables["norm"]
     hd = p["heads"]
     (_, _, w1_a), _ = _first_head_layer(config, hd)
     c1, c2 = hd["control1"], hd["control2"]
-    u = (jnp.swapaxes(controls, 0, 1) - nm["control_mean"]) / nm["control_std"]
-    return jnp.tanh(u @ c1["kernel"] + c1["bias"]) @ (c2["kernel"] @ w1_a) + c2["bias"] @ w1_a
+    h_k = controls.shape[1] * controls.shape[0]
+    u = (jnp.swapaxes(controls, 0, 1).reshape(h_k, 2).T - _col(nm["control_mean"])) / _col(nm["control_std"])
+    t = jnp.tanh(_wt(c1["kernel"], u) + _col(c1["bias"]))                               # [8, H * K]
+    out = _wt(c2["kernel"] @ w1_a, t) + _col(c2["bias"] @ w1_a)                           # [32, H * K]
+    return jnp.swapaxes(out.reshape(-1, controls.shape[1], controls.shape[0]), 0, 1)
 
 
 def step_batch(model, aux: dict, x, u_heads):
-    """One step of ``K`` samples: states ``[K, 12]``, this step's :func:`control_inputs`
-    ``[K, 2 * hidden]`` -> ``[K, 12]``."""
-    from taljax.models.tal import to_increment   # tal imports this module
-
-    pose, prev = x[:, POSE], x[:, PREV]
-    pm = jnp.stack([pose[:, X] - aux["center"][0], pose[:, Y] - aux["center"][1], pose[:, YAW]], axis=-1)
-    h = model.modules["e_ta_hidden"].apply({"params": aux["attention"]}, model.query(pm))
-    z_m = jnp.tanh(h @ aux["M"] + aux["c"]) @ aux["w_map"]
-    t_s = jnp.tanh(prev @ aux["w_s1"] + aux["b_s1"])
-    g = jnp.tanh(jnp.concatenate([z_m, t_s], axis=-1) @ aux["w1"] + aux["b1"] + u_heads)
-    d_n = g @ aux["w2"] + aux["b2"]
-    return advance(pose, to_increment({"norm": aux["norm"]}, d_n, pose, prev))
+    """One step of ``K`` samples: states ``[12, K]`` (pose rows, then the last increment's),
+    this step's :func:`control_inputs` ``[2 * hidden, K]`` -> ``[12, K]``."""
+    pose, prev = x[:6], x[6:]
+    half = model.config.map_length / 2
+    yaw = pose[5]
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    # The attention encoder's hidden layer (Dense, LayerNorm, sigmoid) on the query
+    # (TAL.query: map-frame x, y scaled to [-1, 1], sin and cos of yaw), LayerNorm as flax
+    # computes it (mean and mean square over the features, variance clamped at 0).
+    q = jnp.stack([(pose[0] - aux["center"][0]) / half, (pose[1] - aux["center"][1]) / half, s, c])
+    a = _wt(aux["w_q"], q) + aux["b_q"]                                                  # [F, K]
+    mean = jnp.mean(a, axis=0, keepdims=True)
+    var = jnp.maximum(0.0, jnp.mean(jnp.square(a), axis=0, keepdims=True) - jnp.square(mean))
+    h = jax.nn.sigmoid((a - mean) * (jax.lax.rsqrt(var + LN_EPSILON) * aux["ln_scale"]) + aux["ln_bias"])
+    z_m = _wt(aux["w_map"], jnp.tanh(_wt(aux["M"], h) + aux["c"]))                           # [16, K]
+    t_s = jnp.tanh(_wt(aux["w_s1"], prev) + aux["b_s1"])                                 # [8, K]
+    g = jnp.tanh(_wt(aux["w1"], jnp.concatenate([z_m, t_s])) + aux["b1"] + u_heads)      # [32, K]
+    r = (_wt(aux["w2"], g) + aux["b2"]) * aux["delta_std"] + aux["delta_mean"]          # [6, K]
+    # tal.to_increment (residuals on the last increment, absolute roll and pitch), then
+    # geometry.apply_heading_delta, on rows.
+    d = jnp.concatenate([r[:3] + prev[:3], r[3:5] + pose[3:5], r[5:] + prev[5:]])
+    nxt = jnp.stack([pose[0] + c * d[0] - s * d[1], pose[1] + s * d[0] + c * d[1], pose[2] + d[2], d[3], d[4],
+                     jnp.arctan2(jnp.sin(yaw + d[5]), jnp.cos(yaw + d[5]))])
+    return jnp.concatenate([nxt, d])
