@@ -113,8 +113,14 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
         lowered = mppi._plan.lower(cfg, model, variables, state, obs)   # the jit boundary behind plan's checks
         compiled = lowered.compile()
         compile_s = time.perf_counter() - t
-        u, state, _ = mppi.plan(cfg, model, variables, state, obs)     # warm the dispatch path
-        jax.block_until_ready(u)
+        # Untimed calls first, at least 3 and 0.5 s: right after another model's rows (TAL
+        # reference's 1.4 s plans, 1.3 GB), TAL fast's first 50 plans read 9.4 ms against
+        # 6.4 ms a minute later in the same run.
+        t_warm = time.perf_counter() + 0.5
+        for i in range(20):
+            jax.block_until_ready(mppi.plan(cfg, model, variables, state, obs))
+            if i >= 2 and time.perf_counter() > t_warm:
+                break
         ts = []
         t_end = time.perf_counter() + budget_s
         while len(ts) < min_repeats or (time.perf_counter() < t_end and len(ts) < 50):
@@ -126,7 +132,9 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
     e_flops = embed_flops(model, variables, obs)
     flops = plan_flops(model, variables, cfg, obs, e_flops)
     embed = jax.jit(model.embed_map)
-    embed_s = _median_time(lambda: embed(variables, obs.heights, obs.center))
+    # 200 calls (0.3 s for TAL fast) after 5: 30 after 1 read up to a third slower in the
+    # first row of a model, right after another model's rows.
+    embed_s = _median_time(lambda: embed(variables, obs.heights, obs.center), repeats=200, warmup=5)
     ma = compiled.memory_analysis()
     temp = getattr(ma, "temp_size_in_bytes", None) if ma is not None else None
     return {"model": name, "samples": samples, "horizon": horizon, "hz": 1.0 / med, "ms": med * 1e3,
@@ -138,8 +146,9 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
             "xla_temp_mib": temp / 2**20 if temp is not None else None, "peak_rss_mib": mem.peak / 2**20}
 
 
-def _median_time(f, repeats: int = 30) -> float:
-    jax.block_until_ready(f())
+def _median_time(f, repeats: int = 30, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        jax.block_until_ready(f())
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -337,12 +346,16 @@ def main(argv=None) -> int:
     summary = {"matmul_gflops": [mm_before, mm_after]}
     if "tal_fast" in base and "tal_reference" in base:
         summary["fast_over_reference"] = base["tal_fast"]["hz"] / base["tal_reference"]["hz"]
-    if "tal_fast" in base:
-        summary["fast_embed_over_matmul"] = base["tal_fast"]["embed_gflops"] / max(mm_before, mm_after)
+    fast_embed = [r["embed_gflops"] for r in rows if r["model"] == "tal_fast"]
+    if fast_embed:
+        # The same program in every TAL fast row (one map, whatever the samples and horizon):
+        # the median of its measurements in this run.
+        summary["fast_embed_gflops"] = statistics.median(fast_embed)
+        summary["fast_embed_over_matmul"] = summary["fast_embed_gflops"] / max(mm_before, mm_after)
     print(f"\n2048^3 float32 matmul: {mm_before:.1f} / {mm_after:.1f} GFLOP/s (start / end of the run)")
     if "fast_embed_over_matmul" in summary:
-        print(f"TAL fast's map embedding (CNN and fold): {base['tal_fast']['embed_gflops']:.1f} GFLOP/s, "
-              f"{summary['fast_embed_over_matmul']:.0%} of the faster matmul")
+        print(f"TAL fast's map embedding (CNN and fold): {summary['fast_embed_gflops']:.1f} GFLOP/s "
+              f"(median of its {len(fast_embed)} rows), {summary['fast_embed_over_matmul']:.0%} of the faster matmul")
     if "fast_over_reference" in summary:
         print(f"TAL fast plans {summary['fast_over_reference']:.1f}x as often as TAL reference at 400 x 20 "
               f"({base['tal_fast']['hz']:.1f} Hz vs {base['tal_reference']['hz']:.2f} Hz)")
