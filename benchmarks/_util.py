@@ -1,4 +1,4 @@
-"""Shared benchmark helpers: memory of a process tree."""
+"""Shared benchmark helpers: memory of a process tree, the processor a run measured."""
 
 from __future__ import annotations
 
@@ -14,6 +14,26 @@ def write_json(path: str, obj) -> None:
     with atomic_file(path, "w") as f:
         json.dump(obj, f, indent=1)
     print(f"wrote {path}")
+
+
+def cpu_info() -> dict:
+    """The processor's model name and widest vector extension (Linux ``/proc/cpuinfo``):
+    XLA and MuJoCo pick their code paths by it, so timings, and the simulation's and the
+    planner's rounding (hence navigation outcomes), differ between an AVX2 and an AVX-512
+    machine."""
+    model, flags = "unknown", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and model == "unknown":
+                    model = value.strip()
+                elif key.strip() == "flags" and not flags:
+                    flags = set(value.split())
+    except OSError:
+        pass
+    simd = next((x for x in ("avx512f", "avx2", "avx", "sse4_2") if x in flags), "unknown")
+    return {"model": model, "simd": "avx512" if simd == "avx512f" else simd}
 
 
 def tree_rss_bytes(root: int) -> int:

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _util import PeakMemory, write_json  # noqa: E402
+from _util import PeakMemory, cpu_info, write_json  # noqa: E402
 
 from taljax import checkpoint as ckpt  # noqa: E402
 from taljax import models, mppi  # noqa: E402
@@ -359,9 +359,8 @@ def main(argv=None) -> int:
     if "fast_over_reference" in summary:
         print(f"TAL fast plans {summary['fast_over_reference']:.1f}x as often as TAL reference at 400 x 20 "
               f"({base['tal_fast']['hz']:.1f} Hz vs {base['tal_reference']['hz']:.2f} Hz)")
-    out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "devices": [str(d) for d in
-                                                                                           jax.devices()],
-                       "jax": jax.__version__},
+    out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "cpu": cpu_info(),
+                       "devices": [str(d) for d in jax.devices()], "jax": jax.__version__},
            "command": "python benchmarks/planning_frequency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "summary": summary, "rows": rows, "batched": batch_rows, "idle_gaps": gap_rows,
            "peers": peer_rows}
