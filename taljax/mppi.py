@@ -339,7 +339,7 @@ def _rollout_costs(config, model, variables, ctx, obs, controls, d0):
     def f(x, step_in):
         inp, u = step_in
         xn = step_batch(model, aux, x, inp)
-        return xn, (xn[:6] if axis else xn[:, :6], run_k(xn, u))
+        return xn, (xn[POSE] if axis else xn[:, POSE], run_k(xn, u))
 
     x_last, (poses, cs) = jax.lax.scan(f, x0, (inputs, jnp.swapaxes(controls, 0, 1)), unroll=config.unroll)
     costs = jnp.sum(cs, axis=0) + jax.vmap(lambda x: term(config, x, obs), in_axes=axis)(x_last)

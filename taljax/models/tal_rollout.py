@@ -28,6 +28,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from taljax.interfaces import ATTITUDE, POSE, PREV, X, XYZ, Y, YAW, Z
+
 # flax.linen.LayerNorm's default, which the attention encoder's hidden layer uses.
 LN_EPSILON = 1e-6
 
@@ -99,25 +101,25 @@ def control_inputs(config, variables, controls):
 def step_batch(model, aux: dict, x, u_heads):
     """One step of ``K`` samples: states ``[12, K]`` (pose rows, then the last increment's),
     this step's :func:`control_inputs` ``[2 * hidden, K]`` -> ``[12, K]``."""
-    pose, prev = x[:6], x[6:]
+    pose, prev = x[POSE], x[PREV]
     half = model.config.map_length / 2
-    yaw = pose[5]
+    yaw = pose[YAW]
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     # The attention encoder's hidden layer (Dense, LayerNorm, sigmoid) on the query
     # (TAL.query: map-frame x, y scaled to [-1, 1], sin and cos of yaw), LayerNorm as flax
     # computes it (mean and mean square over the features, variance clamped at 0).
-    q = jnp.stack([(pose[0] - aux["center"][0]) / half, (pose[1] - aux["center"][1]) / half, s, c])
+    q = jnp.stack([(pose[X] - aux["center"][0]) / half, (pose[Y] - aux["center"][1]) / half, s, c])
     a = _wt(aux["w_q"], q) + aux["b_q"]                                                  # [F, K]
     mean = jnp.mean(a, axis=0, keepdims=True)
     var = jnp.maximum(0.0, jnp.mean(jnp.square(a), axis=0, keepdims=True) - jnp.square(mean))
     h = jax.nn.sigmoid((a - mean) * (jax.lax.rsqrt(var + LN_EPSILON) * aux["ln_scale"]) + aux["ln_bias"])
-    z_m = _wt(aux["w_map"], jnp.tanh(_wt(aux["M"], h) + aux["c"]))                           # [16, K]
+    z_m = _wt(aux["w_map"], jnp.tanh(_wt(aux["M"], h) + aux["c"]))                      # [16, K]
     t_s = jnp.tanh(_wt(aux["w_s1"], prev) + aux["b_s1"])                                 # [8, K]
     g = jnp.tanh(_wt(aux["w1"], jnp.concatenate([z_m, t_s])) + aux["b1"] + u_heads)      # [32, K]
     r = (_wt(aux["w2"], g) + aux["b2"]) * aux["delta_std"] + aux["delta_mean"]          # [6, K]
     # tal.to_increment (residuals on the last increment, absolute roll and pitch), then
-    # geometry.apply_heading_delta, on rows.
-    d = jnp.concatenate([r[:3] + prev[:3], r[3:5] + pose[3:5], r[5:] + prev[5:]])
-    nxt = jnp.stack([pose[0] + c * d[0] - s * d[1], pose[1] + s * d[0] + c * d[1], pose[2] + d[2], d[3], d[4],
-                     jnp.arctan2(jnp.sin(yaw + d[5]), jnp.cos(yaw + d[5]))])
+    # geometry.apply_heading_delta, on rows (tests/test_models.py holds them to the step's).
+    d = jnp.concatenate([r[XYZ] + prev[XYZ], r[ATTITUDE] + pose[ATTITUDE], r[YAW:] + prev[YAW:]])
+    nxt = jnp.stack([pose[X] + c * d[X] - s * d[Y], pose[Y] + s * d[X] + c * d[Y], pose[Z] + d[Z],
+                     d[ATTITUDE][0], d[ATTITUDE][1], jnp.arctan2(jnp.sin(yaw + d[YAW]), jnp.cos(yaw + d[YAW]))])
     return jnp.concatenate([nxt, d])
