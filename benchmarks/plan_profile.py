@@ -18,8 +18,9 @@ Pieces (400 samples x 20 steps unless ``--samples`` / ``--horizon``, default cos
   per plan, each with the JAX source it came from; loops are listed but not summed (their
   bodies' ops are). This is where a plan's time goes, inside the one XLA program.
 * Per layer of the step, each in a ``scan`` of ``H`` steps whose input is carried from
-  step to step (so XLA cannot hoist it out of the loop; the folded product with the samples
-  last, as the planner runs it, the others as the model's layers, ``[K, features]``): attention hidden layer (4 -> 64,
+  step to step (so XLA cannot hoist it out of the loop; the folded product with the
+  samples last, as the planner runs it, the others as the model's layers, ``[K,
+  features]``): attention hidden layer (4 -> 64,
   LayerNorm, sigmoid), the folded ``64 -> 128`` product, the map branch, the state and
   control branches, the two heads, the pose update (SE(2) increment: sin / cos), and the
   default running cost.

@@ -82,7 +82,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from taljax.interfaces import PITCH, POSE, ROLL, XY, YAW
-from taljax.models.base import batch_states, batched_rollout, initial_state, rollout_inputs, samples_axis, step_batch
+from taljax.models.base import (batch_states, batched_rollout, initial_state, rollout_inputs, samples_axis,
+                                samples_first, step_batch)
 from taljax.patches import map_height
 from taljax.robot import VehicleParams
 
@@ -343,7 +344,7 @@ def _rollout_costs(config, model, variables, ctx, obs, controls, d0):
 
     x_last, (poses, cs) = jax.lax.scan(f, x0, (inputs, jnp.swapaxes(controls, 0, 1)), unroll=config.unroll)
     costs = jnp.sum(cs, axis=0) + jax.vmap(lambda x: term(config, x, obs), in_axes=axis)(x_last)
-    return (jnp.transpose(poses, (2, 0, 1)) if axis else jnp.swapaxes(poses, 0, 1)), costs
+    return samples_first(model, poses), costs
 
 
 @functools.lru_cache(maxsize=64)

@@ -112,7 +112,15 @@ def step_batch(model, aux, x, inputs_t):
 
 def batch_states(model, x0, k: int):
     """``x0 [12]`` as a batch of ``k`` samples in the layout of :func:`samples_axis`."""
-    return jnp.broadcast_to(x0[:, None], x0.shape + (k,)) if samples_axis(model) else jnp.broadcast_to(x0, (k,) + x0.shape)
+    if samples_axis(model):
+        return jnp.broadcast_to(x0[:, None], x0.shape + (k,))
+    return jnp.broadcast_to(x0, (k,) + x0.shape)
+
+
+def samples_first(model, stacked):
+    """Per-step batches as ``lax.scan`` stacks them, ``[H, K, D]`` (or ``[H, D, K]`` where
+    :func:`samples_axis` is 1), as ``[K, H, D]``."""
+    return jnp.transpose(stacked, (2, 0, 1)) if samples_axis(model) else jnp.swapaxes(stacked, 0, 1)
 
 
 def batched_rollout(model, variables, ctx, x0, controls):
@@ -124,5 +132,4 @@ def batched_rollout(model, variables, ctx, x0, controls):
         xn = step_batch(model, aux, x, inp)
         return xn, xn
 
-    xs = jax.lax.scan(f, batch_states(model, x0, controls.shape[0]), inputs)[1]     # [H, K, 12] or [H, 12, K]
-    return jnp.transpose(xs, (2, 0, 1)) if samples_axis(model) else jnp.swapaxes(xs, 0, 1)
+    return samples_first(model, jax.lax.scan(f, batch_states(model, x0, controls.shape[0]), inputs)[1])
