@@ -13,6 +13,10 @@ Pieces (400 samples x 20 steps unless ``--samples`` / ``--horizon``, default cos
   branch for all steps at once, fused heads); ``rollout + cost``: with the running and
   terminal cost, as the planner runs it.
 * ``chosen``: the one-sample rollout of the updated sequence (what the view draws).
+* ``Planner, 2 workers``: :class:`taljax.mppi.Planner` with ``workers=2``, and its
+  programs: ``first`` (map fill, embedding, the draw), one block of ``K / 2`` samples'
+  rollout and cost alone and two at once (each from its own thread), ``last`` (update,
+  chosen rollout).
 * ``--ops``: the compiled plan itself, op by op: XLA:CPU's profiler (``jax.profiler``'s
   trace) times every operation the program runs (its fusions, library calls and loops),
   per plan, each with the JAX source it came from; loops are listed but not summed (their
@@ -186,6 +190,26 @@ def main(argv=None) -> int:
     row("rollout + cost", timeit(rc, v, ctx, controls))
     chosen = jax.jit(lambda v, ctx, seq: base.batched_rollout(model, v, ctx, obs.state, seq[None]))
     row("chosen (1 sample)", timeit(chosen, v, ctx, controls[0]))
+
+    # mppi.Planner with two workers: its programs, and two blocks of K / 2 at once.
+    with mppi.Planner(cfg, model, v, workers=2) as p2:
+        row("Planner, 2 workers", timeit(lambda: p2(state, obs)), note="two host threads, the samples in 2 blocks")
+        o2, ctx2, d02, nom2, vs2, aux2, in2, key2 = jax.block_until_ready(
+            mppi._first(cfg, model, v, state, obs, parts=2))
+        row("  first (embed, draw, inputs)", timeit(lambda: mppi._first(cfg, model, v, state, obs, parts=2)))
+
+        def block(i):
+            return jax.block_until_ready(mppi._part(cfg, model, aux2, in2[i], o2, vs2[i], d02))
+
+        def both():
+            other = p2._pool.submit(block, 1)
+            return block(0), other.result()
+
+        row(f"  one block of {k // 2} (rollout + cost)", timeit(block, 0))
+        row("  two blocks at once", timeit(both))
+        (xa, ca), (xb, cb) = both()
+        row("  last (update, chosen)", timeit(lambda: mppi._last(cfg, model, v, ctx2, o2, nom2, vs2, (xa, xb),
+                                                                  (ca, cb), key2)))
 
     # Per layer, carried through h steps at [k, ...].
     p = v["params"]

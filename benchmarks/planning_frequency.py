@@ -17,10 +17,11 @@ checkpoint (the cost of a plan does not depend on the values); its scaling rows 
     python benchmarks/planning_frequency.py [--quick] [--json FILE] [--reference CKPT] [--no-peers]
         [--jax-mppi-src CHECKOUT/src]
 
-Also: :func:`taljax.mppi.plan_batch` for 1 to 64 observations at once, TAL fast's plan
-after the machine sat idle between plans (:func:`idle_gaps`), and TAL fast's plan
-against jax_mppi and pytorch_mppi driving the same network (``benchmarks/_peers.py``; each
-where installed), in rotating blocks and interleaved call by call (:func:`peers`).
+Also: :func:`taljax.mppi.plan_batch` for 1 to 64 observations at once, TAL fast's plan by
+:class:`taljax.mppi.Planner` with 1 and 2 workers (:func:`workers`), after the machine sat
+idle between plans (:func:`idle_gaps`), and against jax_mppi and pytorch_mppi driving the
+same network (``benchmarks/_peers.py``; each where installed), in rotating blocks and
+interleaved call by call (:func:`peers`).
 
 Prints a table; writes one JSON row per measurement
 (``{"model", "samples", "horizon", "hz", "compile_s", ...}``) to ``--json``
@@ -220,6 +221,37 @@ def idle_gaps(model, variables, gaps_ms=(0, 10, 50, 100), calls: int = 40) -> li
     return rows
 
 
+def workers(model, variables, counts=(1, 2), rounds: int = 20, block: int = 10) -> list[dict]:
+    """TAL fast's 400 x 20 plan by :class:`taljax.mppi.Planner` with 1 and 2 workers (the
+    samples' rollouts split over that many host threads), in rotating blocks as
+    :func:`peers` times them."""
+    cfg = mppi.MPPIConfig()
+    obs = _obs(np.random.default_rng(0))
+    state = mppi.init_state(cfg, jax.random.PRNGKey(0))
+    planners = {n: mppi.Planner(cfg, model, variables, workers=n) for n in counts}
+    for p in planners.values():
+        for _ in range(5):
+            jax.block_until_ready(p(state, obs))
+    ts = {n: [] for n in counts}
+    names = list(counts)
+    for r in range(rounds):
+        for n in names[r % len(names):] + names[:r % len(names)]:
+            jax.block_until_ready(planners[n](state, obs))
+            for _ in range(block):
+                t = time.perf_counter()
+                jax.block_until_ready(planners[n](state, obs))
+                ts[n].append(time.perf_counter() - t)
+    rows = []
+    for n in counts:
+        planners[n].close()
+        r = {"workers": n, **_percentiles(ts[n])}
+        r["hz"], r["p99_over_median"] = 1e3 / r["ms"], r["ms_p99"] / r["ms"]
+        rows.append(r)
+        print(f"workers={n}{r['ms']:>10.2f} ms  p90 {r['ms_p90']:>7.2f}  p99 {r['ms_p99']:>7.2f} "
+              f"({r['p99_over_median']:.2f}x the median)  {r['hz']:>7.1f} Hz", flush=True)
+    return rows
+
+
 def peers(model, variables, jax_mppi_src: str | None, rounds: int = 20, block: int = 10) -> list[dict]:
     """taljax's plan (TAL fast, default cost, map embedded every plan) against the peers
     driving the same network (no map, simple cost, ``_peers``), and taljax's plan on the
@@ -241,6 +273,8 @@ def peers(model, variables, jax_mppi_src: str | None, rounds: int = 20, block: i
     ctx = jax.jit(model.embed_map)(variables, obs.heights, obs.center)
     state = mppi.init_state(cfg, jax.random.PRNGKey(0))
     calls = {"taljax plan": lambda: mppi.plan(cfg, model, variables, state, obs)}
+    two = mppi.Planner(cfg, model, variables, workers=2)
+    calls["taljax Planner, 2 workers"] = lambda: two(state, obs)
     s_cfg, s_model, s_vars = _peers.taljax_same_workload(model, variables, ctx)
     s_state = mppi.init_state(s_cfg, jax.random.PRNGKey(0))
     calls["taljax, peers' workload"] = lambda: mppi.plan(s_cfg, s_model, s_vars, s_state, obs)
@@ -281,8 +315,10 @@ def peers(model, variables, jax_mppi_src: str | None, rounds: int = 20, block: i
         mix = _percentiles(mixed[n])
         rows.append({"planner": n, **_percentiles(blocks[n]), "ms_interleaved": mix["ms"],
                      "ms_p99_interleaved": mix["ms_p99"]})
+    two.close()
     ours, ours_mix = rows[0]["ms"], rows[0]["ms_interleaved"]
-    rows[1]["note"] = "taljax's plan with the fold given and the simple cost: what the peers compute"
+    rows[1]["note"] = "mppi.Planner(workers=2): the samples' rollouts in two blocks on two host threads"
+    rows[2]["note"] = "taljax's plan with the fold given and the simple cost: what the peers compute"
     for r in rows:
         r["ratio_to_taljax"] = r["ms"] / ours
         r["ratio_to_taljax_interleaved"] = r["ms_interleaved"] / ours_mix
@@ -332,10 +368,12 @@ def main(argv=None) -> int:
             print(f"{name:<14}{k:>6}{h:>5}{r['hz']:>9.1f}{r['ms']:>9.2f}{r['ms_p90']:>8.2f}{r['ms_p99']:>8.2f}"
                   f"{r['embed_share']:>7.0%}{r['compile_s']:>11.2f}"
                   f"{r['gflop_per_plan']:>12.3f}{r['achieved_gflops']:>9.1f}{temp:>14}", flush=True)
-    batch_rows = peer_rows = gap_rows = []
+    batch_rows = peer_rows = gap_rows = worker_rows = []
     if "tal_fast" in model_set:
         print("\nBatched planning, TAL fast, 400 x 20 per observation:")
         batch_rows = batched(*model_set["tal_fast"], sizes=(1, 4) if args.quick else (1, 4, 16, 64))
+        print("\nTAL fast, 400 x 20, mppi.Planner with 1 and 2 workers, in rotating blocks:")
+        worker_rows = workers(*model_set["tal_fast"])
         print("\nTAL fast, 400 x 20, after the machine sat idle (or busy) between plans:")
         gap_rows = idle_gaps(*model_set["tal_fast"])
         if not args.no_peers:
@@ -352,18 +390,27 @@ def main(argv=None) -> int:
         # the median of its measurements in this run.
         summary["fast_embed_gflops"] = statistics.median(fast_embed)
         summary["fast_embed_over_matmul"] = summary["fast_embed_gflops"] / max(mm_before, mm_after)
+    by_name = {r["planner"]: r["ms"] for r in peer_rows}
+    for peer in ("jax_mppi command", "pytorch_mppi command"):
+        for ours in ("taljax plan", "taljax Planner, 2 workers"):
+            if peer in by_name and ours in by_name:
+                # > 1: taljax (the map embedded in every plan) is that many times as fast as the peer
+                summary[f"{peer.split()[0]} over {ours}"] = by_name[peer] / by_name[ours]
     print(f"\n2048^3 float32 matmul: {mm_before:.1f} / {mm_after:.1f} GFLOP/s (start / end of the run)")
     if "fast_embed_over_matmul" in summary:
         print(f"TAL fast's map embedding (CNN and fold): {summary['fast_embed_gflops']:.1f} GFLOP/s "
               f"(median of its {len(fast_embed)} rows), {summary['fast_embed_over_matmul']:.0%} of the faster matmul")
+    for key, val in summary.items():
+        if " over taljax" in key:
+            print(f"{key.replace(' over ', ' time / ')} time: {val:.2f}")
     if "fast_over_reference" in summary:
         print(f"TAL fast plans {summary['fast_over_reference']:.1f}x as often as TAL reference at 400 x 20 "
               f"({base['tal_fast']['hz']:.1f} Hz vs {base['tal_reference']['hz']:.2f} Hz)")
     out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "cpu": cpu_info(),
                        "devices": [str(d) for d in jax.devices()], "jax": jax.__version__},
            "command": "python benchmarks/planning_frequency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "summary": summary, "rows": rows, "batched": batch_rows, "idle_gaps": gap_rows,
-           "peers": peer_rows}
+           "summary": summary, "rows": rows, "batched": batch_rows, "workers": worker_rows,
+           "idle_gaps": gap_rows, "peers": peer_rows}
     write_json(args.json, out)
     return 0
 

@@ -68,10 +68,13 @@ terminal ``terminal_weight * (d_H / d0)^2``. User costs replace these:
 ``running_cost(config, x_next [12], u [2], obs) -> []`` and ``terminal_cost(config, x_H, obs)``.
 
 If several devices are visible, the samples are sharded across them (``K`` must divide).
+:class:`Planner` holds one config, model and variables and, with ``workers > 1``, runs the
+rollouts of blocks of the samples from that many host threads at once (several cores).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 from typing import Any, Callable, NamedTuple
@@ -330,11 +333,17 @@ def _rollout_costs(config, model, variables, ctx, obs, controls, d0):
     step, ``[K, 12]``: :func:`~taljax.models.base.samples_axis`), the running cost of each
     step inside the loop, ``vmap`` over the same axis (after it, on the whole ``[K, H]``
     trajectory, the cost's map look-ups ran at half the speed)."""
+    aux, inputs = rollout_inputs(model, variables, ctx, controls)
+    return _scan_costs(config, model, aux, inputs, obs, controls, d0)
+
+
+def _scan_costs(config, model, aux, inputs, obs, controls, d0):
+    """:func:`_rollout_costs` from the model's per-plan rollout inputs
+    (:func:`taljax.models.base.rollout_inputs` of ``controls``)."""
     run = config.running_cost or functools.partial(default_running_cost, d0=d0)
     term = config.terminal_cost or functools.partial(default_terminal_cost, d0=d0)
     axis = samples_axis(model)
     run_k = jax.vmap(lambda x, u: run(config, x, u, obs), in_axes=(axis, 0))
-    aux, inputs = rollout_inputs(model, variables, ctx, controls)
     x0 = _shard_samples(batch_states(model, obs.state, controls.shape[0]), axis)
 
     def f(x, step_in):
@@ -435,49 +444,190 @@ def _plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Obse
     return _plan_one(config, model, variables, state, obs)
 
 
-def _plan_one(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
+def _prepare(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
+    """Once per plan: the map filled and embedded, the goal normaliser ``d0``, the clipped
+    warm start. Returns ``(obs, ctx, d0, nominal [H, 2])``."""
     obs = obs._replace(heights=_fill_if_unknown(jnp.asarray(obs.heights, jnp.float32)))
-    k_, h = config.samples, config.horizon
-    lo = jnp.asarray(config.u_min, jnp.float32)
-    hi = jnp.asarray(config.u_max, jnp.float32)
-    sigma = jnp.asarray(config.noise_sigma, jnp.float32)
+    lo, hi = _bounds(config)
     ctx = model.embed_map(variables, obs.heights, obs.center)
     d0 = jnp.maximum(jnp.linalg.norm(obs.state[:2] - obs.goal), config.goal_scale)
+    return obs, ctx, d0, jnp.clip(state.nominal.astype(jnp.float32), lo, hi)
+
+
+def _bounds(config: MPPIConfig):
+    return jnp.asarray(config.u_min, jnp.float32), jnp.asarray(config.u_max, jnp.float32)
+
+
+def _sample(config: MPPIConfig, nominal, key):
+    """One iteration's clipped control sequences ``[K, H, 2]`` around ``nominal`` (sample 0
+    the nominal itself, the last ``pure_noise`` share around zero) and the next key."""
+    k_, h = config.samples, config.horizon
+    lo, hi = _bounds(config)
+    sigma = jnp.asarray(config.noise_sigma, jnp.float32)
     n_pure = int(round(config.pure_noise * k_)) if k_ > 2 else 0
     is_pure = (jnp.arange(k_) >= k_ - n_pure)[:, None, None]
-    nominal = jnp.clip(state.nominal.astype(jnp.float32), lo, hi)
-    key = state.key
+    key, sub = jax.random.split(key)
+    eps = jax.random.normal(sub, (k_, h, 2)) * sigma
+    # Sample 0: the nominal itself. A select (fused into the draw) where ``.at[0].set``
+    # was a scatter over the whole [K, H, 2] array (~0.1 ms a plan); the same values.
+    eps = jnp.where(jnp.arange(k_)[:, None, None] == 0, 0.0, eps)
+    base = jnp.where(is_pure, 0.0, nominal[None])
+    return _shard_samples(jnp.clip(base + eps, lo, hi)), key
 
-    def iteration(carry, _):
-        nominal, key = carry
-        key, sub = jax.random.split(key)
-        eps = jax.random.normal(sub, (k_, h, 2)) * sigma
-        # Sample 0: the nominal itself. A select (fused into the draw) where ``.at[0].set``
-        # was a scatter over the whole [K, H, 2] array (~0.1 ms a plan); the same values.
-        eps = jnp.where(jnp.arange(k_)[:, None, None] == 0, 0.0, eps)
-        base = jnp.where(is_pure, 0.0, nominal[None])
-        v = _shard_samples(jnp.clip(base + eps, lo, hi))
-        xs, costs = _rollout_costs(config, model, variables, ctx, obs, v, d0)
-        if config.control_cost:
-            pert = (v - nominal[None]) / jnp.square(jnp.maximum(sigma, 1e-6))
-            costs = costs + config.control_cost * config.temperature * jnp.sum(nominal[None] * pert, axis=(1, 2))
-        finite = jnp.isfinite(costs)
-        s_min = jnp.min(jnp.where(finite, costs, jnp.inf))
-        s_min = jnp.where(jnp.isfinite(s_min), s_min, 0.0)
-        w = jnp.where(finite, jnp.exp(-(jnp.where(finite, costs, s_min) - s_min) / config.temperature), 0.0)
-        total = jnp.sum(w)
-        w = jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), jax.nn.one_hot(0, k_))
-        new = _smooth(jnp.einsum("k,khc->hc", w, v), config.smoothing)
-        new = jnp.clip(new, lo, hi)
-        return (new, key), (xs, v, costs, w, jnp.sum(finite, dtype=jnp.int32))
 
-    (new, key), (xs, v, costs, w, n_finite) = jax.lax.scan(iteration, (nominal, key), None,
-                                                           length=config.iterations)
-    xs, v, costs, w, n_finite = xs[-1], v[-1], costs[-1], w[-1], n_finite[-1]
+def _update(config: MPPIConfig, nominal, v, costs):
+    """Costs ``[K]`` of the sequences ``v [K, H, 2]`` -> ``(new nominal [H, 2], costs [K]
+    with the control cost, weights [K], finite count)``: the softmax over finite costs,
+    the weighted mean, smoothing and clipping (the module docstring)."""
+    lo, hi = _bounds(config)
+    sigma = jnp.asarray(config.noise_sigma, jnp.float32)
+    if config.control_cost:
+        pert = (v - nominal[None]) / jnp.square(jnp.maximum(sigma, 1e-6))
+        costs = costs + config.control_cost * config.temperature * jnp.sum(nominal[None] * pert, axis=(1, 2))
+    finite = jnp.isfinite(costs)
+    s_min = jnp.min(jnp.where(finite, costs, jnp.inf))
+    s_min = jnp.where(jnp.isfinite(s_min), s_min, 0.0)
+    w = jnp.where(finite, jnp.exp(-(jnp.where(finite, costs, s_min) - s_min) / config.temperature), 0.0)
+    total = jnp.sum(w)
+    w = jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), jax.nn.one_hot(0, config.samples))
+    new = _smooth(jnp.einsum("k,khc->hc", w, v), config.smoothing)
+    return jnp.clip(new, lo, hi), costs, w, jnp.sum(finite, dtype=jnp.int32)
 
+
+def _finish(config: MPPIConfig, model, variables, ctx, obs, new, key, xs, v, costs, w, n_finite):
+    """The control to apply, the shifted warm start and the :class:`PlanInfo` of the last iteration."""
     chosen = batched_rollout(model, variables, ctx, obs.state, new[None])[0, :, POSE]
     fill = new[-1:] if config.tail == "repeat" else jnp.zeros((1, 2), new.dtype)
     shifted = jnp.concatenate([new[1:], fill])
     info = PlanInfo(rollouts=xs, controls=v, costs=costs, weights=w, nominal=xs[0],
                     chosen=chosen, sequence=new, finite=n_finite)
     return new[0], MPPIState(shifted, key), info
+
+
+def _plan_one(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
+    obs, ctx, d0, nominal = _prepare(config, model, variables, state, obs)
+
+    def iteration(carry, _):
+        nominal, key = carry
+        v, key = _sample(config, nominal, key)
+        xs, costs = _rollout_costs(config, model, variables, ctx, obs, v, d0)
+        new, costs, w, n_finite = _update(config, nominal, v, costs)
+        return (new, key), (xs, v, costs, w, n_finite)
+
+    (new, key), (xs, v, costs, w, n_finite) = jax.lax.scan(iteration, (nominal, state.key), None,
+                                                           length=config.iterations)
+    return _finish(config, model, variables, ctx, obs, new, key, xs[-1], v[-1], costs[-1], w[-1], n_finite[-1])
+
+
+# -- the planner over several host threads (Planner, workers > 1): the stages of
+# _plan_one as separate programs, the rollouts of disjoint sample blocks run concurrently.
+
+def _split(v, parts: int):
+    return tuple(jnp.split(v, parts))
+
+
+@functools.partial(jax.jit, static_argnames=("config", "model", "parts"))
+def _first(config: MPPIConfig, model, variables, state: MPPIState, obs: Observation, parts: int):
+    obs, ctx, d0, nominal = _prepare(config, model, variables, state, obs)
+    v, key = _sample(config, nominal, state.key)
+    vs = _split(v, parts)
+    # Each block's rollout inputs here (for TAL fast the control branch of every step, run
+    # beside the map encoder), so that a block's program takes the model's few fused
+    # weights instead of all its variables (45 against 100 us a call to dispatch).
+    blocks = [rollout_inputs(model, variables, ctx, b) for b in vs]
+    return obs, ctx, d0, nominal, vs, blocks[0][0], tuple(b[1] for b in blocks), key
+
+
+@functools.partial(jax.jit, static_argnames=("config", "model"))
+def _part(config: MPPIConfig, model, aux, inputs, obs: Observation, v, d0):
+    return _scan_costs(config, model, aux, inputs, obs, v, d0)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "model", "parts"))
+def _between(config: MPPIConfig, model, variables, ctx, nominal, vs, costs, key, parts: int):
+    new, *_ = _update(config, nominal, jnp.concatenate(vs), jnp.concatenate(costs))
+    v, key = _sample(config, new, key)
+    vs = _split(v, parts)
+    blocks = [rollout_inputs(model, variables, ctx, b) for b in vs]
+    return new, vs, tuple(b[1] for b in blocks), key
+
+
+@functools.partial(jax.jit, static_argnames=("config", "model"))
+def _last(config: MPPIConfig, model, variables, ctx, obs: Observation, nominal, vs, xs, costs, key):
+    v = jnp.concatenate(vs)
+    new, costs, w, n_finite = _update(config, nominal, v, jnp.concatenate(costs))
+    return _finish(config, model, variables, ctx, obs, new, key, jnp.concatenate(xs), v, costs, w, n_finite)
+
+
+class Planner:
+    """:func:`plan` for one ``config``, ``model`` and ``variables``: the variables moved to
+    the device once, and with ``workers > 1`` the samples' rollouts spread over that many
+    CPU cores.
+
+    ``planner(state, obs) -> (control [2], new MPPIState, PlanInfo)``, checked as
+    :func:`plan`. Each program compiles on the first call (and again only for new input
+    shapes, never for new maps, states or goals).
+
+    * ``workers=1``: exactly :func:`plan`'s program (bitwise its results).
+    * ``workers=W > 1``: :func:`plan`'s draw of ``[K, H, 2]`` samples, split into ``W``
+      blocks of ``K / W`` whose rollouts and costs run as ``W`` programs at once, each
+      from its own host thread (this one and ``W - 1`` in a pool); the map embedding
+      before them and the update after run once. XLA:CPU runs a single program's rollout
+      loop mostly on one core (its step is a chain of small operations), so on the 2-core
+      development machine a 400 x 20 plan of TAL fast took 0.78-0.90x the time with
+      ``W = 2`` (same process, rotating blocks: ``benchmarks/planning_frequency.py``'s
+      ``workers`` rows). Everything agrees with :func:`plan` to float32 round-off (the
+      draw's normal transform and a block's products compile into other programs and may
+      round or sum in another order, ``tests/test_mppi.py``). Costs ``2 + W`` dispatches a plan where :func:`plan` costs
+      one; for ``iterations > 1``, ``W + 1`` more per extra iteration. More workers than
+      cores are slower (``W = 4`` on 2 cores: 1.2x :func:`plan`'s time).
+
+    Host-side: call it with concrete arrays (inside ``jit`` or ``vmap`` use :func:`plan`).
+    :meth:`close` (or ``with``) stops the threads.
+    """
+
+    def __init__(self, config: MPPIConfig, model, variables: Any, *, workers: int = 1):
+        _validated(config)
+        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        if config.samples % workers:
+            raise ValueError(f"MPPIConfig.samples ({config.samples}) must split into workers={workers} equal "
+                             f"blocks")
+        self.config, self.model, self.workers = config, model, int(workers)
+        self.variables = jax.device_put(variables)
+        self._pool = (concurrent.futures.ThreadPoolExecutor(self.workers - 1, thread_name_prefix="taljax-plan")
+                      if self.workers > 1 else None)
+
+    def __call__(self, state: MPPIState, obs: Observation):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((state, obs))):
+            raise ValueError("Planner runs compiled programs from host threads; inside jit or vmap, call mppi.plan")
+        _check_inputs(self.config, self.model, state, obs)
+        if self._pool is None:
+            return _plan(self.config, self.model, self.variables, state, obs)
+        c, m, v, n = self.config, self.model, self.variables, self.workers
+        # Each block's program must start when its thread calls it, not when an input becomes
+        # ready on whichever thread finishes it: wait for the inputs first.
+        obs, ctx, d0, nominal, vs, aux, inputs, key = jax.block_until_ready(_first(c, m, v, state, obs, parts=n))
+
+        def run(block, inp):
+            return jax.block_until_ready(_part(c, m, aux, inp, obs, block, d0))
+
+        for it in range(c.iterations):
+            pending = [self._pool.submit(run, b, i) for b, i in zip(vs[1:], inputs[1:])]
+            out = [run(vs[0], inputs[0])] + [f.result() for f in pending]
+            xs, costs = tuple(o[0] for o in out), tuple(o[1] for o in out)
+            if it + 1 < c.iterations:
+                nominal, vs, inputs, key = jax.block_until_ready(_between(c, m, v, ctx, nominal, vs, costs, key,
+                                                                          parts=n))
+        return _last(c, m, v, ctx, obs, nominal, vs, xs, costs, key)
+
+    def close(self) -> None:
+        """Stop the worker threads (idempotent); the planner cannot plan after it."""
+        if self._pool is not None:
+            self._pool.shutdown()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -399,3 +399,61 @@ def test_plan_batch_names_the_bad_input():
         mppi.plan_batch(SMALL_TAL, model, v, states._replace(key=states.key[0]), obs)
     with pytest.raises(ValueError, match=r"obs.goal must be \[2, 2\]"):
         mppi.plan_batch(SMALL_TAL, model, v, states, obs._replace(goal=obs.goal[:1]))
+
+
+# Planner(workers=W) rolls out W blocks of the samples in W programs: the same samples,
+# each block's products possibly summed in another order than the whole batch's, so the
+# costs agree to float32 round-off, which the softmax passes on as BATCH_TOL says.
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_planner_is_plan_with_one_worker_and_to_round_off_with_several(iterations):
+    model, v = _tal()
+    cfg = dataclasses.replace(SMALL_TAL, iterations=iterations, control_cost=0.5 if iterations > 1 else 0.0)
+    rng = np.random.default_rng(7)
+    obs = mppi.observation(rng.normal(0, 0.05, (64, 64)), [0.1, 0.0], [0.0, 0.1, 0.06, 0.0, 0.0, 0.3], [1.5, 0.3])
+    state = mppi.init_state(cfg, jax.random.PRNGKey(2))._replace(nominal=jnp.full((cfg.horizon, 2), 0.2))
+    want = jax.tree_util.tree_leaves(mppi.plan(cfg, model, v, state, obs))
+    with mppi.Planner(cfg, model, v) as one:
+        for a, b in zip(jax.tree_util.tree_leaves(one(state, obs)), want):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for workers in (2, 4):
+        with mppi.Planner(cfg, model, v, workers=workers) as p:
+            u, new, info = p(state, obs)
+        u0, new0, info0 = mppi.plan(cfg, model, v, state, obs)
+        assert info.rollouts.shape == info0.rollouts.shape and info.costs.shape == (cfg.samples,)
+        # The same samples: the same draw, compiled in another program (its rounding may differ).
+        assert np.abs(np.asarray(info.controls) - np.asarray(info0.controls)).max() < DEVICE_TOL
+        np.testing.assert_array_equal(np.asarray(new.key), np.asarray(new0.key))
+        assert np.abs(np.asarray(info.rollouts) - np.asarray(info0.rollouts)).max() < DEVICE_TOL
+        np.testing.assert_allclose(np.asarray(info.costs), np.asarray(info0.costs), rtol=BATCHED_COST_RTOL)
+        assert np.abs(np.asarray(u) - np.asarray(u0)).max() < BATCH_TOL
+        assert np.abs(np.asarray(new.nominal) - np.asarray(new0.nominal)).max() < BATCH_TOL
+        assert int(info.finite) == int(info0.finite) == cfg.samples
+
+
+def test_planner_does_not_recompile_and_checks_its_inputs():
+    model, v = _tal()
+    rng = np.random.default_rng(1)
+    with mppi.Planner(SMALL_TAL, model, v, workers=2) as p:
+        state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
+        sizes = None
+        for i in range(4):
+            heights = rng.normal(0, 0.05, (64, 64))
+            heights[: i * 3] = np.nan
+            obs = mppi.observation(heights, rng.uniform(-1, 1, 2), [*rng.uniform(-1, 1, 2), 0.06, 0, 0, 0.5 * i],
+                                   rng.uniform(-1, 1, 2))
+            u, state, info = p(state, obs)
+            now = [f._cache_size() for f in (mppi._first, mppi._part, mppi._last)]
+            sizes = sizes or now
+            assert now == sizes and np.all(np.isfinite(np.asarray(u)))
+        with pytest.raises(ValueError, match=r"obs.goal must be \[2\]"):
+            p(state, obs._replace(goal=obs.goal[:1]))
+        with pytest.raises(ValueError, match=r"obs.heights has no known \(finite\) cell"):
+            p(state, obs._replace(heights=jnp.full((64, 64), jnp.nan)))
+        with pytest.raises(ValueError, match="inside jit or vmap, call mppi.plan"):
+            jax.jit(lambda o: p(state, o)[0])(obs)
+    with pytest.raises(ValueError, match="workers must be an integer >= 1, got 0"):
+        mppi.Planner(SMALL_TAL, model, v, workers=0)
+    with pytest.raises(ValueError, match=r"MPPIConfig.samples \(32\) must split into workers=3 equal blocks"):
+        mppi.Planner(SMALL_TAL, model, v, workers=3)
+    with pytest.raises(ValueError, match="MPPIConfig.samples must be >= 2"):
+        mppi.Planner(dataclasses.replace(SMALL_TAL, samples=1), model, v)
