@@ -15,10 +15,11 @@ def checkpoint_file(path: str | None) -> str | None:
     return os.path.join(path, "checkpoint.msgpack") if path and os.path.isdir(path) else path
 
 
-def run_key(planner: str, cfg, terrain_path=None, checkpoint=None, mppi_kw=None, goal=None) -> str:
+def run_key(planner: str, cfg, terrain_path=None, checkpoint=None, mppi_kw=None, goal=None, workers: int = 1) -> str:
     """What makes a trial of a given seed what it is (the planner, its model's bytes, the
-    terrain file's bytes, the trial settings ``cfg``, a :class:`taljax.navigate.TrialConfig`):
-    trials of equal keys are interchangeable."""
+    terrain file's bytes, the trial settings ``cfg``, a :class:`taljax.navigate.TrialConfig`,
+    the planner's ``workers``, which round differently): trials of equal keys are
+    interchangeable."""
     def digest(path):
         if not path:
             return None
@@ -28,6 +29,8 @@ def run_key(planner: str, cfg, terrain_path=None, checkpoint=None, mppi_kw=None,
     what = {"planner": planner, "cfg": dataclasses.asdict(cfg), "mppi": dict(sorted((mppi_kw or {}).items())),
             "goal": None if goal is None else [float(v) for v in goal], "terrain": digest(terrain_path),
             "checkpoint": digest(checkpoint_file(checkpoint))}
+    if workers != 1:    # absent for one: the keys of runs journalled before workers existed hold
+        what["workers"] = workers
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -344,7 +344,7 @@ def record_name(planner: str, seed: int) -> str:
     return f"{planner}_{seed}.html"
 
 
-def _trial_job(name, checkpoint, mppi_kw, terrain, cfg, goal, record, seed):
+def _trial_job(name, checkpoint, mppi_kw, workers, terrain, cfg, goal, record, seed):
     """One trial (a unit of :mod:`taljax.executor`); ``checkpoint`` and ``terrain`` are
     paths, or :class:`taljax.executor.FileBlob` s sent to a machine without the driver's
     disk. ``record``: a folder for the trial's replay, ``True`` to return the replay's
@@ -352,10 +352,10 @@ def _trial_job(name, checkpoint, mppi_kw, terrain, cfg, goal, record, seed):
     from taljax import executor, planners
 
     ck_key = checkpoint.digest if isinstance(checkpoint, executor.FileBlob) else checkpoint
-    key = (name, ck_key, tuple(sorted(mppi_kw.items())))
+    key = (name, ck_key, tuple(sorted(mppi_kw.items())), workers)
     if _WORKER.get("key") != key:
         ck = executor.land(checkpoint) if isinstance(checkpoint, executor.FileBlob) else checkpoint
-        _WORKER["planner"] = planners.PlannerFactory(name, ck, tuple(sorted(mppi_kw.items())))()
+        _WORKER["planner"] = planners.PlannerFactory(name, ck, tuple(sorted(mppi_kw.items())), workers)()
         _WORKER["key"] = key
     if isinstance(terrain, executor.FileBlob):
         terrain = executor.land(terrain)
@@ -376,12 +376,19 @@ def _trial_job(name, checkpoint, mppi_kw, terrain, cfg, goal, record, seed):
         shutil.rmtree(d, ignore_errors=True)
 
 
-def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal):
+def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, workers=1, mppi_kw=None):
     from taljax import planners
 
     cfg.validate()
     if planner not in planners.PLANNERS:
         raise NavigationError(f"unknown planner {planner!r}; choose from {', '.join(planners.PLANNERS)}")
+    try:
+        planners.check_workers(planner, workers)
+    except ValueError as e:
+        raise NavigationError(str(e)) from None
+    samples = (mppi_kw or {}).get("samples", planners.NAV_MPPI.samples)
+    if samples % workers:
+        raise NavigationError(f"{samples} MPPI samples do not split into workers={workers} equal blocks")
     if not 1 <= trials <= MAX_TRIALS:
         raise NavigationError(f"trials must be in 1..{MAX_TRIALS}, got {trials}")
     if terrain_path is not None:
@@ -399,7 +406,7 @@ def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal):
 def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
                terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
                jobs: int | None = None, goal=None, show_progress: bool = True, ray: str | None = None,
-               journal: str | None = None, record_dir: str | None = None) -> dict[str, Any]:
+               journal: str | None = None, record_dir: str | None = None, workers: int = 1) -> dict[str, Any]:
     """``trials`` trials of one planner (layouts ``seed .. seed + trials - 1``) on ``jobs``
     processes, or as tasks on the Ray cluster at ``ray`` (``"auto"`` or ``HOST:PORT``);
     returns ``{"planner", "successes", "trials": [...], ...}``, trials in seed order.
@@ -408,13 +415,17 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     there from an earlier, interrupted run of the same settings (:func:`run_key`) are
     kept, not run again. The caller removes it once the results are safe elsewhere.
     ``record_dir``: each trial's replay is written there as one HTML file
-    (:func:`record_name`; by this process when the trials run on Ray). Raises :class:`taljax.executor.ExecutorError` when Ray is missing or unreachable."""
+    (:func:`record_name`; by this process when the trials run on Ray). ``workers``: host
+    threads per plan of an MPPI planner (:class:`taljax.mppi.Planner`; realtime trials and
+    a robot gain from them, lockstep ones only run faster). Raises
+    :class:`taljax.executor.ExecutorError` when Ray is missing or unreachable."""
     from tqdm import tqdm
 
     from taljax import _cache, executor
 
-    _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal)
-    log = TrialJournal(journal, run_key(planner, cfg, terrain_path, checkpoint, mppi_kw, goal)) if journal else None
+    _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, workers, mppi_kw)
+    log = (TrialJournal(journal, run_key(planner, cfg, terrain_path, checkpoint, mppi_kw, goal, workers))
+           if journal else None)
     done = log.load() if log else {}
     seeds = [seed + i for i in range(trials) if seed + i not in done]
     results = {s: r for s, r in done.items() if seed <= s < seed + trials}
@@ -427,10 +438,10 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     t0 = time.perf_counter()
     bar = tqdm(total=trials, initial=len(results), unit="trial", desc=f"navigate {planner}",
                disable=not show_progress)
-    shared = (planner, checkpoint, mppi_kw or {}, terrain_path, cfg, goal, record_dir)
+    shared = (planner, checkpoint, mppi_kw or {}, workers, terrain_path, cfg, goal, record_dir)
     if ex.remote:   # the files travel with the tasks, to machines without this disk, and back
         shared = (planner, checkpoint and executor.FileBlob.read(checkpoint_file(checkpoint)), mppi_kw or {},
-                  terrain_path and executor.FileBlob.read(terrain_path), cfg, goal, record_dir and True)
+                  workers, terrain_path and executor.FileBlob.read(terrain_path), cfg, goal, record_dir and True)
     if not ex.remote and ex.workers == 1:   # in this process, no pool to start
         _init_worker(cores)
         units = ((i, _trial_job(*shared, s)) for i, s in enumerate(seeds))

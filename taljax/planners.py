@@ -213,10 +213,14 @@ class WMVCTPlanner:
 
 
 class MPPIPlanner:
-    def __init__(self, name: str, model, variables, config: mppi.MPPIConfig = mppi.MPPIConfig()):
+    """MPPI with a model (:class:`taljax.mppi.Planner`: ``workers`` host threads share each
+    plan's rollouts; 1, the default, is :func:`taljax.mppi.plan` bitwise)."""
+
+    def __init__(self, name: str, model, variables, config: mppi.MPPIConfig = mppi.MPPIConfig(), workers: int = 1):
         config.validate()
         self.name, self.model, self.config = name, model, config
-        self.variables = jax.tree_util.tree_map(jnp.asarray, variables)
+        self.planner = mppi.Planner(config, model, variables, workers=workers)
+        self.variables = self.planner.variables
         self.last_plan = None
 
     def reset(self, goal, seed: int = 0):
@@ -227,7 +231,7 @@ class MPPIPlanner:
     def act(self, obs: NavObservation):
         h = filled_map(obs.emap, obs.pose)
         o = mppi.observation(h, obs.emap.center, obs.pose, obs.goal, obs.prev_delta)
-        u, self.state, info = mppi.plan(self.config, self.model, self.variables, self.state, o)
+        u, self.state, info = self.planner(self.state, o)
         self.last_plan = info
         return np.asarray(u, np.float64)
 
@@ -301,32 +305,35 @@ class PlannerSpec:
 
     name: str
     description: str
-    build: Callable[[str | None, mppi.MPPIConfig], Planner]
+    build: Callable[..., Planner]    # (checkpoint, MPPI config, workers) for an MPPI planner, else (checkpoint, config)
     shipped: bool = True
+    mppi: bool = False               # an MPPIPlanner: takes the MPPI config and ``workers``
 
 
-def _reference(checkpoint, cfg):
+def _reference(checkpoint, cfg, workers=1):
     if checkpoint is None:
         raise ckpt.CheckpointError("tal_reference needs --checkpoint (a trained reference TAL; not shipped)")
-    return MPPIPlanner("tal_reference", *_load("tal_fast", checkpoint, "tal", "reference"), cfg)
+    return MPPIPlanner("tal_reference", *_load("tal_fast", checkpoint, "tal", "reference"), cfg, workers)
 
 
-def _kinematic(checkpoint, cfg):
+def _kinematic(checkpoint, cfg, workers=1):
     k = models.kinematic()
-    return MPPIPlanner("mppi_kinematic", k, k.init(), cfg)
+    return MPPIPlanner("mppi_kinematic", k, k.init(), cfg, workers)
 
 
 # The planners by name, in the order help texts and the view list them: one place for names.
 REGISTRY: dict[str, PlannerSpec] = {s.name: s for s in (
     PlannerSpec("tal", "MPPI with TAL fast (the shipped checkpoint)",
-                lambda ck, cfg: MPPIPlanner("tal", *_load("tal_fast", ck, "tal", "fast"), cfg)),
+                lambda ck, cfg, w: MPPIPlanner("tal", *_load("tal_fast", ck, "tal", "fast"), cfg, w), mppi=True),
     PlannerSpec("tal_reference", "MPPI with TAL reference (needs --checkpoint: not shipped)", _reference,
-                shipped=False),
-    PlannerSpec("mppi_kinematic", "MPPI with a kinematic Ackermann model, attitude from the map", _kinematic),
+                shipped=False, mppi=True),
+    PlannerSpec("mppi_kinematic", "MPPI with a kinematic Ackermann model, attitude from the map", _kinematic,
+                mppi=True),
     PlannerSpec("mppi_explicit", "MPPI with TAL's heads on the footprint patch",
-                lambda ck, cfg: MPPIPlanner("mppi_explicit", *_load("explicit", ck, "explicit"), cfg)),
+                lambda ck, cfg, w: MPPIPlanner("mppi_explicit", *_load("explicit", ck, "explicit"), cfg, w),
+                mppi=True),
     PlannerSpec("mppi_wmvct", "MPPI with the WMVCT model",
-                lambda ck, cfg: MPPIPlanner("mppi_wmvct", *_load("wmvct", ck, "wmvct"), cfg)),
+                lambda ck, cfg, w: MPPIPlanner("mppi_wmvct", *_load("wmvct", ck, "wmvct"), cfg, w), mppi=True),
     PlannerSpec("wmvct", "WMVCT's arc planner", lambda ck, cfg: WMVCTPlanner(*_load("wmvct", ck, "wmvct"))),
     PlannerSpec("rb", "rule based: steer to the goal, away from tilt", lambda ck, cfg: RuleBased()),
     PlannerSpec("bc", "behaviour cloning", lambda ck, cfg: BehaviourCloning(*_load("bc", ck, "bc"))),
@@ -336,28 +343,45 @@ PLANNERS = tuple(REGISTRY)                                        # every name
 SHIPPED = tuple(n for n, spec in REGISTRY.items() if spec.shipped)  # those that run without a checkpoint
 
 
-def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None) -> Planner:
+def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig | None = None,
+         workers: int = 1) -> Planner:
     """A planner by name (:data:`REGISTRY`); ``checkpoint`` overrides the shipped model
-    (required for ``tal_reference``: its checkpoint is too large to ship)."""
+    (required for ``tal_reference``: its checkpoint is too large to ship); ``workers``:
+    host threads per plan of an MPPI planner (:class:`taljax.mppi.Planner`)."""
     spec = REGISTRY.get(name)
     if spec is None:
         raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")
+    check_workers(name, workers)
+    if spec.mppi:
+        return spec.build(checkpoint, mppi_config or NAV_MPPI, workers)
     return spec.build(checkpoint, mppi_config or NAV_MPPI)
+
+
+def check_workers(name: str, workers) -> None:
+    """Raise ``ValueError`` unless ``workers`` is an integer >= 1, and 1 for a planner
+    that is not MPPI (it has no rollouts to share)."""
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    spec = REGISTRY.get(name)
+    if workers > 1 and spec is not None and not spec.mppi:
+        raise ValueError(f"workers={workers}: {name} is not an MPPI planner (workers share an MPPI plan's rollouts)")
 
 
 @dataclasses.dataclass(frozen=True)
 class PlannerFactory:
     """A picklable, hashable recipe for a planner (:func:`make`'s arguments): what a trial
     worker builds its planner from. ``mppi_kw``: ``(field, value)`` pairs replacing
-    :data:`NAV_MPPI`'s (MPPI planners only)."""
+    :data:`NAV_MPPI`'s (MPPI planners only); ``workers``: host threads per MPPI plan."""
 
     name: str
     checkpoint: str | None = None
     mppi_kw: tuple[tuple[str, Any], ...] = ()
+    workers: int = 1
 
     def __post_init__(self):
         if self.name not in REGISTRY:
             raise ValueError(f"unknown planner {self.name!r}; choose from {', '.join(PLANNERS)}")
+        check_workers(self.name, self.workers)
 
     def __call__(self) -> Planner:
-        return make(self.name, self.checkpoint, dataclasses.replace(NAV_MPPI, **dict(self.mppi_kw)))
+        return make(self.name, self.checkpoint, dataclasses.replace(NAV_MPPI, **dict(self.mppi_kw)), self.workers)

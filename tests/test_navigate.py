@@ -99,7 +99,31 @@ def test_realtime_mode_delays_commands_by_the_scaled_compute_time():
     assert lock["path_length_m"] > r["path_length_m"]
 
 
+def test_an_mppi_planner_with_two_workers_drives_as_with_one():
+    """The trial's planner shares each plan's rollouts over two host threads
+    (mppi.Planner): the same samples and costs to round-off, so on flat ground the same
+    controls to round-off and the same outcome; one worker is mppi.plan itself."""
+    one, two = planners.make("tal", mppi_config=SMALL), planners.make("tal", mppi_config=SMALL, workers=2)
+    assert one.planner.workers == 1 and two.planner.workers == 2
+    a = navigate.run_trial(one, FLAT, seed=0, cfg=FLAT_CFG, goal=GOAL)
+    b = navigate.run_trial(two, FLAT, seed=0, cfg=FLAT_CFG, goal=GOAL)
+    two.planner.close()
+    assert a["outcome"] == b["outcome"] == "success"
+    assert abs(a["time_s"] - b["time_s"]) <= 0.1 + 1e-9     # one tick at most
+    f = planners.PlannerFactory("tal", mppi_kw=(("samples", 32),), workers=2)
+    assert f == planners.PlannerFactory("tal", mppi_kw=(("samples", 32),), workers=2) and f != planners.PlannerFactory(
+        "tal", mppi_kw=(("samples", 32),))
+
+
 def test_bad_input():
+    with pytest.raises(ValueError, match="workers=2: rb is not an MPPI planner"):
+        planners.make("rb", workers=2)
+    with pytest.raises(ValueError, match="workers must be an integer >= 1, got 0"):
+        planners.PlannerFactory("tal", workers=0)
+    with pytest.raises(navigate.NavigationError, match="workers=2: ol is not an MPPI planner"):
+        navigate.run_trials("ol", 1, workers=2, show_progress=False)
+    with pytest.raises(navigate.NavigationError, match="401 MPPI samples do not split into workers=2"):
+        navigate.run_trials("tal", 1, mppi_kw={"samples": 401}, workers=2, show_progress=False)
     with pytest.raises(navigate.NavigationError, match="outside the terrain"):
         navigate.run_trial(Scripted([0, 0]), FLAT, 0, goal=(40.0, 0.0))
     with pytest.raises(navigate.NavigationError, match="unknown mode"):

@@ -34,6 +34,9 @@ def add_parsers(sub) -> None:
     nv.add_argument("--samples", type=c.number(int, 2, inclusive=True, high=1_000_000), default=400, help="MPPI samples (default: 400)")
     nv.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=20, help="MPPI steps (default: 20)")
     nv.add_argument("--jobs", type=c.jobs, default=None, help="processes (default: all cores)")
+    nv.add_argument("--workers", type=c.number(int, 1, inclusive=True, high=256), default=1,
+                    help="MPPI planners: host threads sharing each plan's rollouts (default: 1; with --jobs 1, "
+                         "2 on a 2-core machine plans faster, which realtime trials gain from)")
     c.add_ray(nv, "trials")
     nv.add_argument("--json", help="write the trials to this JSON file (checked before the trials run); finished "
                                    "trials are kept beside it as they come, so an interrupted run resumes")
@@ -57,6 +60,8 @@ def add_parsers(sub) -> None:
                     "replays it in any browser, offline, with a timeline (checked before the episode; with "
                     "--headless about 0.3 MiB a second driven)")
     de.add_argument("--overwrite", action="store_true", help="replace an existing --json or --record file")
+    de.add_argument("--workers", type=c.number(int, 1, inclusive=True, high=256), default=1,
+                    help="MPPI planners: host threads sharing each plan's rollouts (default: 1)")
 
     vw = sub.add_parser("view", help="serve a terrain, or replay a bag with TAL and WMVCT predictions")
     src = vw.add_mutually_exclusive_group(required=True)
@@ -106,7 +111,8 @@ def _navigate(args) -> int:
         r = navigate.run_trials(args.planner, args.trials, args.seed, cfg, terrain_path=args.terrain,
                                 checkpoint=args.checkpoint, mppi_kw={"samples": args.samples, "horizon": args.horizon},
                                 jobs=args.jobs, goal=args.goal, show_progress=not args.no_progress, ray=args.ray,
-                                journal=_journal(args.json) if args.json else None, record_dir=args.record)
+                                journal=_journal(args.json) if args.json else None, record_dir=args.record,
+                                workers=args.workers)
     except (navigate.NavigationError, checkpoint.CheckpointError, ValueError, ExecutorError) as e:
         return c.fail(str(e))
     print(f"{'seed':>6} {'outcome':<9}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}{'|pitch| mean/max':>18}"
@@ -146,13 +152,15 @@ def _demo(args) -> int:
     if args.planner not in planners.SHIPPED:
         return c.fail(f"unknown demo planner {args.planner!r}; choose from {', '.join(planners.SHIPPED)}")
     try:
+        planners.check_workers(args.planner, args.workers)
         if args.json:
             check_output_file(args.json, args.overwrite, "--json")
         if args.record:
             viewer.check_record_path(args.record, args.overwrite)
         rec = viewer.run_demo(port=args.port, seed=args.seed, planner=args.planner, course=args.course,
                               time_limit=args.time_limit, keep_open=args.keep_open, headless=args.headless,
-                              wait_client_s=args.wait_client or 0.0, record=args.record, overwrite=args.overwrite)
+                              wait_client_s=args.wait_client or 0.0, record=args.record, overwrite=args.overwrite,
+                              workers=args.workers)
     except (navigate.NavigationError, viewer.ViewerError, ValueError) as e:
         return c.fail(str(e))
     if args.json:

@@ -30,7 +30,8 @@ def _default_settings(planner: str, seed: int) -> dict[str, Any]:
 def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: str = "tricky",
              time_limit: float = 40.0, keep_open: bool = False, headless: bool = False,
              wait_client_s: float = 0.0, out=print, viewer: Viewer | None = None,
-             view_hz: float = 20.0, record: str | None = None, overwrite: bool = False) -> dict[str, Any]:
+             view_hz: float = 20.0, record: str | None = None, overwrite: bool = False,
+             workers: int = 1) -> dict[str, Any]:
     """One navigation episode with the view live: course ``seed``, ``planner`` (default
     TAL-MPPI with the shipped fast checkpoint). Prints the address, planning frequency
     and outcome; returns the trial record (plus ``view_hz``, ``clients_seen`` and, with
@@ -41,7 +42,8 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
     timeline slider scrubs through it). The scene is redrawn at most ``view_hz`` times per
     second of wall time. ``record``: write the episode as one self-contained HTML file
     (checked before the episode starts; an existing one needs ``overwrite``); with
-    ``headless`` too, the view is served on a free port nobody has to open.
+    ``headless`` too, the view is served on a free port nobody has to open. ``workers``:
+    host threads per plan of an MPPI planner (:class:`taljax.mppi.Planner`).
     """
     if record is not None:
         record = check_record_path(record, overwrite)
@@ -54,7 +56,7 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
         viewer.gui["planner"].value = planner
         viewer.gui["seed"].value = seed
     try:
-        rec, name, settings = _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out)
+        rec, name, settings = _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out, workers)
         out(f"demo: {name} on {course} layout {settings['seed']}: {rec['outcome']} after {rec['time_s']:.1f} s, "
             f"path {rec['path_length_m']:.2f} m, planning {rec['planning_hz']:.1f} Hz "
             f"(median {rec['compute_ms_median']:.1f} ms per plan)")
@@ -66,7 +68,7 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
     return rec
 
 
-def _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out):
+def _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out, workers=1):
     """Episodes until one is not restarted from the GUI; returns its record, planner name
     and settings."""
     import dataclasses
@@ -82,7 +84,7 @@ def _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out):
             out("viewer: the reference preset is not shipped; using fast")
         cfg = dataclasses.replace(planners.NAV_MPPI, samples=settings["samples"], temperature=settings["temperature"],
                                   noise_sigma=settings["noise_sigma"])
-        pl = planners.make(name, mppi_config=cfg)
+        pl = planners.make(name, mppi_config=cfg, workers=workers if planners.REGISTRY[name].mppi else 1)
         ter = T.course(settings["seed"], course)
         start, goal = navigate.start_and_goal(ter)
         ep = None
