@@ -221,6 +221,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--reference", help="TAL reference checkpoint for the realtime sweep (not shipped)")
     ap.add_argument("--scales", default="1,3,10", help="realtime compute scales (comma-separated)")
     ap.add_argument("--sweep-trials", type=int, default=5)
+    ap.add_argument("--sweep-workers", type=int, default=1,
+                    help="host threads per plan of the sweep's MPPI planners (taljax.mppi.Planner; default: 1)")
     ap.add_argument("--planners", help="comma-separated subset for Table 1 and the harder set")
     ap.add_argument("--no-sweep", action="store_true")
     ap.add_argument("--floors", default="", help="MPPI throttle floors to compare on validation layouts, "
@@ -238,8 +240,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def _check(args) -> tuple[list[float], list[float]] | str:
     """The realtime scales and throttle floors the arguments ask for, or what is wrong with them."""
-    if min(args.trials, args.hard_trials, args.sweep_trials, args.val_trials) < 1:
-        return "--trials, --hard-trials, --sweep-trials and --val-trials must be >= 1"
+    if min(args.trials, args.hard_trials, args.sweep_trials, args.val_trials, args.sweep_workers) < 1:
+        return "--trials, --hard-trials, --sweep-trials, --val-trials and --sweep-workers must be >= 1"
     if min(args.seed, args.hard_seed, args.val_seed) < 0:    # layout seeds seed numpy generators
         return "--seed, --hard-seed and --val-seed must be >= 0"
     try:
@@ -280,7 +282,8 @@ def main(argv=None) -> int:
     res = {"command": _command(argv),
            "machine": f"{os.cpu_count()} CPU cores", "trials": args.trials, "seed": args.seed,
            "hard_trials": args.hard_trials, "hard_seed": args.hard_seed, "hard_paired": {},
-           "sweep_trials": args.sweep_trials, "table1": {}, "hard": {}, "realtime": {}, "floors": {},
+           "sweep_trials": args.sweep_trials, "sweep_workers": args.sweep_workers,
+           "table1": {}, "hard": {}, "realtime": {}, "floors": {},
            "val_seed": args.val_seed, "val_trials": args.val_trials, "nav_floor": planners.NAV_MPPI.u_min[0]}
     full: dict = {"table1": {}, "hard": {}}
     try:
@@ -316,7 +319,8 @@ def main(argv=None) -> int:
                     # (TAL fast at x10: 4.0 Hz and 1/5 with two at once, 7.8 Hz and 5/5 alone).
                     r = N.run_trials(name, args.sweep_trials, args.seed, N.TrialConfig(mode="realtime", compute_scale=sc),
                                      checkpoint=args.reference if name == "tal_reference" else None,
-                                     jobs=args.jobs if args.ray else 1, ray=args.ray, journal=journal)
+                                     jobs=args.jobs if args.ray else 1, ray=args.ray, journal=journal,
+                                     workers=args.sweep_workers if planners.REGISTRY[name].mppi else 1)
                     res["realtime"][name][f"{sc:g}"] = _strip(r)
                     print(f"realtime {name} x{sc:g}: {r['successes']}/{r['n_trials']}, {r['planning_hz_median']:.2f} Hz",
                           flush=True)

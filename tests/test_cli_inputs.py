@@ -33,6 +33,7 @@ def _err(capsys):
     (["navigate", "--planner", "tal", "--workers", "0"], "--workers: must be in [1, 256]"),
     (["navigate", "--planner", "rb", "--workers", "2"], "workers=2: rb is not an MPPI planner"),
     (["demo", "--headless", "--planner", "rb", "--workers", "2"], "workers=2: rb is not an MPPI planner"),
+    (["ros1", "drive", "--workers", "0"], "--workers: must be in [1, 256]"),
     (["simulate", "--minutes", "1e9"], "--minutes: must be in (0, 6000.0]"),
     (["simulate", "--seed", "-1"], "--seed: must be in [0, 4294967295]"),
     (["dataset", "build", "x", "--out", "y", "--rate", "1e6"], "--rate: must be in (0, 1000.0]"),

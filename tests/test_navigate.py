@@ -271,6 +271,7 @@ def test_navigation_experiment_rejects_bad_input(tmp_path, capsys):
     for argv, reason in ((["--scales", "1,fast"], "bad --scales"), (["--floors", "0.2,low"], "bad --floors"),
                          (["--floors", "1.5"], "must lie in [-1, 1)"), (["--val-trials", "0"], "must be >= 1"),
                          (["--hard-trials", "0"], "must be >= 1"), (["--hard-seed", "-5"], "must be >= 0"),
+                         (["--sweep-workers", "0"], "--sweep-workers must be >= 1"),
                          (["--floors", "0.3", "--val-seed", "995"], "validation seeds overlap the test seeds"),
                          (["--floors", "0.3", "--val-seed", "1030"], "validation seeds overlap the test seeds")):
         assert mod.main(argv + ["--out", out]) == 2, argv

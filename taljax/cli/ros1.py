@@ -40,6 +40,8 @@ def add_parsers(sub) -> None:
                    help="MPPI samples (default: 400)")
     d.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=20,
                    help="MPPI steps (default: 20)")
+    d.add_argument("--workers", type=c.number(int, 1, inclusive=True, high=256), default=1,
+                   help="host threads sharing each MPPI plan's rollouts (default: 1; 2 plans faster on 2 cores)")
     d.add_argument("--goal-tolerance", type=c.positive, default=0.3, help="stop within this of the goal, m (default: 0.3)")
     d.add_argument("--layer", default="elevation", help="grid map layer to plan on (default: elevation)")
     d.add_argument("--odom-timeout", type=c.positive, default=0.5, help="odometry older than this is stale, s (default: 0.5)")
@@ -101,7 +103,7 @@ def _drive(args) -> int:
     from taljax.ros1._node import RosError
 
     cfg = drive.DriveConfig(planner=args.planner, checkpoint=args.checkpoint, samples=args.samples,
-                            horizon=args.horizon, rate_hz=args.rate, topics=args.topics,
+                            horizon=args.horizon, workers=args.workers, rate_hz=args.rate, topics=args.topics,
                             odometry_topic=args.odom_topic, map_topic=args.map_topic, command_topic=args.cmd_topic,
                             goal_topic=args.goal_topic, goal=tuple(args.goal) if args.goal else None,
                             goal_tolerance=args.goal_tolerance, layer=args.layer, seed=args.seed,

@@ -52,6 +52,7 @@ class DriveConfig:
     checkpoint: str | None = None
     samples: int = 400
     horizon: int = 20
+    workers: int = 1                        # host threads per MPPI plan (taljax.mppi.Planner)
     rate_hz: float | None = None            # None: ~rate, else 10 Hz
     topics: str = "real"
     odometry_topic: str | None = None
@@ -69,6 +70,8 @@ class DriveConfig:
     def validate(self) -> None:
         if self.topics not in TOPIC_SETS:
             raise ValueError(f"unknown topic set {self.topics!r}; choose from {', '.join(TOPIC_SETS)}")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
         if self.rate_hz is not None and not 0 < self.rate_hz <= 1000:
             raise ValueError(f"rate must be in (0, 1000] Hz, got {self.rate_hz}")
         if self.goal is not None and not all(math.isfinite(v) for v in self.goal):
@@ -110,7 +113,7 @@ def build_planner(cfg: DriveConfig):
     from taljax.terrain import ElevationMap
 
     p = planners.make(cfg.planner, cfg.checkpoint,
-                      dataclasses.replace(planners.NAV_MPPI, samples=cfg.samples, horizon=cfg.horizon))
+                      dataclasses.replace(planners.NAV_MPPI, samples=cfg.samples, horizon=cfg.horizon), cfg.workers)
     mc = getattr(getattr(p, "model", None), "config", None)
     cells = getattr(mc, "map_cells", MapConfig().cells)
     res = getattr(mc, "map_length", MapConfig().length) / cells
