@@ -578,9 +578,10 @@ class Planner:
       ``W = 2`` (same process, rotating blocks: ``benchmarks/planning_frequency.py``'s
       ``workers`` rows). Everything agrees with :func:`plan` to float32 round-off (the
       draw's normal transform and a block's products compile into other programs and may
-      round or sum in another order, ``tests/test_mppi.py``). Costs ``2 + W`` dispatches a plan where :func:`plan` costs
-      one; for ``iterations > 1``, ``W + 1`` more per extra iteration. More workers than
-      cores are slower (``W = 4`` on 2 cores: 1.2x :func:`plan`'s time).
+      round or sum in another order, ``tests/test_mppi.py``). Costs ``2 + W`` dispatches
+      a plan where :func:`plan` costs one; for ``iterations > 1``, ``W + 1`` more per
+      extra iteration. More workers than cores are slower (``W = 4`` on 2 cores: 1.2x
+      :func:`plan`'s time).
 
     Host-side: call it with concrete arrays (inside ``jit`` or ``vmap`` use :func:`plan`).
     :meth:`close` (or ``with``) stops the threads.
@@ -622,7 +623,7 @@ class Planner:
         return _last(c, m, v, ctx, obs, nominal, vs, xs, costs, key)
 
     def close(self) -> None:
-        """Stop the worker threads (idempotent); the planner cannot plan after it."""
+        """Stop the worker threads (idempotent); with ``workers > 1`` it cannot plan after it."""
         if self._pool is not None:
             self._pool.shutdown()
 
