@@ -559,6 +559,13 @@ def _last(config: MPPIConfig, model, variables, ctx, obs: Observation, nominal, 
     return _finish(config, model, variables, ctx, obs, new, key, jnp.concatenate(xs), v, costs, w, n_finite)
 
 
+def check_workers(workers) -> None:
+    """Raise ``ValueError`` unless ``workers`` (a :class:`Planner`'s host threads) is an
+    integer >= 1."""
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+
+
 class Planner:
     """:func:`plan` for one ``config``, ``model`` and ``variables``: the variables moved to
     the device once, and with ``workers > 1`` the samples' rollouts spread over that many
@@ -589,8 +596,7 @@ class Planner:
 
     def __init__(self, config: MPPIConfig, model, variables: Any, *, workers: int = 1):
         _validated(config)
-        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        check_workers(workers)
         if config.samples % workers:
             raise ValueError(f"MPPIConfig.samples ({config.samples}) must split into workers={workers} equal "
                              f"blocks")

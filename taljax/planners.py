@@ -360,8 +360,7 @@ def make(name: str, checkpoint: str | None = None, mppi_config: mppi.MPPIConfig 
 def check_workers(name: str, workers) -> None:
     """Raise ``ValueError`` unless ``workers`` is an integer >= 1, and 1 for a planner
     that is not MPPI (it has no rollouts to share)."""
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    mppi.check_workers(workers)
     spec = REGISTRY.get(name)
     if workers > 1 and spec is not None and not spec.mppi:
         raise ValueError(f"workers={workers}: {name} is not an MPPI planner (workers share an MPPI plan's rollouts)")
