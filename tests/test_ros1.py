@@ -79,6 +79,15 @@ def test_check_names_every_bad_input_and_passes_good_data():
         assert (got is None) if want is None else got.startswith(want), (want, got)
 
 
+def test_drive_config_refuses_bad_workers_before_building_a_planner():
+    from taljax.ros1 import drive
+
+    drive.DriveConfig(workers=2).validate()
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+            drive.DriveConfig(workers=bad).validate()
+
+
 def test_reasons_log_a_new_reason_at_once_the_same_one_per_period_and_the_recovery_once():
     r = state.Reasons(period=2.0)
     stale = "odometry on /odom is stale ({:.1f} s old, limit 0.5 s)"
