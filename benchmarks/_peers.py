@@ -132,6 +132,10 @@ class Prefolded:
     def config(self):
         return self.inner.config
 
+    @property
+    def compiler_options(self):
+        return getattr(self.inner, "compiler_options", ())
+
     def embed_map(self, variables, heights, center):
         return variables["ctx"]
 

@@ -29,7 +29,9 @@ Pieces (400 samples x 20 steps unless ``--samples`` / ``--horizon``, default cos
   control branches, the two heads, the pose update (SE(2) increment: sin / cos), and the
   default running cost.
 
-Each is the median of repeated calls after compilation, with ``block_until_ready``;
+Each piece compiles with the planner's XLA options for the model
+(:func:`taljax.mppi.compiler_options`), as the plan does; each is the median of repeated
+calls after compilation, with ``block_until_ready``;
 FLOPs from XLA's cost analysis where it counts them (loop-free pieces).
 
     python benchmarks/plan_profile.py [--samples K] [--horizon H] [--ops N] [--json FILE]
@@ -39,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import glob
 import gzip
 import json
@@ -78,18 +81,18 @@ def timeit(f, *args, repeats: int = 50, budget_s: float = 3.0) -> float:
     return statistics.median(ts)
 
 
-def flops_of(f, *args) -> float:
-    ca = jax.jit(f).lower(*args).compile().cost_analysis()
+def flops_of(f, *args, jit=jax.jit) -> float:
+    ca = jit(f).lower(*args).compile().cost_analysis()
     if isinstance(ca, (list, tuple)):
         ca = ca[0]
     return float(ca.get("flops", float("nan"))) if ca else float("nan")
 
 
-def carried(layer, x0, h):
+def carried(layer, x0, h, jit=jax.jit):
     """``h`` steps of ``x <- layer(x)``: the input carried, so nothing is hoisted."""
     def run(x):
         return jax.lax.scan(lambda c, _: (layer(c), None), x, None, length=h)[0]
-    return jax.jit(run)
+    return jit(run)
 
 
 _INSTR = re.compile(r'^\s*(?:ROOT )?%([\w.\-]+) = ')
@@ -161,17 +164,20 @@ def main(argv=None) -> int:
     row("dispatch", timeit(nothing, v, state, obs), note="a jitted no-op on the same arguments")
     row("host checks", timeit(lambda: mppi._check_inputs(cfg, model, state, obs)))
 
-    embed = jax.jit(model.embed_map)
-    row("embed_map", timeit(embed, v, obs.heights, obs.center), flops_of(model.embed_map, v, obs.heights, obs.center))
-    cnn = jax.jit(lambda v, hm: model.map_embedding(v, hm[None])[0])
+    # Every piece compiled as the planner compiles its programs (the model's XLA options).
+    jit = functools.partial(jax.jit, compiler_options=mppi.compiler_options(model))
+    embed = jit(model.embed_map)
+    row("embed_map", timeit(embed, v, obs.heights, obs.center),
+        flops_of(model.embed_map, v, obs.heights, obs.center, jit=jit))
+    cnn = jit(lambda v, hm: model.map_embedding(v, hm[None])[0])
     row("  map CNN", timeit(cnn, v, obs.heights), flops_of(lambda v, hm: model.map_embedding(v, hm[None])[0],
-                                                             v, obs.heights))
+                                                             v, obs.heights, jit=jit))
     z_m = cnn(v, obs.heights)[0]
-    fold = jax.jit(model.fold)
-    row("  fold", timeit(fold, v, z_m), flops_of(model.fold, v, z_m))
+    fold = jit(model.fold)
+    row("  fold", timeit(fold, v, z_m), flops_of(model.fold, v, z_m, jit=jit))
 
     key = jax.random.PRNGKey(1)
-    noise = jax.jit(lambda key: jax.random.normal(key, (k, h, 2)))
+    noise = jit(lambda key: jax.random.normal(key, (k, h, 2)))
     row("noise", timeit(noise, key))
 
     ctx = embed(v, obs.heights, obs.center)
@@ -183,12 +189,12 @@ def main(argv=None) -> int:
             return jax.lax.scan(lambda x, u: (model.step(v, ctx, x, u),) * 2, obs.state, seq)[1]
         return jax.vmap(one)(controls)
 
-    row("rollout (vmap of step)", timeit(jax.jit(rollout), v, ctx, controls))
-    batched = jax.jit(lambda v, ctx, controls: base.batched_rollout(model, v, ctx, obs.state, controls))
+    row("rollout (vmap of step)", timeit(jit(rollout), v, ctx, controls))
+    batched = jit(lambda v, ctx, controls: base.batched_rollout(model, v, ctx, obs.state, controls))
     row("rollout (batched step)", timeit(batched, v, ctx, controls))
-    rc = jax.jit(lambda v, ctx, controls: mppi._rollout_costs(cfg, model, v, ctx, obs, controls, d0))
+    rc = jit(lambda v, ctx, controls: mppi._rollout_costs(cfg, model, v, ctx, obs, controls, d0))
     row("rollout + cost", timeit(rc, v, ctx, controls))
-    chosen = jax.jit(lambda v, ctx, seq: base.batched_rollout(model, v, ctx, obs.state, seq[None]))
+    chosen = jit(lambda v, ctx, seq: base.batched_rollout(model, v, ctx, obs.state, seq[None]))
     row("chosen (1 sample)", timeit(chosen, v, ctx, controls[0]))
 
     # mppi.Planner with two workers: its programs, and two blocks of K / 2 at once.
@@ -219,16 +225,16 @@ def main(argv=None) -> int:
 
     def att_hidden(q):
         return model._apply(v, "e_ta_hidden", q)[:, :4]
-    row("  attention 4->64 LN sigmoid", timeit(carried(att_hidden, q4, h), q4) / h, note="per step")
+    row("  attention 4->64 LN sigmoid", timeit(carried(att_hidden, q4, h, jit), q4) / h, note="per step")
 
     def folded(x):    # as the planner's step runs it: samples last, [F, K] -> [128, K]
         return (jax.lax.dot_general(ctx["M"], x, (((0,), (0,)), ((), ()))) + ctx["c"][:, None])[:64]
-    row("  folded 64->128", timeit(carried(folded, x64.T, h), x64.T) / h, 2 * k * 64 * 128, note="per step")
+    row("  folded 64->128", timeit(carried(folded, x64.T, h, jit), x64.T) / h, 2 * k * 64 * 128, note="per step")
 
     def branch(x):
         z = model._apply(v, "map_branch", x)
         return jnp.concatenate([z, z, z, z, z, z, z, z], axis=1)
-    row("  map branch 128->16", timeit(carried(branch, x128, h), x128) / h, note="per step")
+    row("  map branch 128->16", timeit(carried(branch, x128, h, jit), x128) / h, note="per step")
     s6 = jnp.asarray(rng.normal(size=(k, 6)), jnp.float32)
     u2 = jnp.asarray(rng.normal(size=(k, 2)), jnp.float32)
     z16 = jnp.asarray(rng.normal(size=(k, 16)), jnp.float32)
@@ -236,19 +242,19 @@ def main(argv=None) -> int:
     def heads(z):
         out = model._apply(v, "heads", z, s6, u2)
         return jnp.concatenate([out, out, out[:, :4]], axis=1)
-    row("  state, control branches + heads", timeit(carried(heads, z16, h), z16) / h, note="per step")
+    row("  state, control branches + heads", timeit(carried(heads, z16, h, jit), z16) / h, note="per step")
     x12 = jnp.tile(obs.state, (k, 1))
     dn = jnp.asarray(rng.normal(0, 0.1, size=(k, 6)), jnp.float32)
 
     def update(x):
         return jax.vmap(lambda xi, di: tal.advance(xi[:6], tal.to_increment(v, di, xi[:6], xi[6:])))(x, dn)
-    row("  pose update (SE(2), sin/cos)", timeit(carried(update, x12, h), x12) / h, note="per step")
+    row("  pose update (SE(2), sin/cos)", timeit(carried(update, x12, h, jit), x12) / h, note="per step")
     u0 = jnp.zeros((k, 2))
 
     def cost(x):
         cs = jax.vmap(lambda xi, ui: mppi.default_running_cost(cfg, xi, ui, obs, d0))(x, u0)
         return x + 1e-9 * cs[:, None]
-    row("  running cost", timeit(carried(cost, x12, h), x12) / h, note="per step")
+    row("  running cost", timeit(carried(cost, x12, h, jit), x12) / h, note="per step")
 
     ops = []
     if args.ops:

@@ -17,7 +17,8 @@ checkpoint (the cost of a plan does not depend on the values); its scaling rows 
     python benchmarks/planning_frequency.py [--quick] [--json FILE] [--reference CKPT] [--no-peers]
         [--jax-mppi-src CHECKOUT/src]
 
-Also: :func:`taljax.mppi.plan_batch` for 1 to 64 observations at once, TAL fast's plan by
+Also: :func:`taljax.mppi.plan_batch` and :meth:`taljax.mppi.Planner.batch` (2 workers) for
+1 to 64 observations at once (:func:`batched`), TAL fast's plan by
 :class:`taljax.mppi.Planner` with 1 and 2 workers (:func:`workers`), after the machine sat
 idle between plans (:func:`idle_gaps`), and against jax_mppi and pytorch_mppi driving the
 same network (``benchmarks/_peers.py``; each where installed), in rotating blocks and
@@ -31,6 +32,7 @@ Prints a table; writes one JSON row per measurement
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import statistics
@@ -79,9 +81,14 @@ def _flops(compiled) -> float:
     return float(ca.get("flops", float("nan"))) if ca else float("nan")
 
 
+def _jit(model):
+    """``jax.jit`` with the planner's XLA options for ``model`` (:func:`taljax.mppi.compiler_options`)."""
+    return functools.partial(jax.jit, compiler_options=mppi.compiler_options(model))
+
+
 def embed_flops(model, variables, obs) -> float:
     """FLOPs of one ``embed_map`` (map encoder and, for TAL fast, the fold), by XLA's count."""
-    return _flops(jax.jit(model.embed_map).lower(variables, obs.heights, obs.center).compile())
+    return _flops(_jit(model)(model.embed_map).lower(variables, obs.heights, obs.center).compile())
 
 
 def plan_flops(model, variables, cfg: mppi.MPPIConfig, obs, embed: float) -> float:
@@ -132,7 +139,7 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
     med = statistics.median(ts)
     e_flops = embed_flops(model, variables, obs)
     flops = plan_flops(model, variables, cfg, obs, e_flops)
-    embed = jax.jit(model.embed_map)
+    embed = _jit(model)(model.embed_map)      # as the plan compiles it
     # 200 calls (0.3 s for TAL fast) after 5: 30 after 1 read up to a third slower in the
     # first row of a model, right after another model's rows.
     embed_s = _median_time(lambda: embed(variables, obs.heights, obs.center), repeats=200, warmup=5)
@@ -164,28 +171,37 @@ def _percentiles(ts) -> dict:
 
 
 def batched(model, variables, sizes=(1, 4, 16, 64), rng=None, budget_s: float = 6.0) -> list[dict]:
-    """Plans per second of :func:`taljax.mppi.plan_batch` for ``N`` observations at once."""
+    """Plans per second for ``N`` observations at once: :func:`taljax.mppi.plan_batch` (one
+    program, the plans one after the other inside it) and :meth:`taljax.mppi.Planner.batch`
+    with 2 workers (plan's program for each, two host threads), alternating call by call."""
     cfg = mppi.MPPIConfig()
     rng = rng or np.random.default_rng(0)
     rows = []
-    for n in sizes:
-        obs = [_obs(rng) for _ in range(n)]
-        obs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *obs)
-        states = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[mppi.init_state(cfg, k) for k in
-                                                                    jax.random.split(jax.random.PRNGKey(0), n)])
-        t = time.perf_counter()
-        jax.block_until_ready(mppi.plan_batch(cfg, model, variables, states, obs))
-        compile_s = time.perf_counter() - t
-        ts, t_end = [], time.perf_counter() + budget_s
-        while len(ts) < 5 or (time.perf_counter() < t_end and len(ts) < 50):
-            t = time.perf_counter()
-            jax.block_until_ready(mppi.plan_batch(cfg, model, variables, states, obs))
-            ts.append(time.perf_counter() - t)
-        r = {"batch": n, **_percentiles(ts), "compile_s": compile_s}
-        r["plans_per_s"] = n / (r["ms"] / 1e3)
-        rows.append(r)
-        print(f"plan_batch N={n:<4}{r['ms']:>9.2f} ms{r['plans_per_s']:>10.1f} plans/s (compile {compile_s:.1f} s)",
-              flush=True)
+    with mppi.Planner(cfg, model, variables, workers=2) as two:
+        for n in sizes:
+            obs = [_obs(rng) for _ in range(n)]
+            obs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *obs)
+            states = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[mppi.init_state(cfg, k) for k in
+                                                                        jax.random.split(jax.random.PRNGKey(0), n)])
+            calls = {"plan_batch": lambda: mppi.plan_batch(cfg, model, variables, states, obs),
+                     "Planner.batch, 2 workers": lambda: two.batch(states, obs)}
+            compile_s = {}
+            for how, f in calls.items():
+                t = time.perf_counter()
+                jax.block_until_ready(f())
+                compile_s[how] = time.perf_counter() - t
+            ts, t_end = {how: [] for how in calls}, time.perf_counter() + budget_s
+            while len(ts["plan_batch"]) < 5 or (time.perf_counter() < t_end and len(ts["plan_batch"]) < 50):
+                for how, f in calls.items():
+                    t = time.perf_counter()
+                    jax.block_until_ready(f())
+                    ts[how].append(time.perf_counter() - t)
+            for how in calls:
+                r = {"batch": n, "how": how, **_percentiles(ts[how]), "compile_s": compile_s[how]}
+                r["plans_per_s"] = n / (r["ms"] / 1e3)
+                rows.append(r)
+                print(f"{how:<25} N={n:<4}{r['ms']:>9.2f} ms{r['plans_per_s']:>10.1f} plans/s "
+                      f"(first call {compile_s[how]:.1f} s)", flush=True)
     return rows
 
 

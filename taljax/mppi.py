@@ -67,6 +67,9 @@ larger of the model's |roll|, |pitch| and the ground's under the wheels (:func:`
 terminal ``terminal_weight * (d_H / d0)^2``. User costs replace these:
 ``running_cost(config, x_next [12], u [2], obs) -> []`` and ``terminal_cost(config, x_H, obs)``.
 
+The programs compile with the model's own XLA options where it has them
+(:func:`compiler_options`: TAL ``fast`` without XLA:CPU's YNNPACK library fusions).
+
 If several devices are visible, the samples are sharded across them (``K`` must divide).
 :class:`Planner` holds one config, model and variables and, with ``workers > 1``, runs the
 rollouts of blocks of the samples from that many host threads at once (several cores).
@@ -77,6 +80,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
+import warnings
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -84,10 +88,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from taljax.interfaces import PITCH, POSE, ROLL, XY, YAW
+from taljax.costs import (_fill_if_unknown, belly_rise, default_running_cost,  # noqa: F401 (re-exported)
+                          default_terminal_cost, fill_unknown, map_tilt, obstacle_rise)
+from taljax.interfaces import POSE
 from taljax.models.base import (batch_states, batched_rollout, initial_state, rollout_inputs, samples_axis,
                                 samples_first, step_batch)
-from taljax.patches import map_height
 from taljax.robot import VehicleParams
 
 
@@ -202,109 +207,6 @@ def observation(heights, center, pose, goal, prev_delta=None) -> Observation:
                        initial_state(pose, prev_delta), jnp.asarray(goal, jnp.float32))
 
 
-def fill_unknown(heights: jax.Array) -> jax.Array:
-    """``heights [n, m]`` (m) with each unknown (non-finite) cell set to the height of the
-    nearest known cell: exact Euclidean distance in cell units, ties to the smallest
-    (row, col) in row-major order. Known cells come back bitwise unchanged; a map with no
-    known cell comes back all unknown. Pure and jittable.
-
-    Exact in ``[n, n, m]`` work (262 k for 64 x 64), not the brute force's ``[n m, n m]``:
-    the nearest known cell to ``(i, j)`` within row ``i'`` is the nearest known column left
-    or right of ``j`` there, so per row a cumulative max / min of column indices finds it,
-    and a minimum over the ``n`` rows finishes."""
-    h = jnp.asarray(heights)
-    n, m = h.shape
-    known = jnp.isfinite(h)
-    col = jnp.arange(m, dtype=jnp.int32)
-    left = jax.lax.cummax(jnp.where(known, col, -1), axis=1)                  # -1: none at or left
-    right = jax.lax.cummin(jnp.where(known, col, m), axis=1, reverse=True)    # m: none at or right
-    # Farther than any cell on the map, so that a row without a known cell never wins; small
-    # enough that its square stays far inside int32.
-    far = n + m
-    d_left = jnp.where(left >= 0, col - left, far)
-    d_right = jnp.where(right < m, right - col, far)
-    # Equidistant left and right: the left, the smaller column of the tie-break.
-    near_col = jnp.where(d_left <= d_right, left, right)                      # [n (i'), m (j)]
-    row = jnp.arange(n, dtype=jnp.int32)
-    d2 = (jnp.square(row[:, None, None] - row[None, :, None])
-          + jnp.square(jnp.minimum(d_left, d_right))[None])                   # [i, i', j]
-    src_row = jnp.argmin(d2, axis=1)                                          # first minimum: smallest row
-    src_col = jnp.clip(jnp.take_along_axis(near_col, src_row, axis=0), 0, m - 1)
-    return jnp.where(known, h, h[src_row, src_col])
-
-
-def _fill_if_unknown(heights):
-    # A fully known map (every map navigation passes in) costs one reduction: off a vmap,
-    # cond runs one branch.
-    return jax.lax.cond(jnp.any(~jnp.isfinite(heights)), fill_unknown, lambda h: h, heights)
-
-
-def obstacle_rise(config: MPPIConfig, x, obs: Observation):
-    """Map rise (m) from under the pose ``x`` to ``obstacle_ahead`` in front of it (the
-    highest of three points across the bumper): a wall the wheels cannot climb."""
-    res = config.map_length / obs.heights.shape[0]
-    c, s = jnp.cos(x[YAW]), jnp.sin(x[YAW])
-    lat = jnp.array([-0.1, 0.0, 0.1])
-    pts = x[XY] + config.obstacle_ahead * jnp.stack([c, s]) + lat[:, None] * jnp.stack([-s, c]) - obs.center
-    under = map_height(obs.heights, res, x[XY] - obs.center)
-    return jnp.max(map_height(obs.heights, res, pts)) - under
-
-
-def _wheel_contacts(config: MPPIConfig, x, obs: Observation):
-    """Map-frame x, y ``[4, 2]`` of the wheel contacts at pose ``x``: front-left,
-    front-right, rear-left, rear-right."""
-    c, s = jnp.cos(x[YAW]), jnp.sin(x[YAW])
-    fwd, left = jnp.stack([c, s]), jnp.stack([-s, c])
-    a = jnp.array([1.0, 1.0, -1.0, -1.0]) * config.wheelbase / 2
-    b = jnp.array([1.0, -1.0, 1.0, -1.0]) * config.track / 2
-    return x[XY] + a[:, None] * fwd + b[:, None] * left - obs.center
-
-
-def belly_rise(config: MPPIConfig, x, obs: Observation):
-    """Height (m) of the terrain under the chassis middle (the highest of three points
-    along it) above the mean ground under the four wheels at pose ``x``: above the skid
-    plate's clearance the robot sits on a rock, its wheels unloaded (high-centred)."""
-    res = config.map_length / obs.heights.shape[0]
-    fwd = jnp.stack([jnp.cos(x[YAW]), jnp.sin(x[YAW])])
-    belly = x[XY] + jnp.array([-0.08, 0.0, 0.08])[:, None] * fwd - obs.center
-    wheels = map_height(obs.heights, res, _wheel_contacts(config, x, obs))
-    return jnp.max(map_height(obs.heights, res, belly)) - jnp.mean(wheels)
-
-
-def map_tilt(config: MPPIConfig, x, obs: Observation):
-    """|roll|, |pitch| (rad) ``[2]`` of the ground under the four wheel contacts at pose
-    ``x`` (the left-right and front-rear height differences over track and wheelbase):
-    the attitude the terrain alone imposes there, whatever the model predicts."""
-    res = config.map_length / obs.heights.shape[0]
-    h = map_height(obs.heights, res, _wheel_contacts(config, x, obs))
-    side = (h[0] + h[2] - h[1] - h[3]) / 2
-    along = (h[0] + h[1] - h[2] - h[3]) / 2
-    return jnp.abs(jnp.arctan(jnp.stack([side / config.track, along / config.wheelbase])))
-
-
-def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):
-    d = jnp.linalg.norm(x[:2] - obs.goal)
-    roll, pitch = jnp.abs(x[ROLL]), jnp.abs(x[PITCH])
-    if config.map_tilt:
-        ground = map_tilt(config, x, obs)
-        roll, pitch = jnp.maximum(roll, ground[0]), jnp.maximum(pitch, ground[1])
-    half = config.map_length / 2 - config.map_margin
-    rel = jnp.abs(x[:2] - obs.center)
-    outside = jnp.any(rel > half)
-    blocked = obstacle_rise(config, x, obs) > config.obstacle_rise
-    cost = (config.goal_weight * jnp.square(d / d0)
-            + config.roll_weight * jnp.where(roll > config.tilt_threshold, roll, 0.0)
-            + config.pitch_weight * jnp.where(pitch > config.tilt_threshold, pitch, 0.0)
-            + config.map_weight * outside + config.obstacle_weight * blocked)
-    if config.belly_weight:   # seven map look-ups a sample and step: none when the term is off
-        cost = cost + config.belly_weight * (belly_rise(config, x, obs) > config.belly_clearance)
-    return cost
-
-
-def default_terminal_cost(config: MPPIConfig, x, obs: Observation, d0):
-    return config.terminal_weight * jnp.square(jnp.linalg.norm(x[:2] - obs.goal) / d0)
-
-
 def _shard_samples(x, axis: int = 0):
     """Shard the sample axis ``axis`` over all visible devices (a no-op on one)."""
     devs = jax.devices()
@@ -354,6 +256,57 @@ def _scan_costs(config, model, aux, inputs, obs, controls, d0):
     x_last, (poses, cs) = jax.lax.scan(f, x0, (inputs, jnp.swapaxes(controls, 0, 1)), unroll=config.unroll)
     costs = jnp.sum(cs, axis=0) + jax.vmap(lambda x: term(config, x, obs), in_axes=axis)(x_last)
     return samples_first(model, poses), costs
+
+
+@functools.lru_cache(maxsize=64)
+def compiler_options(model) -> dict | None:
+    """The XLA compiler options the planner's programs for ``model`` compile with: the
+    model's own ``compiler_options`` attribute (``(name, value)`` pairs; none if it has
+    none), on the CPU backend only (they tune XLA:CPU), and only if this jaxlib knows them
+    (else a warning, and the defaults). ``None``: XLA's defaults."""
+    opts = tuple(getattr(model, "compiler_options", ()) or ())
+    if not opts or jax.default_backend() != "cpu":
+        return None
+    try:
+        jax.jit(lambda x: x + 1).lower(jnp.zeros((), jnp.float32)).compile(compiler_options=dict(opts))
+    except jax.errors.JaxRuntimeError as e:
+        warnings.warn(f"{type(model).__name__}.compiler_options {dict(opts)} refused by this jaxlib ({e}); "
+                      f"planning with XLA's defaults", RuntimeWarning, stacklevel=2)
+        return None
+    return dict(opts)
+
+
+class _Program:
+    """A stage of the planner (``config`` and ``model`` its first two arguments, static),
+    jitted once per distinct :func:`compiler_options`: ``jax.jit`` takes compiler options
+    per function, not per static argument. Call it (or :meth:`lower` it) as the jitted
+    function itself."""
+
+    def __init__(self, fun, static_argnames: tuple[str, ...]):
+        self._fun, self._static, self._jits = fun, static_argnames, {}
+        functools.update_wrapper(self, fun)
+
+    def _jit(self, model):
+        opts = compiler_options(model)
+        key = tuple(sorted(opts.items())) if opts else ()
+        j = self._jits.get(key)
+        if j is None:
+            j = self._jits.setdefault(key, jax.jit(self._fun, static_argnames=self._static, compiler_options=opts))
+        return j
+
+    def __call__(self, config, model, *args, **kwargs):
+        return self._jit(model)(config, model, *args, **kwargs)
+
+    def lower(self, config, model, *args, **kwargs):
+        return self._jit(model).lower(config, model, *args, **kwargs)
+
+    def _cache_size(self) -> int:
+        """Compiled programs held, over all options (``jax.jit``'s count: recompile checks)."""
+        return sum(j._cache_size() for j in list(self._jits.values()))
+
+
+def _program(static_argnames: tuple[str, ...]):
+    return lambda fun: _Program(fun, static_argnames)
 
 
 @functools.lru_cache(maxsize=64)
@@ -426,19 +379,25 @@ def plan_batch(config: MPPIConfig, model, variables: Any, states: MPPIState, obs
     :func:`plan`. One dispatch for all N; inside, the N plans run one after the other
     (``lax.map``): ``vmap`` made every per-map product a batched one, which ran slower on
     a 2-core CPU (142 plans/s at N = 4 against 197, and 200 for single plans)."""
-    n = _shape(states.key)[:1]
-    if len(_shape(states.key)) != 2:
-        raise ValueError(f"states.key must be [N, 2] (jax.random.split(key, N)), got {_shape(states.key)}")
-    _check_inputs(config, model, states, obs, lead=n)
+    _check_batch(config, model, states, obs)
     return _plan_batch(config, model, variables, states, obs)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "model"))
+def _check_batch(config: MPPIConfig, model, states: MPPIState, obs: Observation) -> int:
+    """:func:`_check_inputs` for ``N`` of each (a leading axis on every array); returns ``N``."""
+    if len(_shape(states.key)) != 2:
+        raise ValueError(f"states.key must be [N, 2] (jax.random.split(key, N)), got {_shape(states.key)}")
+    n = _shape(states.key)[:1]
+    _check_inputs(config, model, states, obs, lead=n)
+    return n[0]
+
+
+@_program(("config", "model"))
 def _plan_batch(config: MPPIConfig, model, variables: Any, states: MPPIState, obs: Observation):
     return jax.lax.map(lambda so: _plan_one(config, model, variables, *so), (states, obs))
 
 
-@functools.partial(jax.jit, static_argnames=("config", "model"))
+@_program(("config", "model"))
 def _plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
     """:func:`plan` without the checks: the jit boundary."""
     return _plan_one(config, model, variables, state, obs)
@@ -526,7 +485,7 @@ def _split(v, parts: int):
     return tuple(jnp.split(v, parts))
 
 
-@functools.partial(jax.jit, static_argnames=("config", "model", "parts"))
+@_program(("config", "model", "parts"))
 def _first(config: MPPIConfig, model, variables, state: MPPIState, obs: Observation, parts: int):
     obs, ctx, d0, nominal = _prepare(config, model, variables, state, obs)
     v, key = _sample(config, nominal, state.key)
@@ -538,12 +497,12 @@ def _first(config: MPPIConfig, model, variables, state: MPPIState, obs: Observat
     return obs, ctx, d0, nominal, vs, blocks[0][0], tuple(b[1] for b in blocks), key
 
 
-@functools.partial(jax.jit, static_argnames=("config", "model"))
+@_program(("config", "model"))
 def _part(config: MPPIConfig, model, aux, inputs, obs: Observation, v, d0):
     return _scan_costs(config, model, aux, inputs, obs, v, d0)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "model", "parts"))
+@_program(("config", "model", "parts"))
 def _between(config: MPPIConfig, model, variables, ctx, nominal, vs, costs, key, parts: int):
     new, *_ = _update(config, nominal, jnp.concatenate(vs), jnp.concatenate(costs))
     v, key = _sample(config, new, key)
@@ -552,11 +511,18 @@ def _between(config: MPPIConfig, model, variables, ctx, nominal, vs, costs, key,
     return new, vs, tuple(b[1] for b in blocks), key
 
 
-@functools.partial(jax.jit, static_argnames=("config", "model"))
+@_program(("config", "model"))
 def _last(config: MPPIConfig, model, variables, ctx, obs: Observation, nominal, vs, xs, costs, key):
     v = jnp.concatenate(vs)
     new, costs, w, n_finite = _update(config, nominal, v, jnp.concatenate(costs))
     return _finish(config, model, variables, ctx, obs, new, key, jnp.concatenate(xs), v, costs, w, n_finite)
+
+
+@jax.jit
+def _stack(*trees):
+    """Same-structured pytrees -> one with each leaf stacked on a new leading axis: one
+    program (eagerly, each leaf's stack dispatched on its own took 8x as long)."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
 
 
 def check_workers(workers) -> None:
@@ -589,6 +555,9 @@ class Planner:
       a plan where :func:`plan` costs one; for ``iterations > 1``, ``W + 1`` more per
       extra iteration. More workers than cores are slower (``W = 4`` on 2 cores: 1.2x
       :func:`plan`'s time).
+
+    :meth:`batch` plans ``N`` observations at once (robots, trials), the plans spread over
+    the workers, each bitwise :func:`plan`'s.
 
     Host-side: call it with concrete arrays (inside ``jit`` or ``vmap`` use :func:`plan`).
     :meth:`close` (or ``with``) stops the threads.
@@ -627,6 +596,35 @@ class Planner:
                 nominal, vs, inputs, key = jax.block_until_ready(_between(c, m, v, ctx, nominal, vs, costs, key,
                                                                           parts=n))
         return _last(c, m, v, ctx, obs, nominal, vs, xs, costs, key)
+
+    def batch(self, states: MPPIState, obs: Observation):
+        """``N`` plans, for ``states`` and ``obs`` holding ``N`` of each as :func:`plan_batch`
+        takes them (a leading axis on every array), spread over the workers: each plan is
+        :func:`plan`'s program (one compiled program for every ``N``), entry ``i`` bitwise
+        what :func:`plan` gives for observation and state ``i``, and each worker thread runs
+        every ``workers``-th of them in turn (this thread the first share). Returns
+        ``(controls [N, 2], new MPPIState batch, PlanInfo batch)``, checked as
+        :func:`plan_batch`. On the 2-core development machine two workers made 1.4x the
+        plans per second of :func:`plan_batch`'s one program at ``N`` = 4 and 16, none more
+        at ``N`` = 1 (``benchmarks/planning_frequency.py``'s ``batched`` rows)."""
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((states, obs))):
+            raise ValueError("Planner runs compiled programs from host threads; inside jit or vmap, "
+                             "call mppi.plan_batch")
+        n = _check_batch(self.config, self.model, states, obs)
+        # Each plan's inputs sliced on the host: an eager slice of a device array is a
+        # dispatch of its own (about 0.2 ms here, against 5 us for NumPy's view).
+        states, obs = jax.tree_util.tree_map(np.asarray, (states, obs))
+        c, m, v, w = self.config, self.model, self.variables, self.workers
+
+        def share(first: int):
+            # Wait for each plan before the next: programs dispatched from one thread ahead
+            # of their turn run one after the other, not beside the other threads'.
+            return [jax.block_until_ready(_plan(c, m, v, *jax.tree_util.tree_map(lambda a: a[i], (states, obs))))
+                    for i in range(first, n, w)]
+
+        pending = [self._pool.submit(share, k) for k in range(1, min(w, n))] if self._pool else []
+        shares = [share(0)] + [f.result() for f in pending]
+        return _stack(*(shares[i % w][i // w] for i in range(n)))
 
     def close(self) -> None:
         """Stop the worker threads (idempotent); with ``workers > 1`` it cannot plan after it."""

@@ -457,3 +457,86 @@ def test_planner_does_not_recompile_and_checks_its_inputs():
         mppi.Planner(SMALL_TAL, model, v, workers=3)
     with pytest.raises(ValueError, match="MPPIConfig.samples must be >= 2"):
         mppi.Planner(dataclasses.replace(SMALL_TAL, samples=1), model, v)
+
+
+@dataclasses.dataclass(frozen=True)
+class WithOptions:
+    """:class:`Integrator` with XLA options of its own (the model protocol's optional
+    ``compiler_options``)."""
+
+    compiler_options: tuple
+    name = "integrator"
+
+    def init(self, key=None):
+        return {}
+
+    def embed_map(self, variables, heights, center):
+        return {"center": center}
+
+    def step(self, variables, ctx, x, u):
+        return Integrator().step(variables, ctx, x, u)
+
+
+def test_the_plan_compiles_with_the_models_own_xla_options():
+    """TAL fast's programs without YNNPACK's library fusions (its compiler_options),
+    every other model's with XLA's defaults; plans the same to round-off either way, and an
+    option this jaxlib does not know is dropped with a warning, not a failed plan."""
+    from taljax.models import tal
+
+    model, v = _tal()
+    assert mppi.compiler_options(model) == {"xla_cpu_experimental_ynn_fusion_type": ""}
+    assert mppi.compiler_options(tal.TAL(tal.preset("reference"))) is None
+    assert mppi.compiler_options(Integrator()) is None
+    state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
+    obs = mppi.observation(np.random.default_rng(2).normal(0, 0.05, (64, 64)), [0, 0], [0, 0, 0.06, 0, 0, 0], [1, 0.3])
+    tuned = mppi._plan.lower(SMALL_TAL, model, v, state, obs).compile()
+    plain = jax.jit(mppi._plan.__wrapped__, static_argnames=("config", "model")).lower(
+        SMALL_TAL, model, v, state, obs).compile()
+    if "ynn" in plain.as_text():                 # where this jaxlib uses YNNPACK at all
+        assert "ynn" not in tuned.as_text()
+    (u0, s0, i0), (u1, s1, i1) = plain(v, state, obs), tuned(v, state, obs)
+    np.testing.assert_allclose(np.asarray(i1.costs), np.asarray(i0.costs), rtol=BATCHED_COST_RTOL)
+    assert np.abs(np.asarray(u1) - np.asarray(u0)).max() < BATCH_TOL
+
+    bogus = WithOptions((("xla_cpu_no_such_option", "1"),))
+    with pytest.warns(RuntimeWarning, match="refused by this jaxlib"):
+        assert mppi.compiler_options(bogus) is None
+    u, _, info = mppi.plan(QCFG, bogus, {}, mppi.init_state(QCFG, jax.random.PRNGKey(0)), _obs())
+    assert np.all(np.isfinite(np.asarray(u))) and int(info.finite) == QCFG.samples
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_planner_batch_is_each_plan_bitwise(workers):
+    """Planner.batch runs plan's own program for each observation (one program for every
+    N, so no recompiles), its shares on the workers' threads: every entry is plan's,
+    bitwise, in the order given; bad input is refused as plan_batch refuses it."""
+    model, v = _tal()
+    rng = np.random.default_rng(5)
+    obs, states = [], []
+    for i, key in enumerate(jax.random.split(jax.random.PRNGKey(8), 3)):
+        heights = rng.normal(0, 0.05, (64, 64))
+        if i == 2:
+            heights[-4:] = np.nan
+        obs.append(mppi.observation(heights, rng.uniform(-0.5, 0.5, 2), [0.1 * i, 0.1, 0.06, 0.0, 0.0, -0.4 * i],
+                                    [1.2, -0.2 + 0.3 * i]))
+        states.append(mppi.init_state(SMALL_TAL, key)._replace(nominal=jnp.full((6, 2), -0.1 * i, jnp.float32)))
+    singles = [mppi.plan(SMALL_TAL, model, v, s, o) for s, o in zip(states, obs)]
+    with mppi.Planner(SMALL_TAL, model, v, workers=workers) as p:
+        u, new, info = p.batch(_stack(states), _stack(obs))
+        # Counted after the first batch: its host (NumPy) slices are a dispatch signature
+        # of their own in jit's cache beside plan's device arrays, though not a compile.
+        before = mppi._plan._cache_size()
+        assert u.shape == (3, 2) and info.rollouts.shape == (3, 32, 6, 6) and new.key.shape == (3, 2)
+        for i, single in enumerate(singles):
+            got = jax.tree_util.tree_map(lambda a: a[i], (u, new, info))
+            for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(single)):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        p.batch(_stack(states[:2]), _stack([o._replace(goal=o.goal + 0.2) for o in obs[:2]]))
+        assert mppi._plan._cache_size() == before
+        dead = _stack(obs)._replace(heights=_stack(obs).heights.at[1].set(jnp.nan))
+        with pytest.raises(ValueError, match=r"obs.heights has no known \(finite\) cell \(map \[1\]\)"):
+            p.batch(_stack(states), dead)
+        with pytest.raises(ValueError, match=r"states.key must be \[N, 2\]"):
+            p.batch(states[0], obs[0])
+        with pytest.raises(ValueError, match="inside jit or vmap, call mppi.plan_batch"):
+            jax.jit(lambda o: p.batch(_stack(states), o)[0])(_stack(obs))
