@@ -211,6 +211,10 @@ SETTLE_S = 30.0         # the longest a frame may take to settle before the test
 WAIT_S = 120.0          # the longest the episode may take to reach a paused tick (first compile included)
 STEPS = 15              # ticks stepped through before the screenshots: 1.6 s driven, up to speed
 ROLLOUT_SHARE = 0.02    # the issue's bar: rollouts cover 2% of the frame in the default camera
+# ... in the median of this many ticks from STEPS on: one tick's fan follows the path driven
+# so far, which float32 round-off in the planner moves (2.5% and 2.0% at tick 15 for two
+# XLA builds of the same plan whose controls differ by 1e-5).
+ROLLOUT_TICKS = 3
 ROBOT_SHARE = 0.01      # ... and the robot 1%
 # A recording plays from wherever its clock is when the screenshot comes, and cannot hide
 # its rollouts: it is checked by colour. Their lit ramp (max(R, G) >= 190, 55 above blue)
@@ -285,9 +289,10 @@ def _recording_drawn(px, blank) -> bool:
             and _share(_cost_coloured(px)) >= RECORD_ROLLOUT_SHARE)
 
 
-def _step_to(v, th, steps):
-    _wait(lambda: v.held >= 1 or not th.is_alive(), "the first paused tick")
-    for k in range(steps):
+def _step_to(v, th, steps, start=0):
+    """Step the paused episode from tick ``start + 1`` to tick ``steps + 1``."""
+    _wait(lambda: v.held >= start + 1 or not th.is_alive(), "the first paused tick")
+    for k in range(start, steps):
         v.request_step()                              # what the GUI's Step button does
         _wait(lambda: v.held >= k + 2 or not th.is_alive(), f"paused tick {k + 2}")
     assert th.is_alive()
@@ -316,14 +321,21 @@ def test_browser_default_view_plots_timeline_and_recording(tmp_path):
         th = threading.Thread(target=lambda: result.update(viewer.run_demo(
             viewer=v, seed=1000, time_limit=3.0, out=log.append, record=str(rec_path))), daemon=True)
         th.start()
-        _step_to(v, th, STEPS)
-        scene_px = _settle(browser, a["demo"], lambda px: _changed(px, empty) > 0.2)
-        v.gui["show_rollouts"].value = False              # the GUI hides the rollouts
-        hidden = _settle(browser, a["no_rollouts"], lambda px: _changed(px, scene_px) > ROLLOUT_SHARE / 2)
-        v.gui["show_rollouts"].value = True
-        v.vehicle.visible = False
-        no_robot = _settle(browser, a["no_robot"], lambda px: _changed(px, scene_px) > ROBOT_SHARE / 2)
-        v.vehicle.visible = True
+        rollouts = []
+        for tick in range(ROLLOUT_TICKS):
+            _step_to(v, th, STEPS + tick, start=STEPS + tick - 1 if tick else 0)
+            shot = a["demo"] if tick == 0 else tmp_path / f"demo_{tick}.png"
+            px = _settle(browser, shot, lambda px: _changed(px, empty) > 0.2)
+            v.gui["show_rollouts"].value = False          # the GUI hides the rollouts
+            hidden = _settle(browser, a["no_rollouts"] if tick == 0 else tmp_path / f"hidden_{tick}.png",
+                             lambda q: _changed(q, px) > ROLLOUT_SHARE / 2)
+            v.gui["show_rollouts"].value = True
+            rollouts.append(_changed(px, hidden))
+            if tick == 0:
+                scene_px = px
+                v.vehicle.visible = False
+                no_robot = _settle(browser, a["no_robot"], lambda q: _changed(q, scene_px) > ROBOT_SHARE / 2)
+                v.vehicle.visible = True
         plots = browser.call("Runtime.evaluate", expression=PLOT_JS, returnByValue=True)["result"]["value"]
         v.gui["pause"].value = False
         th.join(WAIT_S)
@@ -340,8 +352,8 @@ def test_browser_default_view_plots_timeline_and_recording(tmp_path):
         browser.close()
         v.close()
     assert _changed(scene_px, empty) > 0.2, "no terrain drawn"
-    rollouts = _changed(scene_px, hidden)
-    assert rollouts >= ROLLOUT_SHARE, f"rollouts cover only {rollouts:.1%} of the frame"
+    assert float(np.median(rollouts)) >= ROLLOUT_SHARE, \
+        f"rollouts cover only {', '.join(f'{r:.1%}' for r in rollouts)} of the frame at ticks {STEPS}+"
     robot = _changed(scene_px, no_robot)
     assert robot >= ROBOT_SHARE, f"the robot covers only {robot:.1%} of the frame"
     assert len(plots) == 4 and min(plots) > 20, f"chart pixels drawn: {plots}"

@@ -323,7 +323,9 @@ class Viewer(Panel):
         k = min(BEST_THICK, len(paths))
         self._plan_handles["best"] = self._segments("/rollouts_best", *path_segments(paths[:k], col[:k]), 0.04)
         if len(paths) > k:
-            self._plan_handles["rollouts"] = self._segments("/rollouts", *path_segments(paths[k:], col[k:]), 0.024)
+            # 3 cm: the fan's edges wide enough for the default camera's 2% of the frame
+            # where the samples bunch (2.4 cm drew 1.9-2.2% on the demo's default episode).
+            self._plan_handles["rollouts"] = self._segments("/rollouts", *path_segments(paths[k:], col[k:]), 0.03)
         else:
             self._hide("/rollouts")
         if plan.chosen is not None:
