@@ -362,8 +362,8 @@ def _stack(items):
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *items)
 
 
-def test_plan_batch_is_each_plan_in_one_program():
-    model, v = _tal()
+def _three():
+    """Three different observations (one map with unknown cells) and states, as lists."""
     rng = np.random.default_rng(4)
     obs, states = [], []
     for i, key in enumerate(jax.random.split(jax.random.PRNGKey(3), 3)):
@@ -373,6 +373,12 @@ def test_plan_batch_is_each_plan_in_one_program():
         obs.append(mppi.observation(heights, rng.uniform(-0.5, 0.5, 2), [0.2 * i, -0.1, 0.06, 0.0, 0.0, 0.5 * i],
                                     [1.5 - 0.5 * i, 0.3 + 0.2 * i]))
         states.append(mppi.init_state(SMALL_TAL, key)._replace(nominal=jnp.full((6, 2), 0.1 * i, jnp.float32)))
+    return obs, states
+
+
+def test_plan_batch_is_each_plan_in_one_program():
+    model, v = _tal()
+    obs, states = _three()
     singles = [mppi.plan(SMALL_TAL, model, v, s, o) for s, o in zip(states, obs)]
     u, new, info = mppi.plan_batch(SMALL_TAL, model, v, _stack(states), _stack(obs))
     assert u.shape == (3, 2) and info.rollouts.shape == (3, 32, 6, 6) and new.nominal.shape == (3, 6, 2)
@@ -511,15 +517,7 @@ def test_planner_batch_is_each_plan_bitwise(workers):
     N, so no recompiles), its shares on the workers' threads: every entry is plan's,
     bitwise, in the order given; bad input is refused as plan_batch refuses it."""
     model, v = _tal()
-    rng = np.random.default_rng(5)
-    obs, states = [], []
-    for i, key in enumerate(jax.random.split(jax.random.PRNGKey(8), 3)):
-        heights = rng.normal(0, 0.05, (64, 64))
-        if i == 2:
-            heights[-4:] = np.nan
-        obs.append(mppi.observation(heights, rng.uniform(-0.5, 0.5, 2), [0.1 * i, 0.1, 0.06, 0.0, 0.0, -0.4 * i],
-                                    [1.2, -0.2 + 0.3 * i]))
-        states.append(mppi.init_state(SMALL_TAL, key)._replace(nominal=jnp.full((6, 2), -0.1 * i, jnp.float32)))
+    obs, states = _three()
     singles = [mppi.plan(SMALL_TAL, model, v, s, o) for s, o in zip(states, obs)]
     with mppi.Planner(SMALL_TAL, model, v, workers=workers) as p:
         u, new, info = p.batch(_stack(states), _stack(obs))

@@ -319,12 +319,8 @@ class TAL:
 
     @property
     def compiler_options(self) -> tuple[tuple[str, str], ...]:
-        """XLA options for the planner's programs (:func:`taljax.mppi.compiler_options`).
-        ``fast``: XLA:CPU's YNNPACK library fusions off, its own kernels instead: on the
-        2-core development machine a 400 x 20 plan took 0.93 of the time (the map CNN 0.44
-        against 0.67 ms), results to float32 round-off. ``reference`` (compute bound,
-        no faster without them) and every other model keep XLA's defaults: WMVCT's and the
-        kinematic model's plans ran 5x slower without YNNPACK."""
+        """XLA options for the planner's programs (:func:`taljax.mppi.compiler_options`): ``fast``
+        without XLA:CPU's YNNPACK fusions (0.93x a plan's time, docs/results.md), else none."""
         return (("xla_cpu_experimental_ynn_fusion_type", ""),) if self.config.folded else ()
 
     # -- variables
