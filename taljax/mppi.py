@@ -525,6 +525,13 @@ def _stack(*trees):
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
 
 
+def _host_only(tree, instead: str) -> None:
+    """Raise ``ValueError`` if ``tree`` holds a tracer: :class:`Planner` runs compiled
+    programs from host threads, which ``jit`` or ``vmap`` cannot trace through."""
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree)):
+        raise ValueError(f"Planner runs compiled programs from host threads; inside jit or vmap, call {instead}")
+
+
 def check_workers(workers) -> None:
     """Raise ``ValueError`` unless ``workers`` (a :class:`Planner`'s host threads) is an
     integer >= 1."""
@@ -575,8 +582,7 @@ class Planner:
                       if self.workers > 1 else None)
 
     def __call__(self, state: MPPIState, obs: Observation):
-        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((state, obs))):
-            raise ValueError("Planner runs compiled programs from host threads; inside jit or vmap, call mppi.plan")
+        _host_only((state, obs), "mppi.plan")
         _check_inputs(self.config, self.model, state, obs)
         if self._pool is None:
             return _plan(self.config, self.model, self.variables, state, obs)
@@ -607,10 +613,10 @@ class Planner:
         :func:`plan_batch`. On the 2-core development machine two workers made 1.4x the
         plans per second of :func:`plan_batch`'s one program at ``N`` = 4 and 16, none more
         at ``N`` = 1 (``benchmarks/planning_frequency.py``'s ``batched`` rows)."""
-        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((states, obs))):
-            raise ValueError("Planner runs compiled programs from host threads; inside jit or vmap, "
-                             "call mppi.plan_batch")
+        _host_only((states, obs), "mppi.plan_batch")
         n = _check_batch(self.config, self.model, states, obs)
+        if n == 0:      # nothing to spread: plan_batch's empty results, of the same shapes
+            return _plan_batch(self.config, self.model, self.variables, states, obs)
         # Each plan's inputs sliced on the host: an eager slice of a device array is a
         # dispatch of its own (about 0.2 ms here, against 5 us for NumPy's view).
         states, obs = jax.tree_util.tree_map(np.asarray, (states, obs))

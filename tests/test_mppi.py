@@ -538,3 +538,6 @@ def test_planner_batch_is_each_plan_bitwise(workers):
             p.batch(states[0], obs[0])
         with pytest.raises(ValueError, match="inside jit or vmap, call mppi.plan_batch"):
             jax.jit(lambda o: p.batch(_stack(states), o)[0])(_stack(obs))
+        none = jax.tree_util.tree_map(lambda a: a[:0], (_stack(states), _stack(obs)))
+        u0, new0, info0 = p.batch(*none)                  # no observations: plan_batch's empty results
+        assert u0.shape == (0, 2) and new0.key.shape == (0, 2) and info0.rollouts.shape == (0, 32, 6, 6)
