@@ -32,6 +32,7 @@ Prints a table; writes one JSON row per measurement
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import os
 import platform
@@ -269,7 +270,9 @@ def workers(model, variables, counts=(1, 2), rounds: int = 20, block: int = 10) 
 
 
 def peers(model, variables, jax_mppi_src: str | None, rounds: int = 20, block: int = 10) -> list[dict]:
-    """taljax's plan (TAL fast, default cost, map embedded every plan) against the peers
+    """taljax's plan (TAL fast, default cost, map embedded every plan), by :func:`mppi.plan`
+    and by :class:`mppi.Planner` with 2 workers (with PlanInfo's trajectories and, as the
+    peers return none, without: ``MPPIConfig(trajectories=False)``), against the peers
     driving the same network (no map, simple cost, ``_peers``), and taljax's plan on the
     peers' workload (the fold given, the simple cost).
 
@@ -291,6 +294,9 @@ def peers(model, variables, jax_mppi_src: str | None, rounds: int = 20, block: i
     calls = {"taljax plan": lambda: mppi.plan(cfg, model, variables, state, obs)}
     two = mppi.Planner(cfg, model, variables, workers=2)
     calls["taljax Planner, 2 workers"] = lambda: two(state, obs)
+    # What the peers return: the control and the next warm start, no trajectories kept.
+    bare = mppi.Planner(dataclasses.replace(cfg, trajectories=False), model, variables, workers=2)
+    calls["taljax Planner(2), no trajectories"] = lambda: bare(state, obs)
     s_cfg, s_model, s_vars = _peers.taljax_same_workload(model, variables, ctx)
     s_state = mppi.init_state(s_cfg, jax.random.PRNGKey(0))
     calls["taljax, peers' workload"] = lambda: mppi.plan(s_cfg, s_model, s_vars, s_state, obs)
@@ -332,9 +338,12 @@ def peers(model, variables, jax_mppi_src: str | None, rounds: int = 20, block: i
         rows.append({"planner": n, **_percentiles(blocks[n]), "ms_interleaved": mix["ms"],
                      "ms_p99_interleaved": mix["ms_p99"]})
     two.close()
+    bare.close()
     ours, ours_mix = rows[0]["ms"], rows[0]["ms_interleaved"]
     rows[1]["note"] = "mppi.Planner(workers=2): the samples' rollouts in two blocks on two host threads"
-    rows[2]["note"] = "taljax's plan with the fold given and the simple cost: what the peers compute"
+    rows[2]["note"] = ("the same with MPPIConfig(trajectories=False): no rollouts, nominal or chosen in PlanInfo, "
+                       "as the peers return none")
+    rows[3]["note"] = "taljax's plan with the fold given and the simple cost: what the peers compute"
     for r in rows:
         r["ratio_to_taljax"] = r["ms"] / ours
         r["ratio_to_taljax_interleaved"] = r["ms_interleaved"] / ours_mix
@@ -408,7 +417,7 @@ def main(argv=None) -> int:
         summary["fast_embed_over_matmul"] = summary["fast_embed_gflops"] / max(mm_before, mm_after)
     by_name = {r["planner"]: r["ms"] for r in peer_rows}
     for peer in ("jax_mppi command", "pytorch_mppi command"):
-        for ours in ("taljax plan", "taljax Planner, 2 workers"):
+        for ours in ("taljax plan", "taljax Planner, 2 workers", "taljax Planner(2), no trajectories"):
             if peer in by_name and ours in by_name:
                 # > 1: taljax (the map embedded in every plan) is that many times as fast as the peer
                 summary[f"{peer.split()[0]} over {ours}"] = by_name[peer] / by_name[ours]

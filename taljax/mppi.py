@@ -135,6 +135,10 @@ class MPPIConfig:
     running_cost: Callable | None = None
     terminal_cost: Callable | None = None
     unroll: int | bool = 1                            # lax.scan unroll of the horizon loop
+    # PlanInfo's trajectories (rollouts, nominal, chosen: what the view, recorded plans and
+    # the ROS 1 node's path show). False leaves them None: the rollout loop stores no
+    # [K, H, 6] poses and the updated sequence is not rolled out; everything else the same.
+    trajectories: bool = True
 
     def __post_init__(self):
         # Sequences given as lists (from JSON, a CLI) would make the config unhashable, and
@@ -162,6 +166,8 @@ class MPPIConfig:
             raise ValueError(f"MPPIConfig.smoothing must be an odd width >= 1, got {self.smoothing}")
         if self.tail not in ("repeat", "zero"):
             raise ValueError(f"MPPIConfig.tail must be 'repeat' or 'zero', got {self.tail!r}")
+        if not isinstance(self.trajectories, (bool, np.bool_)):
+            raise ValueError(f"MPPIConfig.trajectories must be True or False, got {self.trajectories!r}")
         if not 0 <= self.pure_noise < 1:
             raise ValueError(f"MPPIConfig.pure_noise must be a fraction in [0, 1), got {self.pure_noise}")
 
@@ -183,14 +189,15 @@ class Observation(NamedTuple):
 
 
 class PlanInfo(NamedTuple):
-    """For the view and for debugging (from the last iteration)."""
+    """For the view and for debugging (from the last iteration). The three trajectories are
+    ``None`` where ``MPPIConfig.trajectories`` is False."""
 
-    rollouts: jax.Array      # [K, H, 6] sampled state trajectories (poses after each step)
-    controls: jax.Array      # [K, H, 2] sampled (clipped) control sequences
-    costs: jax.Array         # [K] total costs (non-finite where a model diverged)
-    weights: jax.Array       # [K] softmax weights
-    nominal: jax.Array       # [H, 6] trajectory of sample 0 (the warm start, for one iteration)
-    chosen: jax.Array        # [H, 6] trajectory of the updated sequence
+    rollouts: jax.Array | None   # [K, H, 6] sampled state trajectories (poses after each step)
+    controls: jax.Array          # [K, H, 2] sampled (clipped) control sequences
+    costs: jax.Array             # [K] total costs (non-finite where a model diverged)
+    weights: jax.Array           # [K] softmax weights
+    nominal: jax.Array | None    # [H, 6] trajectory of sample 0 (the warm start, for one iteration)
+    chosen: jax.Array | None     # [H, 6] trajectory of the updated sequence
     sequence: jax.Array      # [H, 2] updated control sequence (before the shift)
     # Last so that positional users are unaffected; None only where built outside plan.
     finite: jax.Array | None = None  # [] int32, samples with a finite total cost (last iteration)
@@ -228,7 +235,8 @@ def _smooth(u, width: int):
 
 
 def _rollout_costs(config, model, variables, ctx, obs, controls, d0):
-    """Poses ``[K, H, 6]`` and total costs ``[K]`` of control sequences ``[K, H, 2]``.
+    """Poses ``[K, H, 6]`` (``None`` unless ``config.trajectories``) and total costs ``[K]``
+    of control sequences ``[K, H, 2]``.
 
     One ``lax.scan`` over the steps of all samples at once (:func:`taljax.models.base.step_batch`:
     the model's batched step where it has one, its states ``[12, K]``, else ``vmap`` of its
@@ -251,11 +259,12 @@ def _scan_costs(config, model, aux, inputs, obs, controls, d0):
     def f(x, step_in):
         inp, u = step_in
         xn = step_batch(model, aux, x, inp)
-        return xn, (xn[POSE] if axis else xn[:, POSE], run_k(xn, u))
+        pose = (xn[POSE] if axis else xn[:, POSE]) if config.trajectories else None
+        return xn, (pose, run_k(xn, u))
 
     x_last, (poses, cs) = jax.lax.scan(f, x0, (inputs, jnp.swapaxes(controls, 0, 1)), unroll=config.unroll)
     costs = jnp.sum(cs, axis=0) + jax.vmap(lambda x: term(config, x, obs), in_axes=axis)(x_last)
-    return samples_first(model, poses), costs
+    return (samples_first(model, poses) if config.trajectories else None), costs
 
 
 @functools.lru_cache(maxsize=64)
@@ -454,11 +463,13 @@ def _update(config: MPPIConfig, nominal, v, costs):
 
 
 def _finish(config: MPPIConfig, model, variables, ctx, obs, new, key, xs, v, costs, w, n_finite):
-    """The control to apply, the shifted warm start and the :class:`PlanInfo` of the last iteration."""
-    chosen = batched_rollout(model, variables, ctx, obs.state, new[None])[0, :, POSE]
+    """The control to apply, the shifted warm start and the :class:`PlanInfo` of the last
+    iteration (``xs`` the rollouts ``[K, H, 6]``, or ``None`` without ``config.trajectories``)."""
+    chosen = (batched_rollout(model, variables, ctx, obs.state, new[None])[0, :, POSE]
+              if config.trajectories else None)
     fill = new[-1:] if config.tail == "repeat" else jnp.zeros((1, 2), new.dtype)
     shifted = jnp.concatenate([new[1:], fill])
-    info = PlanInfo(rollouts=xs, controls=v, costs=costs, weights=w, nominal=xs[0],
+    info = PlanInfo(rollouts=xs, controls=v, costs=costs, weights=w, nominal=None if xs is None else xs[0],
                     chosen=chosen, sequence=new, finite=n_finite)
     return new[0], MPPIState(shifted, key), info
 
@@ -475,7 +486,8 @@ def _plan_one(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: 
 
     (new, key), (xs, v, costs, w, n_finite) = jax.lax.scan(iteration, (nominal, state.key), None,
                                                            length=config.iterations)
-    return _finish(config, model, variables, ctx, obs, new, key, xs[-1], v[-1], costs[-1], w[-1], n_finite[-1])
+    return _finish(config, model, variables, ctx, obs, new, key, None if xs is None else xs[-1], v[-1], costs[-1],
+                   w[-1], n_finite[-1])
 
 
 # -- the planner over several host threads (Planner, workers > 1): the stages of
@@ -515,7 +527,8 @@ def _between(config: MPPIConfig, model, variables, ctx, nominal, vs, costs, key,
 def _last(config: MPPIConfig, model, variables, ctx, obs: Observation, nominal, vs, xs, costs, key):
     v = jnp.concatenate(vs)
     new, costs, w, n_finite = _update(config, nominal, v, jnp.concatenate(costs))
-    return _finish(config, model, variables, ctx, obs, new, key, jnp.concatenate(xs), v, costs, w, n_finite)
+    xs = jnp.concatenate(xs) if config.trajectories else None
+    return _finish(config, model, variables, ctx, obs, new, key, xs, v, costs, w, n_finite)
 
 
 @jax.jit
@@ -601,6 +614,11 @@ class Planner:
             if it + 1 < c.iterations:
                 nominal, vs, inputs, key = jax.block_until_ready(_between(c, m, v, ctx, nominal, vs, costs, key,
                                                                           parts=n))
+        if not c.trajectories:
+            # The update alone reads neither the variables nor the map: jit drops unused
+            # arguments from the program but still flattens them at each call (0.25 against
+            # 0.12 ms for the last stage here).
+            v = ctx = obs = None
         return _last(c, m, v, ctx, obs, nominal, vs, xs, costs, key)
 
     def batch(self, states: MPPIState, obs: Observation):

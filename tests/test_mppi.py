@@ -541,3 +541,35 @@ def test_planner_batch_is_each_plan_bitwise(workers):
         none = jax.tree_util.tree_map(lambda a: a[:0], (_stack(states), _stack(obs)))
         u0, new0, info0 = p.batch(*none)                  # no observations: plan_batch's empty results
         assert u0.shape == (0, 2) and new0.key.shape == (0, 2) and info0.rollouts.shape == (0, 32, 6, 6)
+
+
+def test_plan_without_trajectories_is_the_same_plan():
+    """MPPIConfig(trajectories=False) leaves PlanInfo's rollouts, nominal and chosen None
+    and everything else as the full plan has it, bitwise: the poses a rollout stores and
+    the chosen sequence's rollout feed nothing else, so XLA drops them and the same
+    operations compute the rest. For plan, Planner (blocks of samples on two threads, two
+    iterations), plan_batch and Planner.batch, with one map with unknown cells."""
+    model, v = _tal()
+    obs, states = _three()
+    full = dataclasses.replace(SMALL_TAL, iterations=2)
+    lean = dataclasses.replace(full, trajectories=False)
+    gone = ("rollouts", "nominal", "chosen")
+
+    def same(got, want, lead=()):
+        u, new, info = got
+        assert all(getattr(info, f) is None for f in gone)
+        assert info.costs.shape == lead + (full.samples,)
+        kept = (u, new, info._replace(**{f: None for f in gone}))
+        want = (want[0], want[1], want[2]._replace(**{f: None for f in gone}))
+        for a, b in zip(jax.tree_util.tree_leaves(kept), jax.tree_util.tree_leaves(want), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    for s, o in zip(states, obs):
+        same(mppi.plan(lean, model, v, s, o), mppi.plan(full, model, v, s, o))
+    with mppi.Planner(full, model, v, workers=2) as pf_, mppi.Planner(lean, model, v, workers=2) as pl:
+        same(pl(states[1], obs[1]), pf_(states[1], obs[1]))
+        same(pl.batch(_stack(states), _stack(obs)), pf_.batch(_stack(states), _stack(obs)), (3,))
+    same(mppi.plan_batch(lean, model, v, _stack(states), _stack(obs)),
+         mppi.plan_batch(full, model, v, _stack(states), _stack(obs)), (3,))
+    with pytest.raises(ValueError, match="MPPIConfig.trajectories must be True or False"):
+        mppi.plan(dataclasses.replace(SMALL_TAL, trajectories="no"), model, v, states[0], obs[0])
