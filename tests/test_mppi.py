@@ -547,11 +547,12 @@ def test_plan_without_trajectories_is_the_same_plan():
     """MPPIConfig(trajectories=False) leaves PlanInfo's rollouts, nominal and chosen None
     and everything else as the full plan has it, bitwise: the poses a rollout stores and
     the chosen sequence's rollout feed nothing else, so XLA drops them and the same
-    operations compute the rest. For plan, Planner (blocks of samples on two threads, two
-    iterations), plan_batch and Planner.batch, with one map with unknown cells."""
+    operations compute the rest. For plan, Planner (blocks of samples on two threads) and
+    plan_batch, with the other tests' config (its programs compiled once) and one map with
+    unknown cells (Planner.batch runs plan's program: test_planner_batch_is_each_plan_bitwise)."""
     model, v = _tal()
     obs, states = _three()
-    full = dataclasses.replace(SMALL_TAL, iterations=2)
+    full = SMALL_TAL
     lean = dataclasses.replace(full, trajectories=False)
     gone = ("rollouts", "nominal", "chosen")
 
@@ -564,11 +565,9 @@ def test_plan_without_trajectories_is_the_same_plan():
         for a, b in zip(jax.tree_util.tree_leaves(kept), jax.tree_util.tree_leaves(want), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
-    for s, o in zip(states, obs):
-        same(mppi.plan(lean, model, v, s, o), mppi.plan(full, model, v, s, o))
+    same(mppi.plan(lean, model, v, states[1], obs[1]), mppi.plan(full, model, v, states[1], obs[1]))
     with mppi.Planner(full, model, v, workers=2) as pf_, mppi.Planner(lean, model, v, workers=2) as pl:
         same(pl(states[1], obs[1]), pf_(states[1], obs[1]))
-        same(pl.batch(_stack(states), _stack(obs)), pf_.batch(_stack(states), _stack(obs)), (3,))
     same(mppi.plan_batch(lean, model, v, _stack(states), _stack(obs)),
          mppi.plan_batch(full, model, v, _stack(states), _stack(obs)), (3,))
     with pytest.raises(ValueError, match="MPPIConfig.trajectories must be True or False"):
