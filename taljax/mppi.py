@@ -198,7 +198,7 @@ class PlanInfo(NamedTuple):
     weights: jax.Array           # [K] softmax weights
     nominal: jax.Array | None    # [H, 6] trajectory of sample 0 (the warm start, for one iteration)
     chosen: jax.Array | None     # [H, 6] trajectory of the updated sequence
-    sequence: jax.Array      # [H, 2] updated control sequence (before the shift)
+    sequence: jax.Array          # [H, 2] updated control sequence (before the shift)
     # Last so that positional users are unaffected; None only where built outside plan.
     finite: jax.Array | None = None  # [] int32, samples with a finite total cost (last iteration)
 

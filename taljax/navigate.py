@@ -387,6 +387,9 @@ def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, wo
     except ValueError as e:
         raise NavigationError(str(e)) from None
     samples = (mppi_kw or {}).get("samples", planners.NAV_MPPI.samples)
+    if cfg.record_plans and not (mppi_kw or {}).get("trajectories", True):
+        raise NavigationError("record_plans keeps each plan's chosen trajectory, which trajectories=False "
+                              "does not compute")
     if samples % workers:
         raise NavigationError(f"{samples} MPPI samples do not split into workers={workers} equal blocks")
     if not 1 <= trials <= MAX_TRIALS:

@@ -124,6 +124,9 @@ def test_bad_input():
         navigate.run_trials("ol", 1, workers=2, show_progress=False)
     with pytest.raises(navigate.NavigationError, match="401 MPPI samples do not split into workers=2"):
         navigate.run_trials("tal", 1, mppi_kw={"samples": 401}, workers=2, show_progress=False)
+    with pytest.raises(navigate.NavigationError, match="record_plans keeps each plan's chosen trajectory"):
+        navigate.run_trials("tal", 1, cfg=navigate.TrialConfig(record_plans=True), mppi_kw={"trajectories": False},
+                            show_progress=False)
     with pytest.raises(navigate.NavigationError, match="outside the terrain"):
         navigate.run_trial(Scripted([0, 0]), FLAT, 0, goal=(40.0, 0.0))
     with pytest.raises(navigate.NavigationError, match="unknown mode"):

@@ -113,9 +113,9 @@ def build_planner(cfg: DriveConfig):
     from taljax.terrain import ElevationMap
 
     # Without ~plan and ~rollouts to publish, the plan skips the trajectories only they show.
-    mc = dataclasses.replace(planners.NAV_MPPI, samples=cfg.samples, horizon=cfg.horizon,
-                             trajectories=bool(cfg.publish_plan))
-    p = planners.make(cfg.planner, cfg.checkpoint, mc, cfg.workers)
+    nav = dataclasses.replace(planners.NAV_MPPI, samples=cfg.samples, horizon=cfg.horizon,
+                              trajectories=bool(cfg.publish_plan))
+    p = planners.make(cfg.planner, cfg.checkpoint, nav, cfg.workers)
     mc = getattr(getattr(p, "model", None), "config", None)
     cells = getattr(mc, "map_cells", MapConfig().cells)
     res = getattr(mc, "map_length", MapConfig().length) / cells
