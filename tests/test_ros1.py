@@ -88,6 +88,21 @@ def test_drive_config_refuses_bad_workers_before_building_a_planner():
             drive.DriveConfig(workers=bad).validate()
 
 
+def test_the_node_plans_the_trajectories_only_when_it_publishes_them():
+    """Without --publish-plan the node's planner skips PlanInfo's trajectories (nothing
+    reads them); with it, the chosen plan [H, 6] and every rollout [K, H, 6] are there."""
+    from taljax.ros1 import drive
+
+    for publish in (False, True):
+        p, res, cells = drive.build_planner(drive.DriveConfig(samples=32, horizon=6, publish_plan=publish))
+        assert p.config.trajectories is publish and (res, cells) == (2.88 / 64, 64)
+        info = p.last_plan                  # of the warm-up plan build_planner runs
+        if publish:
+            assert info.chosen.shape == (6, 6) and info.rollouts.shape == (32, 6, 6)
+        else:
+            assert info.chosen is None and info.rollouts is None and info.costs.shape == (32,)
+
+
 def test_reasons_log_a_new_reason_at_once_the_same_one_per_period_and_the_recovery_once():
     r = state.Reasons(period=2.0)
     stale = "odometry on /odom is stale ({:.1f} s old, limit 0.5 s)"
