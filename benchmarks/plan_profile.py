@@ -159,10 +159,10 @@ def main(argv=None) -> int:
 
     print(f"TAL fast, {k} samples x {h} steps, default cost; median of repeats after compilation")
     row("plan", timeit(lambda: mppi.plan(cfg, model, v, state, obs)))
-    row("plan (no checks)", timeit(lambda: mppi._plan(cfg, model, v, state, obs)))
+    row("plan (no checks)", timeit(lambda: mppi.core._plan(cfg, model, v, state, obs)))
     nothing = jax.jit(lambda v, s, o: o.goal[0])
     row("dispatch", timeit(nothing, v, state, obs), note="a jitted no-op on the same arguments")
-    row("host checks", timeit(lambda: mppi._check_inputs(cfg, model, state, obs)))
+    row("host checks", timeit(lambda: mppi.core._check_inputs(cfg, model, state, obs)))
 
     # Every piece compiled as the planner compiles its programs (the model's XLA options).
     jit = functools.partial(jax.jit, compiler_options=mppi.compiler_options(model))
@@ -192,7 +192,7 @@ def main(argv=None) -> int:
     row("rollout (vmap of step)", timeit(jit(rollout), v, ctx, controls))
     batched = jit(lambda v, ctx, controls: base.batched_rollout(model, v, ctx, obs.state, controls))
     row("rollout (batched step)", timeit(batched, v, ctx, controls))
-    rc = jit(lambda v, ctx, controls: mppi._rollout_costs(cfg, model, v, ctx, obs, controls, d0))
+    rc = jit(lambda v, ctx, controls: mppi.core._rollout_costs(cfg, model, v, ctx, obs, controls, d0))
     row("rollout + cost", timeit(rc, v, ctx, controls))
     chosen = jit(lambda v, ctx, seq: base.batched_rollout(model, v, ctx, obs.state, seq[None]))
     row("chosen (1 sample)", timeit(chosen, v, ctx, controls[0]))
@@ -201,11 +201,11 @@ def main(argv=None) -> int:
     with mppi.Planner(cfg, model, v, workers=2) as p2:
         row("Planner, 2 workers", timeit(lambda: p2(state, obs)), note="two host threads, the samples in 2 blocks")
         o2, ctx2, d02, nom2, vs2, aux2, in2, key2 = jax.block_until_ready(
-            mppi._first(cfg, model, v, state, obs, parts=2))
-        row("  first (embed, draw, inputs)", timeit(lambda: mppi._first(cfg, model, v, state, obs, parts=2)))
+            mppi.workers._first(cfg, model, v, state, obs, parts=2))
+        row("  first (embed, draw, inputs)", timeit(lambda: mppi.workers._first(cfg, model, v, state, obs, parts=2)))
 
         def block(i):
-            return jax.block_until_ready(mppi._part(cfg, model, aux2, in2[i], o2, vs2[i], d02))
+            return jax.block_until_ready(mppi.workers._part(cfg, model, aux2, in2[i], o2, vs2[i], d02))
 
         def both():
             other = p2._pool.submit(block, 1)
@@ -214,7 +214,7 @@ def main(argv=None) -> int:
         row(f"  one block of {k // 2} (rollout + cost)", timeit(block, 0))
         row("  two blocks at once", timeit(both))
         (xa, ca), (xb, cb) = both()
-        row("  last (update, chosen)", timeit(lambda: mppi._last(cfg, model, v, ctx2, o2, nom2, vs2, (xa, xb),
+        row("  last (update, chosen)", timeit(lambda: mppi.workers._last(cfg, model, v, ctx2, o2, nom2, vs2, (xa, xb),
                                                                   (ca, cb), key2)))
 
     # Per layer, carried through h steps at [k, ...].
@@ -258,7 +258,7 @@ def main(argv=None) -> int:
 
     ops = []
     if args.ops:
-        compiled = mppi._plan.lower(cfg, model, v, state, obs).compile()   # the jit boundary behind plan
+        compiled = mppi.core._plan.lower(cfg, model, v, state, obs).compile()   # the jit boundary behind plan
         ops = op_profile(compiled, (v, state, obs))
         leaf = sum(r["us"] for r in ops if not r["loop"])
         # Tracing adds its own cost to every op: read the shares, not the sum against "plan".

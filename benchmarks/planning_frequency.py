@@ -119,7 +119,7 @@ def measure(name, model, variables, samples, horizon, rng, min_repeats=5, budget
     obs = _obs(rng)
     with PeakMemory() as mem:
         t = time.perf_counter()
-        lowered = mppi._plan.lower(cfg, model, variables, state, obs)   # the jit boundary behind plan's checks
+        lowered = mppi.core._plan.lower(cfg, model, variables, state, obs)   # the jit boundary behind plan's checks
         compiled = lowered.compile()
         compile_s = time.perf_counter() - t
         # Untimed calls first, at least 3 and 0.5 s: right after another model's rows (TAL

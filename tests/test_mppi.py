@@ -160,9 +160,9 @@ def test_new_maps_states_and_goals_do_not_recompile():
                                [*rng.uniform(-1, 1, 2), 0.06, 0.0, 0.0, rng.uniform(-3, 3)], rng.uniform(-1, 1, 2))
         u, state, info = mppi.plan(SMALL_TAL, model, v, state, obs)
         if before is None:
-            before = mppi._plan._cache_size()
+            before = mppi.core._plan._cache_size()
         assert np.all(np.isfinite(np.asarray(u))) and int(info.finite) == SMALL_TAL.samples
-    assert mppi._plan._cache_size() == before
+    assert mppi.core._plan._cache_size() == before
     assert info.rollouts.shape == (32, 6, 6) and info.chosen.shape == (6, 6)
 
 
@@ -205,7 +205,7 @@ def test_rollout_costs_are_those_of_each_sample_rolled_out_alone(name):
 
     def planner(variables, obs, controls):
         ctx = model.embed_map(variables, obs.heights, obs.center)
-        return mppi._rollout_costs(cfg, model, variables, ctx, obs, controls, d0)
+        return mppi.core._rollout_costs(cfg, model, variables, ctx, obs, controls, d0)
 
     (xs0, c0), (xs1, c1) = jax.jit(each)(variables, obs, controls), jax.jit(planner)(variables, obs, controls)
     assert xs1.shape == (64, cfg.horizon, 6) and c1.shape == (64,)    # the poses
@@ -222,7 +222,7 @@ def test_the_plan_is_one_xla_program():
     model, v = _tal()
     state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
     obs = mppi.observation(np.zeros((64, 64)), [0, 0], [0, 0, 0.06, 0, 0, 0], [1, 0])
-    text = mppi._plan.lower(SMALL_TAL, model, v, state, obs).as_text()
+    text = mppi.core._plan.lower(SMALL_TAL, model, v, state, obs).as_text()
     assert text.count("func.func public @main") == 1
     assert "while" in text                                     # lax.scan over steps
     assert "callback" not in text                              # no host round trips
@@ -387,10 +387,10 @@ def test_plan_batch_is_each_plan_in_one_program():
         assert np.abs(np.asarray(new.nominal[i]) - np.asarray(s1.nominal)).max() < BATCH_TOL
         assert np.array_equal(np.asarray(new.key[i]), np.asarray(s1.key))     # keys split alike, exactly
         assert int(info.finite[i]) == int(i1.finite) == 32
-    before = mppi._plan_batch._cache_size()
+    before = mppi.core._plan_batch._cache_size()
     obs2 = _stack([o._replace(goal=o.goal + 0.1) for o in obs])
     mppi.plan_batch(SMALL_TAL, model, v, new, obs2)
-    assert mppi._plan_batch._cache_size() == before
+    assert mppi.core._plan_batch._cache_size() == before
 
 
 def test_plan_batch_names_the_bad_input():
@@ -448,7 +448,7 @@ def test_planner_does_not_recompile_and_checks_its_inputs():
             obs = mppi.observation(heights, rng.uniform(-1, 1, 2), [*rng.uniform(-1, 1, 2), 0.06, 0, 0, 0.5 * i],
                                    rng.uniform(-1, 1, 2))
             u, state, info = p(state, obs)
-            now = [f._cache_size() for f in (mppi._first, mppi._part, mppi._last)]
+            now = [f._cache_size() for f in (mppi.workers._first, mppi.workers._part, mppi.workers._last)]
             sizes = sizes or now
             assert now == sizes and np.all(np.isfinite(np.asarray(u)))
         with pytest.raises(ValueError, match=r"obs.goal must be \[2\]"):
@@ -495,8 +495,8 @@ def test_the_plan_compiles_with_the_models_own_xla_options():
     assert mppi.compiler_options(Integrator()) is None
     state = mppi.init_state(SMALL_TAL, jax.random.PRNGKey(0))
     obs = mppi.observation(np.random.default_rng(2).normal(0, 0.05, (64, 64)), [0, 0], [0, 0, 0.06, 0, 0, 0], [1, 0.3])
-    tuned = mppi._plan.lower(SMALL_TAL, model, v, state, obs).compile()
-    plain = jax.jit(mppi._plan.__wrapped__, static_argnames=("config", "model")).lower(
+    tuned = mppi.core._plan.lower(SMALL_TAL, model, v, state, obs).compile()
+    plain = jax.jit(mppi.core._plan.__wrapped__, static_argnames=("config", "model")).lower(
         SMALL_TAL, model, v, state, obs).compile()
     if "ynn" in plain.as_text():                 # where this jaxlib uses YNNPACK at all
         assert "ynn" not in tuned.as_text()
@@ -523,14 +523,14 @@ def test_planner_batch_is_each_plan_bitwise(workers):
         u, new, info = p.batch(_stack(states), _stack(obs))
         # Counted after the first batch: its host (NumPy) slices are a dispatch signature
         # of their own in jit's cache beside plan's device arrays, though not a compile.
-        before = mppi._plan._cache_size()
+        before = mppi.core._plan._cache_size()
         assert u.shape == (3, 2) and info.rollouts.shape == (3, 32, 6, 6) and new.key.shape == (3, 2)
         for i, single in enumerate(singles):
             got = jax.tree_util.tree_map(lambda a: a[i], (u, new, info))
             for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(single)):
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         p.batch(_stack(states[:2]), _stack([o._replace(goal=o.goal + 0.2) for o in obs[:2]]))
-        assert mppi._plan._cache_size() == before
+        assert mppi.core._plan._cache_size() == before
         dead = _stack(obs)._replace(heights=_stack(obs).heights.at[1].set(jnp.nan))
         with pytest.raises(ValueError, match=r"obs.heights has no known \(finite\) cell \(map \[1\]\)"):
             p.batch(_stack(states), dead)

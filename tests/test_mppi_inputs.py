@@ -186,10 +186,10 @@ def test_bad_input_is_a_value_error_naming_it(case, planning_models):
     model, v = planning_models["tal"]
     args = dict(config=CFG, model=model, variables=v, state=STATE, obs=_tal_obs())
     args.update(change)
-    before = mppi._plan._cache_size()
+    before = mppi.core._plan._cache_size()
     with pytest.raises(ValueError, match=message):
         mppi.plan(args["config"], args["model"], args["variables"], args["state"], args["obs"])
-    assert mppi._plan._cache_size() == before                   # raised before tracing
+    assert mppi.core._plan._cache_size() == before                   # raised before tracing
 
 
 def test_good_input_still_plans_and_shapes_are_checked_under_jit():
