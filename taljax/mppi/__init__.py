@@ -1,7 +1,7 @@
 """Model Predictive Path Integral control (MPPI) with any taljax model, one XLA program per plan.
 
 ``plan(config, model, variables, state, obs) -> (control, new_state, info)`` checks its
-inputs on the host, then calls the jit boundary ``_plan``: ``config`` and ``model`` are
+inputs on the host, then calls the jit boundary ``core._plan``: ``config`` and ``model`` are
 static (frozen, hashable), everything that changes per call (map, robot state, goal,
 nominal sequence, key, even the model's variables) is traced, so new maps, states and
 goals never recompile. Inside: unknown cells filled (below), the map embedding once
