@@ -27,6 +27,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
 import _peers  # noqa: E402
+from planning_frequency import _obs  # noqa: E402  (the same observation as its rows)
 from _util import cpu_info, write_json  # noqa: E402
 
 from taljax import checkpoint as ckpt  # noqa: E402
@@ -80,8 +81,7 @@ def main(argv=None) -> int:
 
     c = ckpt.load_default()
     model, v = c.model, jax.tree_util.tree_map(jnp.asarray, c.variables)
-    rng = np.random.default_rng(0)
-    obs = mppi.observation(rng.normal(0, 0.05, (64, 64)), [0.0, 0.0], [0.0, 0.0, 0.06, 0.0, 0.0, 0.0], [1.5, 0.3])
+    obs = _obs(np.random.default_rng(0))
     cfg = mppi.MPPIConfig(trajectories=False)
     state = mppi.init_state(cfg, jax.random.PRNGKey(0))
     ctx = jax.jit(model.embed_map)(v, obs.heights, obs.center)
