@@ -148,25 +148,28 @@ _DEVICE_SCRIPT = """
 import json, sys
 from taljax import train
 cfg = train.TrainConfig(stage="tal", epochs=1, max_steps=4, maps_per_batch=4, warmup_steps=2)
-runs = [train.train(sys.argv[1], f"{sys.argv[2]}/dev{n}", "tal", cfg=cfg, show_progress=False, devices=n)
-        for n in (1, 2)]
+runs = [train.train(sys.argv[1], f"{sys.argv[2]}/dev{n}", "tal", cfg=cfg, show_progress=False, devices=n,
+                    init=sys.argv[3]) for n in (1, 2)]
 print(json.dumps({"devices": [r["devices"] for r in runs]}))
 """
 
 
 # Stage 1: both stages go through the same sharded train_step, and stage 1 is the one with
 # BatchNorm statistics that must be reduced across devices. One process with two simulated
-# devices trains on one and then on both, so the model is initialised (slow, op by op) in
-# one process only.
-def test_two_devices_match_one(data, tmp_path):
+# devices trains on one and then on both, both from the stage-1 run's weights (``init``): a
+# fresh TAL initialisation would compile for 15 s in that process, whose XLA flags no
+# other process shares (so none of the test session's compiles is reused).
+def test_two_devices_match_one(data, stage1, tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    p = subprocess.run([sys.executable, "-c", _DEVICE_SCRIPT, str(data / "data"), str(tmp_path)],
+    p = subprocess.run([sys.executable, "-c", _DEVICE_SCRIPT, str(data / "data"), str(tmp_path), stage1[0]],
                        capture_output=True, text=True, env=env, timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     assert json.loads(p.stdout.strip().splitlines()[-1])["devices"] == [1, 2]
     one, two = (_params(str(tmp_path / f"dev{n}" / "checkpoint.msgpack")) for n in (1, 2))
     for x, y in zip(one, two):
         assert np.allclose(x, y, rtol=DEVICE_TOL, atol=DEVICE_TOL)
+    start = _params(os.path.join(stage1[0], "checkpoint.msgpack"))
+    assert max(float(np.abs(x - s).max()) for x, s in zip(one, start)) > 10 * DEVICE_TOL   # it trained
 
 
 def test_device_count_is_checked(data, tmp_path):
