@@ -18,6 +18,9 @@ from taljax.models import tal
 
 # Cross-device reductions sum in another order: float32 round-off only.
 DEVICE_TOL = 1e-5
+# The least that the two-device test's four steps must move some weight from where
+# they started, so that agreeing runs are runs that trained (they move one by 3.5e-3).
+TRAINED_MIN = 1e-4
 # The batched unfolded rollout (training) and the folded per-sample step (planning) compute
 # one function in two orders of float32 arithmetic, compounded over a few steps.
 ROLLOUT_TOL = 1e-4
@@ -169,7 +172,7 @@ def test_two_devices_match_one(data, stage1, tmp_path):
     for x, y in zip(one, two):
         assert np.allclose(x, y, rtol=DEVICE_TOL, atol=DEVICE_TOL)
     start = _params(os.path.join(stage1[0], "checkpoint.msgpack"))
-    assert max(float(np.abs(x - s).max()) for x, s in zip(one, start)) > 10 * DEVICE_TOL   # it trained
+    assert max(float(np.abs(x - x0).max()) for x, x0 in zip(one, start)) > TRAINED_MIN
 
 
 def test_device_count_is_checked(data, tmp_path):
