@@ -59,11 +59,22 @@ class TrialJournal:
         return done
 
     def add(self, rec: dict) -> None:
+        """Append one finished trial. A write the disk refuses (full, read-only) leaves the
+        journal as it was, no line cut short and no empty journal, and raises."""
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        with open(self.path, "a") as f:
-            f.write(json.dumps({"key": self.key, "record": rec}) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        size = os.path.getsize(self.path) if os.path.exists(self.path) else None
+        try:
+            with open(self.path, "a") as f:
+                f.write(json.dumps({"key": self.key, "record": rec}) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError:
+            with contextlib.suppress(OSError):
+                if size is None:
+                    os.unlink(self.path)
+                else:
+                    os.truncate(self.path, size)
+            raise
 
     def remove(self) -> None:
         with contextlib.suppress(FileNotFoundError):

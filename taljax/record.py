@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from taljax import executor
+from taljax import _fs, executor
 from taljax import terrain as terrain_mod
 from taljax._fs import atomic_file
 from taljax.bag import SIM_TOPICS, BagError, BagWriter, bag_info, read_metadata
@@ -33,6 +33,11 @@ from taljax.sim.vehicle import VehicleParams
 from taljax.sim.world import CONTROL_RATE_HZ, Simulator
 
 PRESETS = ("paper", "courses", "walled")
+# A bag of less than 6 s holds one elevation map and a few commands: no data set can cut a
+# segment from it, while every bag costs a process start and a manifest entry.
+MIN_BAG_MINUTES = 0.1
+# 100 hours (the CLI's most) in 3-minute bags; the paper's recording is 12.
+MAX_BAGS = 2000
 FORMAT = "taljax-recording/1"     # the manifest's "format"
 
 
@@ -72,9 +77,13 @@ def plan(terrain: str, minutes: float, seed: int, bag_minutes: float = 5.0, map_
         raise ValueError(f"walls are for course terrains ({', '.join(terrain_mod.COURSES)}), not {terrain!r}")
     if not (minutes > 0 and math.isfinite(minutes)):
         raise ValueError(f"minutes must be positive, got {minutes}")
-    if not bag_minutes > 0:
-        raise ValueError(f"bag minutes must be positive, got {bag_minutes}")
+    if not (bag_minutes >= MIN_BAG_MINUTES and math.isfinite(bag_minutes)):
+        raise ValueError(f"bag minutes must be at least {MIN_BAG_MINUTES:g} ({MIN_BAG_MINUTES * 60:g} s), "
+                         f"got {bag_minutes:g}")
     n = max(1, math.ceil(minutes / bag_minutes - 1e-9))
+    if n > MAX_BAGS:
+        raise ValueError(f"{minutes:g} minutes in bags of {bag_minutes:g} minutes are {n} bags, more than "
+                         f"{MAX_BAGS} in one recording: use longer bags (--bag-minutes)")
     # The walled entry keeps the unwalled recordings' layouts (the shipped models' data) as they were.
     ss = np.random.SeedSequence([seed, terrain_mod.KINDS.index(terrain)] + ([1] if walls else []))
     seeds = [int(s.generate_state(1)[0]) for s in ss.spawn(2 * n)]
@@ -313,10 +322,11 @@ def _check_bags(out: str, specs: Sequence[BagSpec], found: dict[str, dict]) -> N
 
 
 def check_out_dir(out: str, specs: Sequence[BagSpec] = ()) -> str:
-    """Before anything is written: create ``out`` if needed, make sure we can write there
-    and that it holds nothing but a taljax recording whose bags of the names of ``specs``
-    were recorded with those specs. Returns its absolute path; raises OSError (cannot
-    create or write) or ValueError (what it holds) with a one-line reason."""
+    """Before anything is written: we can create or write ``out``, and it holds nothing but
+    a taljax recording whose bags of the names of ``specs`` were recorded with those specs.
+    Creates nothing (:func:`record` makes ``out`` when it starts recording). Returns its
+    absolute path; raises OSError (cannot create or write) or ValueError (what it holds)
+    with a one-line reason."""
     out = os.path.abspath(out)
     if os.path.exists(out) and not os.path.isdir(out):
         raise OSError(f"--out {out} exists and is not a directory")
@@ -325,16 +335,15 @@ def check_out_dir(out: str, specs: Sequence[BagSpec] = ()) -> str:
             _check_bags(out, specs, _existing_bags(out))
         except PermissionError as e:
             raise OSError(f"--out {out} is not readable ({e.strerror})") from None
-    try:
-        os.makedirs(out, exist_ok=True)
-    except OSError as e:
-        raise OSError(f"cannot create --out {out} ({e.strerror})") from None
-    try:
-        fd, p = tempfile.mkstemp(dir=out, prefix=".write-test-")
-        os.close(fd)
-        os.unlink(p)
-    except OSError as e:
-        raise OSError(f"--out {out} is not writable ({e.strerror})") from None
+        where = out
+    else:
+        where = os.path.dirname(out)
+        while not os.path.isdir(where):
+            if os.path.lexists(where):
+                raise OSError(f"cannot create --out {out}: {where} is not a directory")
+            where = os.path.dirname(where)
+    if not os.access(where, os.W_OK | os.X_OK):
+        raise OSError(f"--out {out} is not writable ({where}: permission denied)")
     return out
 
 
@@ -356,13 +365,27 @@ def record(specs: list[BagSpec], out: str, jobs: int | None = None, show_progres
     bags are kept, those of ``specs`` already there (same spec) are not recorded again, and
     the manifest lists every bag in ``out``; its ``last_run`` describes this run only.
     Raises :class:`taljax.executor.ExecutorError` (before writing anything) when Ray is
-    missing or its cluster unreachable."""
-    from tqdm import tqdm
-
+    missing or its cluster unreachable, :class:`taljax._fs.OutputBusy` when another
+    process is recording into ``out``."""
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
         raise ValueError("bag names must be unique")
-    out = check_out_dir(out, specs)
+    # One recorder a folder: a second one into the same --out is refused, naming this one.
+    with _fs.exclusive(out, "--out"):
+        out = check_out_dir(out, specs)
+        made = not os.path.isdir(out)
+        try:
+            os.makedirs(out, exist_ok=True)
+            return _record(specs, out, jobs, show_progress, ray)
+        except BaseException:
+            if made and not any(n.endswith(".mcap") for n in os.listdir(out)):
+                shutil.rmtree(out, ignore_errors=True)   # nothing recorded: no empty recording left
+            raise
+
+
+def _record(specs, out, jobs, show_progress, ray) -> dict:
+    from tqdm import tqdm
+
     found = _existing_bags(out)
     paths = {s.name: os.path.join(out, s.name + ".mcap") for s in specs}
     todo = [s for s in specs if not (os.path.exists(paths[s.name]) and _valid_bag(paths[s.name]))]
@@ -374,10 +397,16 @@ def record(specs: list[BagSpec], out: str, jobs: int | None = None, show_progres
                disable=not show_progress or not todo, dynamic_ncols=True)
     try:
         _run_units(ex, todo, paths, results, bar, show_progress)
-    finally:  # also on interruption: the finished bags keep their statistics
+    except BaseException:
+        # Interrupted or failed: the finished bags keep their statistics, if the disk lets
+        # the manifest be written (a full one may be why it failed: that error is the one
+        # to tell, and the bags left without an entry read their spec from themselves).
         bar.close()
-        manifest = _write_manifest(out, specs, found, todo, results, time.perf_counter() - t0, ex)
-    return manifest
+        with contextlib.suppress(OSError):
+            _write_manifest(out, specs, found, todo, results, time.perf_counter() - t0, ex)
+        raise
+    bar.close()
+    return _write_manifest(out, specs, found, todo, results, time.perf_counter() - t0, ex)
 
 
 def _run_units(ex, todo, paths, results, bar, show_progress):
@@ -437,8 +466,7 @@ def _write_manifest(out, specs, found, todo, results, wall, ex) -> dict:
                             "already_present": len(specs) - len(todo),
                             "real_time_factor": round(sim_s / wall, 2) if sim_s and wall > 0 else None,
                             "complete": all(present(s.name) for s in specs)}
-    tmp = os.path.join(out, ".manifest.json.partial")
-    with open(tmp, "w") as f:
+    # Written after an interrupt too: it lists the bags that finished before it.
+    with atomic_file(os.path.join(out, "manifest.json"), "w", on_interrupt=True) as f:
         json.dump(manifest, f, indent=1, sort_keys=True)
-    os.replace(tmp, os.path.join(out, "manifest.json"))
     return manifest

@@ -130,6 +130,11 @@ def test_model_export_keeps_existing_outputs(tmp_path, capsys):
     assert cli.main(["model", "export", src, str(dst)]) == 2
     assert "already exists (use --overwrite" in _err(capsys)
     assert dst.read_bytes() == b"precious"
+    # --overwrite replaces a checkpoint only, never another kind's file.
+    assert cli.main(["model", "export", src, str(dst), "--overwrite"]) == 2
+    assert "is not a taljax checkpoint; --overwrite replaces only a taljax checkpoint" in _err(capsys)
+    assert dst.read_bytes() == b"precious"
+    shutil.copyfile(ckpt.default_path("explicit"), dst)
     assert cli.main(["model", "export", src, str(dst), "--overwrite"]) == 0
     assert ckpt.load(dst).kind == "wmvct"
 

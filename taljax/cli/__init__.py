@@ -11,6 +11,7 @@ Exit codes: 0 success, 1 runtime failure, 2 bad input (one line on stderr saying
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
 
@@ -56,6 +57,26 @@ def _interrupted(command: str | None, args) -> int:
     return 130
 
 
+# A write that the file system refused (full, over quota, read-only, a folder gone or a file
+# where one should be): a fact about the machine, not a bug, so one line, not a traceback.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.ENOENT, errno.ENOTDIR, errno.EFBIG, errno.EIO}
+
+
+def _write_failed(command: str | None, args, e: OSError) -> int:
+    """One line for a refused write: the path, the reason, and what was kept (the same
+    account an interrupt gives: outputs are committed only when complete)."""
+    what = "nothing written"
+    for g in _GROUPS:
+        what = _group(g).INTERRUPTED.get(command, what)
+    what = what(args) if callable(what) else what
+    # A write's OSError names no file (only an open's does): the command's output then.
+    path = e.filename or next((v for v in (getattr(args, k, None) for k in ("out", "json", "record"))
+                               if isinstance(v, str)), None)
+    where = f"cannot write {path}: " if path else ""
+    print(f"taljax: error: {where}{e.strerror or e}; {what}", file=sys.stderr)
+    return 1
+
+
 def main(argv=None) -> int:
     from taljax import _interrupt
 
@@ -83,6 +104,12 @@ def _main(argv) -> int:
         return 141
     except KeyboardInterrupt:
         return _interrupted(command, args)
+    except OSError as e:
+        if _interrupt.received() is not None:
+            return _interrupted(command, args)
+        if e.errno not in _WRITE_ERRNOS:
+            raise
+        return _write_failed(command, args, e)
     except Exception:
         # An interrupt can surface as another error: numpy's C import, interrupted,
         # reports an ImportError. After a signal, whatever ends the command is that signal.

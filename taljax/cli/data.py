@@ -80,7 +80,8 @@ def add_parsers(sub) -> None:
 
 # What an interrupt leaves behind: the one line printed with exit 130.
 INTERRUPTED = {
-    "simulate": "finished bags are complete, their manifest up to date; nothing partial kept",
+    "simulate": "finished bags are complete and kept (the manifest lists them, or the next run reads their "
+                "specs from them); nothing partial kept",
     "dataset": "no data set written; an existing --out is unchanged",
     "bag": "nothing written (a conversion leaves no OUT)",
 }
@@ -111,7 +112,7 @@ def _simulate(args) -> int:
         return c.fail(str(e))
     try:
         manifest = record.record(specs, args.out, args.jobs, show_progress=not args.no_progress, ray=args.ray)
-    except ExecutorError as e:
+    except (ValueError, ExecutorError) as e:   # ValueError: another recorder holds --out
         return c.fail(str(e))
     if args.json:
         print(json.dumps(manifest, indent=1, sort_keys=True))

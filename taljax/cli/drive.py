@@ -77,9 +77,11 @@ def add_parsers(sub) -> None:
 
 
 INTERRUPTED = {
-    "navigate": lambda a: (f"no trials written to {a.json}; those finished are kept in {_journal(a.json)} "
-                           f"(the same command resumes)" if a is not None and a.json else
-                           "no trials written (with --json the finished ones are kept to resume)"),
+    "navigate": lambda a: (("" if a is None or not a.json else f"no trials written to {a.json}; ") + (
+        f"those finished are kept in {_journal(a.json)} (the same command resumes)"
+        if a is not None and a.json and os.path.exists(_journal(a.json)) else
+        "no trials kept" if a is not None and a.json else
+        "no trials written (with --json the finished ones are kept to resume)")),
     "demo": "episode stopped",
     "view": "stopped",
 }
@@ -92,43 +94,73 @@ def _journal(json_path: str) -> str:
 
 
 def _navigate(args) -> int:
-    from taljax import checkpoint, navigate
+    import contextlib
+
+    from taljax import _fs, checkpoint, navigate
     from taljax.executor import ExecutorError
-    from taljax._fs import atomic_file, check_output_file
 
     if args.seed + args.trials - 1 > c.MAX_SEED:
         return c.fail(f"--seed {args.seed} with --trials {args.trials} runs past the last seed {c.MAX_SEED}")
-    try:  # before the trials: minutes of driving must not be lost to a bad path at the end
+    with contextlib.ExitStack() as held:
+        try:  # before the trials: minutes of driving must not be lost to a bad path at the end
+            _check_navigate_outputs(args)
+            # One writer an output: a second run onto the same --json or --record waits for none.
+            for flag, path in (("--json", args.json), ("--record", args.record)):
+                if path:
+                    held.enter_context(_fs.exclusive(path, flag))
+            if args.json:
+                _fs.check_output_file(args.json, args.overwrite, "--json", "a JSON file", _fs.is_json_file)
+            if args.record:
+                _check_record_dir(args)
+        except ValueError as e:
+            return c.fail(str(e))
+        cfg = navigate.TrialConfig(time_limit_s=args.time_limit, goal_tolerance=args.goal_tolerance,
+                                   mode=args.mode, compute_scale=args.compute_scale, level=args.course)
+        try:
+            r = navigate.run_trials(args.planner, args.trials, args.seed, cfg, terrain_path=args.terrain,
+                                    checkpoint=args.checkpoint,
+                                    mppi_kw={"samples": args.samples, "horizon": args.horizon}, jobs=args.jobs,
+                                    goal=args.goal, show_progress=not args.no_progress, ray=args.ray,
+                                    journal=_journal(args.json) if args.json else None, record_dir=args.record,
+                                    workers=args.workers)
+        except (navigate.NavigationError, checkpoint.CheckpointError, ValueError, ExecutorError) as e:
+            return c.fail(str(e))
+        print(f"{'seed':>6} {'outcome':<9}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}"
+              f"{'|pitch| mean/max':>18}{'plan Hz':>9}")
+        for t in r["trials"]:
+            print(f"{t['seed']:>6} {t['outcome']:<9}{t['time_s']:>8.1f}{t['path_length_m']:>8.2f}"
+                  f"{t['roll_mean']:>9.3f}/{t['roll_max']:.2f}{t['pitch_mean']:>10.3f}/{t['pitch_max']:.2f}"
+                  f"{t['planning_hz']:>9.1f}")
+        ts = f", time {r['time_s_mean']:.1f} +- {r['time_s_std']:.1f} s" if r["time_s_mean"] is not None else ""
+        print(f"{args.planner}: {r['successes']}/{r['n_trials']} successes{ts} ({args.mode}"
+              f"{f', compute x{args.compute_scale:g}' if args.mode == 'realtime' else ''}; {r['wall_s']:.0f} s wall)")
         if args.json:
-            check_output_file(args.json, args.overwrite, "--json")
-        if args.record:
-            _check_record_dir(args)
-    except ValueError as e:
-        return c.fail(str(e))
-    cfg = navigate.TrialConfig(time_limit_s=args.time_limit, goal_tolerance=args.goal_tolerance, mode=args.mode,
-                               compute_scale=args.compute_scale, level=args.course)
-    try:
-        r = navigate.run_trials(args.planner, args.trials, args.seed, cfg, terrain_path=args.terrain,
-                                checkpoint=args.checkpoint, mppi_kw={"samples": args.samples, "horizon": args.horizon},
-                                jobs=args.jobs, goal=args.goal, show_progress=not args.no_progress, ray=args.ray,
-                                journal=_journal(args.json) if args.json else None, record_dir=args.record,
-                                workers=args.workers)
-    except (navigate.NavigationError, checkpoint.CheckpointError, ValueError, ExecutorError) as e:
-        return c.fail(str(e))
-    print(f"{'seed':>6} {'outcome':<9}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}{'|pitch| mean/max':>18}"
-          f"{'plan Hz':>9}")
-    for t in r["trials"]:
-        print(f"{t['seed']:>6} {t['outcome']:<9}{t['time_s']:>8.1f}{t['path_length_m']:>8.2f}"
-              f"{t['roll_mean']:>9.3f}/{t['roll_max']:.2f}{t['pitch_mean']:>10.3f}/{t['pitch_max']:.2f}"
-              f"{t['planning_hz']:>9.1f}")
-    ts = f", time {r['time_s_mean']:.1f} +- {r['time_s_std']:.1f} s" if r["time_s_mean"] is not None else ""
-    print(f"{args.planner}: {r['successes']}/{r['n_trials']} successes{ts} ({args.mode}"
-          f"{f', compute x{args.compute_scale:g}' if args.mode == 'realtime' else ''}; {r['wall_s']:.0f} s wall)")
-    if args.json:
-        with atomic_file(args.json, "w") as f:
-            json.dump(r, f, indent=1)
-        navigate.TrialJournal(_journal(args.json), "").remove()   # the trials are in --json now
+            with _fs.atomic_file(args.json, "w") as f:
+                json.dump(r, f, indent=1)
+            navigate.TrialJournal(_journal(args.json), "").remove()   # the trials are in --json now
     return 0
+
+
+def _check_navigate_outputs(args) -> None:
+    """The outputs (``--json``, every replay ``--record`` would write) are distinct and none
+    is an input (``--checkpoint``, ``--terrain``). Raises ValueError naming both."""
+    from taljax import _fs
+    from taljax.journal import checkpoint_file
+    from taljax.navigate import record_name
+
+    inputs = {"--checkpoint": checkpoint_file(args.checkpoint), "--terrain": args.terrain}
+    outputs = {"--json": args.json}
+    if args.record:
+        names = [record_name(args.planner, s) for s in range(args.seed, args.seed + args.trials)]
+        outputs.update({f"--record's {n}": os.path.join(args.record, n) for n in names})
+    if args.json and args.record:
+        replays = {os.path.realpath(p): p for f, p in outputs.items() if f != "--json"}
+        if os.path.realpath(args.json) in replays:
+            raise ValueError(f"--json {args.json} is one of --record's replays "
+                             f"({os.path.basename(replays[os.path.realpath(args.json)])}); give the JSON "
+                             f"another path")
+    for flag, path in outputs.items():
+        _fs.check_distinct({flag: path}, inputs)
 
 
 def _check_record_dir(args) -> None:
@@ -146,26 +178,32 @@ def _check_record_dir(args) -> None:
 
 
 def _demo(args) -> int:
-    from taljax import navigate, planners, viewer
-    from taljax._fs import atomic_file, check_output_file
+    import contextlib
+
+    from taljax import _fs, navigate, planners, viewer
 
     if args.planner not in planners.SHIPPED:
         return c.fail(f"unknown demo planner {args.planner!r}; choose from {', '.join(planners.SHIPPED)}")
-    try:
-        planners.check_workers(args.planner, args.workers)
+    with contextlib.ExitStack() as held:
+        try:
+            planners.check_workers(args.planner, args.workers)
+            _fs.check_distinct({"--json": args.json, "--record": args.record})
+            for flag, path in (("--json", args.json), ("--record", args.record)):
+                if path:
+                    held.enter_context(_fs.exclusive(path, flag))
+            if args.json:
+                _fs.check_output_file(args.json, args.overwrite, "--json", "a JSON file", _fs.is_json_file)
+            if args.record:
+                viewer.check_record_path(args.record, args.overwrite)
+            rec = viewer.run_demo(port=args.port, seed=args.seed, planner=args.planner, course=args.course,
+                                  time_limit=args.time_limit, keep_open=args.keep_open, headless=args.headless,
+                                  wait_client_s=args.wait_client or 0.0, record=args.record,
+                                  overwrite=args.overwrite, workers=args.workers)
+        except (navigate.NavigationError, viewer.ViewerError, ValueError) as e:
+            return c.fail(str(e))
         if args.json:
-            check_output_file(args.json, args.overwrite, "--json")
-        if args.record:
-            viewer.check_record_path(args.record, args.overwrite)
-        rec = viewer.run_demo(port=args.port, seed=args.seed, planner=args.planner, course=args.course,
-                              time_limit=args.time_limit, keep_open=args.keep_open, headless=args.headless,
-                              wait_client_s=args.wait_client or 0.0, record=args.record, overwrite=args.overwrite,
-                              workers=args.workers)
-    except (navigate.NavigationError, viewer.ViewerError, ValueError) as e:
-        return c.fail(str(e))
-    if args.json:
-        with atomic_file(args.json, "w") as f:
-            json.dump(rec, f)
+            with _fs.atomic_file(args.json, "w") as f:
+                json.dump(rec, f)
     return 0
 
 
@@ -184,7 +222,7 @@ def _view(args) -> int:
         except viewer.ViewerError as e:
             return c.fail(str(e))
         return 0
-    if not os.path.isfile(args.bag):
+    if not os.path.exists(args.bag):    # a file, or a ROS 2 bag folder
         return c.fail(f"{args.bag}: no such bag")
     try:
         viewer.replay_bag(args.bag, port=args.port, horizon=args.horizon, speed=args.speed, seconds=args.seconds)

@@ -175,12 +175,21 @@ def _baseline_info(ck, as_json: bool) -> int:
 
 
 def _model_export(args) -> int:
-    from taljax import checkpoint
-    from taljax._fs import check_output_file
+    from taljax import _fs, checkpoint
+    from taljax.journal import checkpoint_file
+
+    def is_checkpoint(path):
+        try:
+            checkpoint.read_meta(path)
+        except checkpoint.CheckpointError:
+            return False
+        return True
 
     try:
-        check_output_file(args.out, args.overwrite, "output")
-        ck = checkpoint.export(args.run, args.out)
+        _fs.check_distinct({"output": args.out}, {"RUN": checkpoint_file(args.run)})
+        with _fs.exclusive(args.out, "output"):
+            _fs.check_output_file(args.out, args.overwrite, "output", "a taljax checkpoint", is_checkpoint)
+            ck = checkpoint.export(args.run, args.out)
     except (checkpoint.CheckpointError, ValueError) as e:
         return c.fail(str(e))
     what = f"preset {ck.config.preset}" if ck.kind == "tal" else f"model {ck.kind}"

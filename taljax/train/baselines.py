@@ -135,6 +135,11 @@ def train_baseline(kind: str, data: str, out: str, cfg: BaselineConfig | None = 
     ``resume``, ``cfg=None`` takes the run's settings and a given one must equal them but
     in ``max_steps`` and ``checkpoint_every``.
     """
+    with runs.writing(out):
+        return _train_baseline(kind, data, out, cfg, show_progress, overwrite, resume, devices)
+
+
+def _train_baseline(kind, data, out, cfg, show_progress, overwrite, resume, devices) -> dict:
     _check_call(kind, data, out, resume, overwrite)
     if cfg is None:
         cfg = runs.recorded_config(out, BaselineConfig) if resume else BaselineConfig()

@@ -8,11 +8,13 @@ and never writes where its own inputs are.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 from typing import Any
 
+from taljax import _fs
 from taljax import checkpoint as ckpt
 from taljax._fs import atomic_file, within
 from taljax.train.config import RESUME_MAY_CHANGE, TrainConfig, TrainError, config_of
@@ -73,6 +75,8 @@ def check_output(out: str, inputs: tuple[tuple[str, str, str], ...] = (), data: 
         if os.path.lexists(ck) and within(ck, out):
             how = "is" if real(ck) == real(out) else "contains"
             raise TrainError(f"--out {out} {how} the {noun} {flag} {path}; {_elsewhere(flag)}")
+    if data is not None and os.path.exists(data) and not os.path.isdir(data):
+        raise TrainError(f"--data {data} is a file, not a data set directory (taljax dataset build)")
     if data is not None and os.path.lexists(data) and within(data, out):
         how = "is" if real(data) == real(out) else "contains"
         raise TrainError(f"--out {out} {how} the data set --data {data}; write the run elsewhere")
@@ -99,6 +103,33 @@ def check_output(out: str, inputs: tuple[tuple[str, str, str], ...] = (), data: 
             listed = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
             raise TrainError(f"--overwrite: {out} holds other files than a run's ({listed}); "
                              f"only a run directory is replaced")
+
+
+@contextlib.contextmanager
+def writing(out: str):
+    """Training into ``out``: this process alone writes it (:func:`taljax._fs.exclusive`; a
+    second training into the same ``out`` is refused with ``OutputBusy``, naming the
+    holder), and a call that fails or is interrupted before its first checkpoint leaves no
+    empty run folder of its own making. Over several processes only the writer (process
+    0) takes the lock: the others write nothing."""
+    from taljax import distributed
+
+    if not distributed.is_writer():
+        yield
+        return
+    existed = os.path.lexists(out)
+    with _fs.exclusive(out, "--out"):
+        try:
+            yield
+        except BaseException:
+            if not existed and os.path.isdir(out) and not os.path.islink(out):
+                for name in os.listdir(out):   # a killed writer's temporary files only
+                    if _is_run_file(name) and name.endswith(".partial"):
+                        with contextlib.suppress(OSError):
+                            os.unlink(os.path.join(out, name))
+                with contextlib.suppress(OSError):
+                    os.rmdir(out)              # only if empty: a checkpoint written is kept
+            raise
 
 
 def _elsewhere(flag: str) -> str:

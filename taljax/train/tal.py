@@ -209,6 +209,13 @@ def train(data: str, out: str, stage: str = "tal", preset: str | None = None, ta
     1, if given) and ``tal_run`` (stage 2, if given and recorded) must be the run's; else a
     :class:`TrainError` lists what differs.
     """
+    with runs.writing(out):
+        return _train(data, out, stage, preset, tal_run, cfg, resume, show_progress, devices, init, overwrite,
+                      map_branch, prune)
+
+
+def _train(data, out, stage, preset, tal_run, cfg, resume, show_progress, devices, init, overwrite, map_branch,
+           prune) -> dict:
     _check_call(data, out, stage, tal_run, init, resume, overwrite, map_branch, prune)
     if cfg is None:
         cfg = dataclasses.replace(runs.recorded_config(out), max_steps=None) if resume else TrainConfig(stage=stage)

@@ -39,8 +39,13 @@ def check_record_path(path: str, overwrite: bool = False, suffix: str | None = "
         raise ViewerError(f"--record {path}: the folder {folder} is not writable")
     if suffix is not None and os.path.isdir(p):
         raise ViewerError(f"--record {path} is a folder; give a file path")
-    if suffix is not None and os.path.exists(p) and not overwrite:
-        raise ViewerError(f"--record {path} already exists (use --overwrite to replace it)")
+    if suffix is not None and os.path.lexists(p):
+        if not overwrite:
+            raise ViewerError(f"--record {path} already exists (use --overwrite to replace it)")
+        try:   # never a device, a FIFO or a file that is no replay
+            _fs.check_replaceable(p, "--record", "an HTML replay", _fs.is_html_file)
+        except ValueError as e:
+            raise ViewerError(str(e)) from None
     return p
 
 
