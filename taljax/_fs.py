@@ -102,7 +102,7 @@ def exclusive(path: str, flag: str = "output"):
     dies however it dies: a lock file left by a killed process is taken over as it is.
     The file is removed on release; a waiter that locked a file removed meanwhile locks
     the new one instead (the inode check). Missing parent folders are created, and
-    removed again if the block fails leaving them empty. Where no lock file can be made
+    removed again if the block leaves them empty. Where no lock file can be made
     (a file in the way, a read-only disk) the block runs holding nothing: the command
     cannot write that output either, and its own checks say why."""
     import fcntl
@@ -149,15 +149,12 @@ def exclusive(path: str, flag: str = "output"):
         with contextlib.suppress(OSError):   # the PID only informs a refused writer: a full disk may refuse it
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        ok = False
         try:
             yield
-            ok = True
         finally:
             with contextlib.suppress(OSError):
                 os.unlink(lp)     # while locked: a waiter then finds its inode gone and retries
-            if not ok:
-                _remove_empty(made)
+            _remove_empty(made)   # those the output did not go into
     finally:
         if fd >= 0:
             os.close(fd)

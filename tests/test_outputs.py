@@ -58,7 +58,7 @@ def test_the_lock_names_its_holder_and_a_dead_holders_lock_is_taken_over(tmp_pat
                                                  rf"\(PID {os.getpid()}\)"):
             with _fs.exclusive(str(out), "--out"):
                 pass
-    assert os.listdir(tmp_path / "a" / "b") == []          # released: the lock file goes too
+    assert os.listdir(tmp_path) == []      # released: the lock file goes, and the folders it needed
     # A holder killed with SIGKILL leaves its lock file; the kernel released the lock.
     code = f"import os; from taljax import _fs; c = _fs.exclusive({str(out)!r}); c.__enter__(); os._exit(0)"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=HANG_GUARD_S)
@@ -263,3 +263,28 @@ def test_bag_counts_that_cannot_be_useful_are_refused_before_work(tmp_path, caps
     assert cli.main(["simulate", "--minutes", "6000", "--bag-minutes", "0.1", "--out", str(tmp_path / "b")]) == 2
     assert f"more than {record.MAX_BAGS} in one recording" in _err(capsys)
     assert not (tmp_path / "b").exists()
+
+
+def test_full_disk_training_leaves_no_run_folder(small_fs, small_data, capsys):
+    """A new run onto a full disk: exit 1, one line, and no empty run folder (on main the
+    folder stayed, holding nothing)."""
+    _fill(small_fs)
+    argv = ["train", "wmvct", "--data", str(small_data / "data"), "--out", str(small_fs / "run"), "--epochs", "1",
+            "--no-progress"]
+    assert cli.main(argv) == 1
+    assert "No space left on device" in (e := _err(capsys)) and f"no checkpoint written to {small_fs / 'run'}" in e
+    assert sorted(os.listdir(small_fs)) == [".filler"]
+
+
+def test_navigate_record_makes_its_folder_and_removes_it_if_left_empty(tmp_path, capsys, monkeypatch):
+    recs = tmp_path / "new" / "recs"
+    seen = []
+
+    def trials(*a, **k):
+        seen.append(os.path.isdir(k["record_dir"]))
+        raise navigate.NavigationError("stopped before the first trial")
+
+    monkeypatch.setattr(navigate, "run_trials", trials)
+    assert cli.main(["navigate", "--planner", "ol", "--trials", "1", "--record", str(recs)]) == 2
+    assert "stopped before the first trial" in _err(capsys)
+    assert seen == [True] and os.listdir(tmp_path) == []      # made for the trials, gone when left empty

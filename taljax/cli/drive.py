@@ -40,7 +40,7 @@ def add_parsers(sub) -> None:
     c.add_ray(nv, "trials")
     nv.add_argument("--json", help="write the trials to this JSON file (checked before the trials run); finished "
                                    "trials are kept beside it as they come, so an interrupted run resumes")
-    nv.add_argument("--record", metavar="DIR", help="write each trial's replay into this existing folder, one "
+    nv.add_argument("--record", metavar="DIR", help="write each trial's replay into this folder (made if needed), one "
                     "self-contained HTML file a trial (PLANNER_SEED.html; opens in any browser, offline)")
     nv.add_argument("--overwrite", action="store_true", help="replace an existing --json file or recordings")
     nv.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -112,6 +112,10 @@ def _navigate(args) -> int:
                 _fs.check_output_file(args.json, args.overwrite, "--json", "a JSON file", _fs.is_json_file)
             if args.record:
                 _check_record_dir(args)
+                if not os.path.isdir(args.record):   # made as --out folders are; gone again if left empty
+                    made = _missing(args.record)
+                    os.makedirs(args.record)
+                    held.callback(_remove_if_empty, made)
         except ValueError as e:
             return c.fail(str(e))
         cfg = navigate.TrialConfig(time_limit_s=args.time_limit, goal_tolerance=args.goal_tolerance,
@@ -163,12 +167,39 @@ def _check_navigate_outputs(args) -> None:
         _fs.check_distinct({flag: path}, inputs)
 
 
+def _missing(folder: str) -> list[str]:
+    """``folder`` and those above it that do not exist, deepest first."""
+    made, d = [], os.path.abspath(folder)
+    while not os.path.lexists(d):
+        made.append(d)
+        d = os.path.dirname(d)
+    return made
+
+
+def _remove_if_empty(folders: list[str]) -> None:
+    for d in folders:
+        try:
+            os.rmdir(d)
+        except OSError:
+            return     # it holds replays: kept, and so is everything above it
+
+
 def _check_record_dir(args) -> None:
-    """--record DIR must exist and be writable, and hold none of the trials' files (unless
-    --overwrite): checked before the first trial. Raises ValueError (ViewerError is one)."""
+    """--record DIR must be a writable folder or one that can be made, and hold none of the
+    trials' files (unless --overwrite): checked before the first trial. Raises ValueError
+    (ViewerError is one)."""
     from taljax.navigate import record_name
     from taljax.viewer.episode import ViewerError, check_record_path
 
+    if not os.path.lexists(args.record):
+        up = os.path.dirname(os.path.abspath(args.record))
+        while not os.path.lexists(up):
+            up = os.path.dirname(up)
+        if not os.path.isdir(up):
+            raise ValueError(f"--record {args.record}: {up} is not a folder")
+        if not os.access(up, os.W_OK | os.X_OK):
+            raise ValueError(f"--record {args.record}: cannot create it ({up} is not writable)")
+        return
     try:
         check_record_path(args.record, suffix=None)
         for seed in range(args.seed, args.seed + args.trials):
