@@ -124,9 +124,13 @@ def _simulate(args) -> int:
         rtf = f", real-time factor {run['real_time_factor']}" if run["real_time_factor"] else ""
         print(f"{len(now)} bag(s) recorded into {os.path.abspath(args.out)} "
               f"({run['recorded_sim_s'] / 60:.1f} min in {run['wall_s']:.1f} s on {run['jobs']} "
-              f"{'Ray CPU(s)' if run['executor'] == 'ray' else 'process(es)'}{rtf}; {events['rollover']} rollovers, {events['stuck']} stuck); it holds "
+              f"{'Ray CPU(s)' if run['executor'] == 'ray' else 'process(es)'}{rtf}; {_plural(events['rollover'], 'rollover')}, {events['stuck']} stuck); it holds "
               f"{len(manifest['bags'])} bag(s), {manifest['total_sim_s'] / 60:.1f} min")
     return 0
+
+
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def _bag_info(args) -> int:

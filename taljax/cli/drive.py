@@ -11,7 +11,10 @@ from taljax.cli import _common as c
 def add_parsers(sub) -> None:
     from taljax.navigate import MAX_TRIALS
 
-    nv = sub.add_parser("navigate", help="closed-loop navigation trials across rock courses")
+    nv = sub.add_parser("navigate", help="closed-loop navigation trials across rock courses",
+                        description="Drive a planner across generated rock courses (or a terrain file) to a goal, "
+                                    "trial after trial, in parallel processes: each trial's outcome, time, path "
+                                    "and attitude, and the number of successes.")
     # The names of taljax.planners.REGISTRY, written out: importing it here would load JAX
     # for every command's --help (2 s); a test keeps the two equal.
     nv.add_argument("--planner", required=True, help="tal, tal_reference, mppi_kinematic, mppi_explicit, "

@@ -12,7 +12,13 @@ _B, _T = tc.BaselineConfig, tc.TrainConfig
 
 
 def add_parsers(sub) -> None:
-    tr = sub.add_parser("train", help="train TAL (stage 1 tal, then stage 2 kd) or a baseline (wmvct, explicit)")
+    _add_train(sub)
+    _add_model(sub)
+
+
+def _add_train(sub) -> None:
+    tr = sub.add_parser("train", help="train TAL (stage 1 tal, then stage 2 kd), a baseline (wmvct, explicit) or "
+                                      "the behaviour-cloning policy (bc)")
     tsub = tr.add_subparsers(dest="train_command", required=True, parser_class=c.Parser)
     for name, hlp in (("wmvct", "the WMVCT baseline: fitted Ackermann gains and ride height, attitude MLP"),
                       ("explicit", "the explicit-patch model: TAL's heads on the real footprint patch"),
@@ -80,6 +86,8 @@ def add_parsers(sub) -> None:
         t.add_argument("--no-progress", action="store_true", help="no progress bar")
         t.set_defaults(func=_train)
 
+
+def _add_model(sub) -> None:
     mo = sub.add_parser("model", help="inspect models")
     msub = mo.add_subparsers(dest="model_command", required=True, parser_class=c.Parser)
     mi = msub.add_parser("info", help="parameter counts of a TAL preset or of any checkpoint (with its data and losses)")

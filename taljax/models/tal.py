@@ -1,7 +1,6 @@
 """Terrain-Attentive Learning (TAL): the model, as pure functions over explicit variables.
 
 Components (Flax linen modules; the paper's names):
-
 * ``e_m``  map encoder: CNN over the elevation map -> ``z_m`` ``[6, 6, 160]``.
 * ``e_ta`` terrain-attentive encoder: MLP over the query pose ``(x, y, sin yaw, cos yaw)``
   in the map frame -> attention weights ``[6, 6, 160]`` that gate ``z_m`` element-wise.
@@ -29,9 +28,8 @@ an SE(2) increment in the heading frame for x, y, z, yaw and absolute roll and p
 (the network itself predicts a residual on constant velocity and steady attitude:
 :func:`to_increment`).
 
-Conventions: maps ``[n, n]`` with the first index along +x (:mod:`taljax.terrain`), in the
-map frame (origin at the map centre); heights enter relative to the map's centre cell,
-divided by ``norm["map_scale"]``.
+Maps ``[n, n]``, first index along +x (:mod:`taljax.terrain`), origin at the map centre;
+heights enter relative to the centre cell, over ``norm["map_scale"]``.
 """
 
 from __future__ import annotations
