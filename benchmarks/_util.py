@@ -6,6 +6,16 @@ import json
 import os
 import threading
 
+# Where a benchmark writes its JSON unless told (--json / --out): a git-ignored folder, so
+# that running one leaves the checkout as it was. The committed results in results/ are
+# written by naming them (each file's command says so).
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")
+
+
+def default_out(name: str) -> str:
+    """``benchmarks/out/NAME``: a benchmark's output when none is named."""
+    return os.path.join(OUT, name)
+
 
 def write_json(path: str, obj) -> None:
     """Write a benchmark's results (making the folder), and say where."""

@@ -9,12 +9,12 @@ odometry at 50 Hz, commands at 20 Hz, the real robot's topics) with rosbags' wri
 ROS 1 bags (chunks uncompressed, lz4, and bz2 on a ``--bz2-minutes`` drive), ROS 2 sqlite3 and MCAP folders, and a bare MCAP
 file (``taljax bag convert`` of the ROS 1 bag); then times ``taljax.bag.read_bag`` on each
 (the fast numpy path for MCAP, rosbags for the others) and writes
-benchmarks/results/bag_read_speed_formats.json with the real-time factor of each (drive
+benchmarks/out/bag_read_speed_formats.json (--out: elsewhere) with the real-time factor of each (drive
 seconds per wall second read, and per CPU second of the process: on a shared machine the
 wall figure carries the other processes' load).
 
 Without BAG, records a 5-minute rock bag first (64 x 64 maps at 5 Hz, odometry at 50 Hz).
-Reports the median of repeats for each reader and writes benchmarks/results/bag_read_speed.json.
+Reports the median of repeats for each reader and writes benchmarks/out/bag_read_speed.json (--out: elsewhere).
 The mcap_ros2 path decodes every message into Python objects and then converts map layers
 (Python lists) to numpy, which is what a naive ingest would do.
 """
@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _util import write_json  # noqa: E402
+from _util import write_json, default_out  # noqa: E402
 
 
 def _mcap_ros2_read(path):
@@ -116,14 +116,13 @@ def main(argv=None) -> int:
     ap.add_argument("--formats", action="store_true", help="time every bag format on one written drive")
     ap.add_argument("--minutes", type=float, default=5.0, help="length of the --formats drive (default: 5)")
     ap.add_argument("--bz2-minutes", type=float, default=0.5, help="length of the bz2 bag's drive (default: 0.5)")
-    ap.add_argument("--out", default=None, help="result JSON (default: benchmarks/results/<name>.json)")
+    ap.add_argument("--out", default=None, help="result JSON (default: benchmarks/out/<name>.json)")
     args = ap.parse_args(argv)
-    results = os.path.join(os.path.dirname(__file__), "results")
     if args.formats:
-        formats(args.minutes, args.repeats, args.out or os.path.join(results, "bag_read_speed_formats.json"),
+        formats(args.minutes, args.repeats, args.out or default_out("bag_read_speed_formats.json"),
                 args.bz2_minutes)
         return 0
-    args.out = args.out or os.path.join(results, "bag_read_speed.json")
+    args.out = args.out or default_out("bag_read_speed.json")
 
     from taljax import bag, record
 

@@ -24,7 +24,7 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "experiments"))
-from _util import write_json  # noqa: E402
+from _util import write_json, default_out  # noqa: E402
 
 
 def _experiment(planners: str, trials: int, extra: list[str]) -> float:
@@ -46,7 +46,7 @@ def main(argv=None):
     ap.add_argument("--planners", default="tal")
     ap.add_argument("--trials", type=int, default=4, help="layouts of each set (default: 4, so 8 trials a planner)")
     ap.add_argument("--cpus", type=int, default=2)
-    ap.add_argument("--out", default=os.path.join(HERE, "results", "cluster_throughput.json"))
+    ap.add_argument("--out", default=default_out("cluster_throughput.json"))
     args = ap.parse_args(argv)
     os.environ["TALJAX_COMPILATION_CACHE"] = "off"
     import ray

@@ -5,7 +5,7 @@ processes together, sampled every 0.2 s).
 
     python benchmarks/dataset_build_speed.py [--bags DIR]   # default: record the paper preset first
 
-Writes benchmarks/results/dataset_build_speed.json.
+Writes benchmarks/out/dataset_build_speed.json (git-ignored; --out names another file).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _util import PeakMemory, write_json  # noqa: E402
+from _util import PeakMemory, write_json, default_out  # noqa: E402
 
 from taljax import dataset, record  # noqa: E402
 
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bags", default=None, help="directory of bags (default: record the paper preset)")
     ap.add_argument("--jobs", type=int, default=None)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "dataset_build_speed.json"))
+    ap.add_argument("--out", default=default_out("dataset_build_speed.json"))
     args = ap.parse_args(argv)
     work = tempfile.mkdtemp(prefix="taljax-dsbench-")
     bags = args.bags

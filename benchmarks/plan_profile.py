@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _util import write_json  # noqa: E402
+from _util import write_json, default_out  # noqa: E402
 
 from taljax import checkpoint as ckpt  # noqa: E402
 from taljax import mppi  # noqa: E402
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=int, default=20)
     ap.add_argument("--ops", type=int, default=25, metavar="N",
                     help="also list the compiled plan's N longest operations (0: skip)")
-    ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "plan_profile.json"))
+    ap.add_argument("--json", default=default_out("plan_profile.json"))
     args = ap.parse_args(argv)
     k, h = args.samples, args.horizon
 

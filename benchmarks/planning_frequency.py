@@ -28,7 +28,8 @@ round (:func:`paired_ratios`: the machine's drift cancels) and the CPU time the 
 Prints a table; writes one JSON row per measurement
 (``{"model", "samples", "horizon", "hz", "compile_s", ...}``; the peers' under ``peers``
 and ``peers_paired``) to ``--json``
-(default ``benchmarks/results/planning_frequency.json``).
+(default ``benchmarks/out/planning_frequency.json``, git-ignored; the committed
+results are written with ``--json benchmarks/results/planning_frequency.json``).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _util import PeakMemory, cpu_info, cpu_times, steal_share, write_json  # noqa: E402
+from _util import PeakMemory, cpu_info, cpu_times, steal_share, write_json, default_out  # noqa: E402
 
 from taljax import checkpoint as ckpt  # noqa: E402
 from taljax import models, mppi  # noqa: E402
@@ -400,7 +401,7 @@ def paired_ratios(per_round: dict) -> list[dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="only the 400 x 20 rows")
-    ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "planning_frequency.json"))
+    ap.add_argument("--json", default=default_out("planning_frequency.json"))
     ap.add_argument("--reference", help="TAL reference checkpoint (default: freshly initialised)")
     ap.add_argument("--models", help="comma-separated subset of the models")
     ap.add_argument("--no-peers", action="store_true", help="skip the comparison with other MPPI libraries")

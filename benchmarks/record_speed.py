@@ -18,7 +18,7 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _util import PeakMemory, write_json  # noqa: E402
+from _util import PeakMemory, write_json, default_out  # noqa: E402
 
 from taljax import record  # noqa: E402
 
@@ -29,7 +29,7 @@ def main(argv=None):
                                                                "(default: the paper preset, 60 min)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=None)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "record_speed.json"))
+    ap.add_argument("--out", default=default_out("record_speed.json"))
     ap.add_argument("--keep", default=None, help="keep the bags in this directory")
     args = ap.parse_args(argv)
 

@@ -35,7 +35,7 @@ import tempfile
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _util import write_json  # noqa: E402
+from _util import default_out, write_json  # noqa: E402
 
 
 def _through_ros(seed: int, rate: float | None, time_limit: float) -> dict:
@@ -127,7 +127,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=1001)
     ap.add_argument("--time-limit", type=float, default=30.0)
-    ap.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results", "ros1_latency.json"))
+    ap.add_argument("--json", default=default_out("ros1_latency.json"))
     args = ap.parse_args()
     rows = {"ros 10 Hz": _through_ros(args.seed, None, args.time_limit),
             "ros free": _through_ros(args.seed, 1000.0, args.time_limit),

@@ -28,7 +28,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(__file__))
 import _peers  # noqa: E402
 from planning_frequency import _obs  # noqa: E402  (the same observation as its rows)
-from _util import cpu_info, write_json  # noqa: E402
+from _util import cpu_info, write_json, default_out  # noqa: E402
 
 from taljax import checkpoint as ckpt  # noqa: E402
 from taljax import mppi  # noqa: E402
@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plans", type=int, default=200, help="plans counted per planner (default 200)")
     ap.add_argument("--jax-mppi-src", help="a jax_mppi source checkout's src folder (its PyPI release builds CUDA)")
-    ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "thread_wakeups.json"))
+    ap.add_argument("--json", default=default_out("thread_wakeups.json"))
     args = ap.parse_args(argv)
     if args.plans < 1:
         ap.error(f"--plans must be >= 1, got {args.plans}")

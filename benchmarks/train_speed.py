@@ -6,7 +6,7 @@ separately; step times are the median of repeats after block_until_ready.
 
     python benchmarks/train_speed.py [--repeats 10]
 
-Writes benchmarks/results/train_speed.json.
+Writes benchmarks/out/train_speed.json (git-ignored; --out names another file).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from taljax import optim, train
 from taljax.models import tal
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _util import write_json  # noqa: E402
+from _util import write_json, default_out  # noqa: E402
 
 
 def _batch(stage, cfg, rng, n_maps=512):
@@ -45,7 +45,7 @@ def _batch(stage, cfg, rng, n_maps=512):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "train_speed.json"))
+    ap.add_argument("--out", default=default_out("train_speed.json"))
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     rows = []

@@ -29,7 +29,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 sys.path.insert(0, os.path.dirname(__file__))
-from _util import write_json  # noqa: E402
+from _util import write_json, default_out  # noqa: E402
 
 
 # Receives until the server closes, then prints what it got.
@@ -98,13 +98,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--json", help="output (default: results/view_overhead.json, or view_overhead_pinned.json "
+    ap.add_argument("--json", help="output (default: benchmarks/out/view_overhead.json, or view_overhead_pinned.json "
                     "with --pin)")
     ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=False)
     args = ap.parse_args(argv)
     if args.json is None:
         name = "view_overhead_pinned.json" if args.pin else "view_overhead.json"
-        args.json = os.path.join(os.path.dirname(__file__), "results", name)
+        args.json = default_out(name)
     browser_cpus = None
     if args.pin:
         n = os.cpu_count() or 1
