@@ -43,3 +43,20 @@ def test_steal_share():
     now = _util.cpu_times()
     if now is not None:       # Linux: cumulative ticks, steal a part of the total
         assert 0 <= now[0] <= now[1]
+
+
+def test_benchmarks_write_by_default_only_where_git_ignores(tmp_path):
+    """A benchmark run without --json/--out leaves the checkout as it was: its default
+    output is under a folder git ignores, and every script's default is that folder."""
+    import glob
+    import re
+    import subprocess
+
+    root = os.path.join(os.path.dirname(__file__), "..")
+    probe = os.path.relpath(_util.default_out("planning_frequency.json"), root)
+    if subprocess.run(["git", "-C", root, "rev-parse"], capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout")
+    assert subprocess.run(["git", "-C", root, "check-ignore", "-q", probe]).returncode == 0, probe
+    for script in glob.glob(os.path.join(root, "benchmarks", "*.py")):
+        text = open(script).read()
+        assert not re.search(r'default=os\.path\.join\([^)]*"results"', text), script   # the committed folder

@@ -364,8 +364,8 @@ def test_browser_default_view_plots_timeline_and_recording(tmp_path):
     assert _changed(record, blank) > 0.3 and _share(_violet(record)) >= ROBOT_SHARE, "the recording shows no robot"
     assert _share(_cost_coloured(record)) >= RECORD_ROLLOUT_SHARE, "the recording shows no rollouts"
     assert result["record"]["ticks"] == len(v.timeline) and rec_path.stat().st_size == result["record"]["bytes"]
-    README_SHOT.parent.mkdir(exist_ok=True)
-    shutil.copyfile(a["demo"], README_SHOT)               # the README's screenshot: the default view
+    if os.environ.get("TALJAX_README_SHOT") == "1":   # asked for: a plain test run leaves the checkout as it was
+        shutil.copyfile(a["demo"], README_SHOT)           # the README's screenshot: the default view
 
 
 def test_bag_replay_slider_scrubs_to_any_tick(small_data):
