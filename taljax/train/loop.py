@@ -194,6 +194,8 @@ def fit(run: Run, task: Task, state: TrainState, mesh_: Mesh, step0: int = 0, hi
     bar = tqdm(total=total, initial=step0, unit="step", desc=run.label, disable=not show_progress or not writes,
                dynamic_ncols=True)
     step, t_last, seen, metrics_now = step0, time.perf_counter(), 0, {}
+    if step < total:
+        bar.set_postfix_str("compiling the train step")   # the first step's seconds are XLA's, not a hang
     try:
         while step < total:
             epoch, offset = divmod(step, per_epoch)
@@ -211,7 +213,7 @@ def fit(run: Run, task: Task, state: TrainState, mesh_: Mesh, step0: int = 0, hi
                 step += 1
                 seen += run.cfg.per_batch
                 now = time.perf_counter()
-                if now - t_last > 1.0:
+                if now - t_last > 1.0 or step == step0 + 1:
                     bar.set_postfix(loss=f"{loss:.4f}", items_per_s=f"{seen / (now - t_last):.0f}")
                     t_last, seen = now, 0
                 bar.update()
