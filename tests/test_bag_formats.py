@@ -101,8 +101,11 @@ def test_bags_at_two_depths_and_a_folder_with_its_file(bags, tmp_path, capsys):
     assert [i["format"] for i in json.loads(capsys.readouterr().out)] == ["ros1", "ros2-mcap"]
     storage = str(root / "day2" / "run1" / "mcap-folder.mcap")
     m = _build([str(root), storage], str(tmp_path / "ds"))
-    assert [s["format"] for s in m["sources"]] == ["ros1", "ros2-mcap"]
-    assert [d["reason"] for d in m["duplicates"]] == ["same file"]      # the storage file: its folder, read once
+    # The storage file is its folder, read once; the folder holds the drive of a.bag (another
+    # format, other bytes): the same recording, left out.
+    assert [s["format"] for s in m["sources"]] == ["ros1"]
+    assert [(d["reason"], d["path"]) for d in m["duplicates"]] == [
+        ("same file", str(root / "day2" / "run1")), ("same recording", str(root / "day2" / "run1"))]
 
 
 def test_convert_to_ros2_mcap(bags, tmp_path):
@@ -190,3 +193,68 @@ def test_real_map_size_native_and_resampled(bags, tmp_path):
     k = int(np.argmin(np.abs(src.map_t - t[0])))
     assert math.isclose(src.map_t[k], t[0], abs_tol=STAMP_TOL)
     assert np.array_equal(a["map_heights"][0], src.maps[k])     # native: the map itself, not resampled
+
+
+# ---------------------------------------------------------------------------------------
+# One recording in several formats; the replay's reading
+
+def test_same_recording_in_another_format_is_read_once(bags, tmp_path):
+    """A ROS 1 bag and the same drive in other bytes (converted by taljax, by rosbags' own
+    converter, or recorded as a split sqlite3 bag) is one recording: read once, listed as a
+    duplicate, the data set exactly the one built without the copies (the bag after them
+    keeps its patch draw)."""
+    from pathlib import Path
+
+    from rosbags.convert.converter import convert as rosbags_convert
+
+    a = bags["ros1-none"]
+    conv = str(tmp_path / "a.mcap")
+    bag.convert(a, conv)
+    rb = tmp_path / "rosbags"
+    rosbags_convert([Path(a)], rb, "mcap", 8, None, "file", None, None, [], [], [], [])
+    other = RD.write_ros1(str(tmp_path / "other.bag"), RD.Drive(duration=4.0, map_cells=72, map_resolution=0.04))
+    ref = _build([a, other], str(tmp_path / "ref"))
+    m = _build([a, conv, other, str(rb), bags["sqlite3-split"]], str(tmp_path / "ds"))
+    assert m["duplicates"] == [{"path": p, "same_as": a, "reason": "same recording"}
+                               for p in (conv, str(rb), bags["sqlite3-split"])]
+    assert ref["duplicates"] == [] and m["sources"] == ref["sources"] and m["split"] == ref["split"]
+    x, y = D.Dataset.load(str(tmp_path / "ref")).arrays, D.Dataset.load(str(tmp_path / "ds")).arrays
+    assert x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
+
+
+SIM = {"odometry": "/odom", "elevation_map": "/elevation_map", "command": "/cmd_vel"}
+SHORT = RD.Drive(duration=3.0, map_cells=72, map_resolution=0.04)
+
+
+def test_replay_reads_a_sqlite3_bag_folder(tmp_path):
+    """``taljax view --bag``'s reading (:func:`taljax.viewer.app.read_replay`) of a ROS 2
+    sqlite3 folder: the same ticks as from the same drive as a ROS 1 bag."""
+    from taljax.viewer.app import read_replay
+
+    folder = RD.write_ros2(str(tmp_path / "sq"), SHORT, "sqlite3", topics=SIM)
+    ros1 = RD.write_ros1(str(tmp_path / "drive.bag"), SHORT, topics=SIM)
+    assert bag.bag_info(folder)["format"] == "ros2-sqlite3"
+    (d, part), (d1, part1) = read_replay(folder), read_replay(ros1)
+    assert d.maps.shape == (15, 72, 72) and len(part.ticks["pose"]) > 20
+    assert all(np.array_equal(part.ticks[k], part1.ticks[k]) for k in part.ticks)
+
+
+def test_replay_of_a_bag_without_maps_says_so(tmp_path):
+    """A bag of odometry only on other topics than the ones asked for was "truncated or corrupt
+    ros1 bag (KeyError: 0)": rosbags reads every connection when given none. Now it reads as
+    empty, and ``taljax view --bag`` says there are no elevation maps (exit 2, one line)."""
+    import subprocess
+
+    from taljax.viewer.app import read_replay
+
+    p = RD.write_ros1(str(tmp_path / "odom.bag"), SHORT, roles=("odometry",))     # the real robot's topics
+    d = bag.read_bag(p)                                                         # the simulator's topics
+    assert (len(d.odom_t), len(d.cmd_t), len(d.map_t)) == (0, 0, 0)
+    assert len(bag.read_bag(p, TOPICS).odom_t) == 150
+    with pytest.raises(bag.BagError, match=r"odom.bag: the bag has no elevation maps \(no messages on "
+                                           r"/elevation_map\)"):
+        read_replay(p)
+    r = subprocess.run([sys.executable, "-m", "taljax", "view", "--bag", p, "--seconds", "1"], capture_output=True,
+                       text=True, timeout=120, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    err = r.stderr.strip()
+    assert r.returncode == 2 and len(err.splitlines()) == 1 and "the bag has no elevation maps" in err, r.stderr

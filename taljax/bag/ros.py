@@ -71,6 +71,8 @@ def iter_ros(src: BagSource, topics: Topics = SIM_TOPICS, layer: str = ELEVATION
     reader = open_reader(src)
     try:
         conns = [c for c in reader.connections if c.topic in by_topic]
+        if not conns:   # rosbags reads every connection when given none: nothing of ours here
+            return
         decoders = {c.id: (by_topic[c.topic], _decoder(c, by_topic[c.topic], ros1, layer, STAMP_EPOCH_NS))
                     for c in conns}
         for conn, ts, raw in reader.messages(connections=conns):

@@ -222,6 +222,8 @@ def _demo(args) -> int:
         try:
             planners.check_workers(args.planner, args.workers)
             _fs.check_distinct({"--json": args.json, "--record": args.record})
+            if args.record:   # its folder must exist: checked before the lock makes folders for itself
+                viewer.check_record_path(args.record, args.overwrite)
             for flag, path in (("--json", args.json), ("--record", args.record)):
                 if path:
                     held.enter_context(_fs.exclusive(path, flag))

@@ -1,7 +1,10 @@
 """Training data sets from robot bags (ROS 1, ROS 2 sqlite3 / MCAP): aligned ticks, transitions, terrain patches, split.
 
 One builder serves the simulator's bags and a real robot's (topics and map sizes differ;
-see :data:`TOPIC_PRESETS`). For each bag, streamed message by message:
+see :data:`TOPIC_PRESETS`). For each bag, streamed message by message (a bag whose data no
+data set may hold is refused with the message's stamp: odometry of non-unit orientations,
+:data:`QUAT_NORM2_TOL`, or non-finite positions; non-finite commands; maps of absurd heights,
+:data:`MAX_ABS_HEIGHT_M`, :data:`MAX_MAP_RELIEF_M`):
 
 1. **Chunks**: odometry stamps that go backwards start a new chunk (each chunk has its own
    clock); duplicated stamps are dropped.
@@ -21,6 +24,10 @@ see :data:`TOPIC_PRESETS`). For each bag, streamed message by message:
    taken from the driven path through the map: the ticks of the segments that use it),
    each with its yaw-aligned footprint patch (:mod:`taljax.patches`).
 
+A bag given twice, a byte copy, or the same recording in other bytes (a ROS 1 bag and its
+MCAP conversion: the digest of what the data set takes from it, ``content_sha256``) is read
+once and listed in the manifest's ``duplicates``.
+
 Then the **split**: each segment is cut into blocks of ``block_s`` seconds with one guard
 tick between neighbouring blocks; per terrain kind (rocks / planar / ...), a seeded
 draw puts about ``test_fraction`` of the transitions' blocks in the test split. A map used
@@ -32,7 +39,8 @@ Map frame: origin at the map centre, axes of the map's frame (``odom``), z uncha
 Storage (a directory, every array a ``.npy`` readable with memory mapping):
 ``tick_*`` per tick, ``trans_*`` per transition (``trans_tick[n] = i``: x_t is tick i,
 x_t+1 is tick i+1), ``map_*`` per map, ``patch_*`` per patch, ``manifest.json`` and
-``stats.json``. :class:`Dataset` loads it.
+``stats.json``. :class:`Dataset` loads it, checking every index array against what it
+indexes and that no file it reads lies outside the data set.
 
 Modules: :mod:`~taljax.dataset.config` (settings, map resampling), :mod:`~taljax.dataset.align`
 (one bag: read, chunk, interpolate, segment), :mod:`~taljax.dataset.builder` (the build, split
@@ -42,7 +50,8 @@ and statistics), :mod:`~taljax.dataset.store` (loading and views).
 from taljax.dataset.align import BagPart, process_bag  # noqa: F401
 from taljax.dataset.builder import (_assemble, _ignore_sigint, assign_split, build, expand_inputs,  # noqa: F401
                                   is_dataset)
-from taljax.dataset.config import (FORMAT_VERSION, GUARD, SPLITS, TIME_EPS, TOPIC_PRESETS,  # noqa: F401
-                                   DatasetConfig, DatasetError, load_topics, resample_map)
+from taljax.dataset.config import (FORMAT_VERSION, GUARD, MAX_ABS_HEIGHT_M, MAX_MAP_RELIEF_M,  # noqa: F401
+                                   QUAT_NORM2_TOL, SPLITS, TIME_EPS, TOPIC_PRESETS, DatasetConfig, DatasetError,
+                                   load_topics, resample_map)
 from taljax.dataset.store import Dataset, DatasetView, info, pad_rows  # noqa: F401
 from taljax.terrain import ElevationMap, fill_nearest  # noqa: F401  (part of the data-set API too)

@@ -13,6 +13,8 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 import os
 from typing import Any, Iterator
@@ -20,9 +22,10 @@ from typing import Any, Iterator
 import numpy as np
 
 from taljax import geometry
-from taljax.bag import BagError, Topics, check_topics, iter_bag, read_metadata
+from taljax.bag import STAMP_EPOCH_NS, BagError, Topics, check_topics, iter_bag, read_metadata
 from taljax.bag.sources import open_source
-from taljax.dataset.config import TIME_EPS, DatasetConfig, resample_map
+from taljax.dataset.config import (MAX_ABS_HEIGHT_M, MAX_MAP_RELIEF_M, QUAT_NORM2_TOL, TIME_EPS, DatasetConfig,
+                                   resample_map)
 from taljax.patches import extract_patch_cv2
 
 _TICK_KEYS = ("time", "pose", "quat", "twist", "control", "map", "segment", "pose_map")
@@ -45,7 +48,8 @@ class Streams:
     odometry: ``odom_chunk [N]``, ``odom_t [N]`` s, ``pos [N, 3]`` m, ``quat [N, 4]`` wxyz,
     ``twist [N, 6]`` (linear m/s, angular rad/s); commands ``cmd_chunk / cmd_t [C]``,
     ``cmd [C, 2]``; usable maps ``map_chunk / map_t [M]``, ``map_center [M, 2]``,
-    ``map_heights / map_known [M, n, n]``; resets ``reset_chunk / reset_t [R]``; counts.
+    ``map_heights / map_known [M, n, n]``; resets ``reset_chunk / reset_t [R]``; counts;
+    ``content_sha256``: the digest of what the data set takes from the bag (:class:`_Digest`).
     """
 
     odom_chunk: np.ndarray
@@ -65,6 +69,7 @@ class Streams:
     reset_t: np.ndarray
     counts: dict[str, int]
     map_source: dict[str, Any]
+    content_sha256: str = ""
 
 
 class Chunk:
@@ -81,13 +86,96 @@ class Chunk:
         self.reset_t = s.reset_t[resets]
 
 
+def _stamp(t: float) -> str:
+    """A message's time as the bag stamps it (ROS time, seconds)."""
+    return f"stamp {STAMP_EPOCH_NS * 1e-9 + t:.3f} s"
+
+
+class _Digest:
+    """The digest of what a data set takes from a bag, role by role: odometry (times,
+    positions, quaternions, twists), commands (times, values), maps (stamps, centres,
+    resolutions, source shapes, and the heights and known cells resampled to the data set's
+    grid: what it stores, 1/30 of a 360 x 360 map's bytes to hash) and events (canonical
+    JSON), each in the order read. One recording gives one digest in every format and
+    encoding (a ROS 1 bag, its conversion to MCAP by taljax or by rosbags, a sqlite3 copy),
+    whatever the bytes; the maps' part depends on the map settings, so digests compare
+    within one data set's settings."""
+
+    def __init__(self):
+        self.maps = hashlib.sha256()
+        self.events = hashlib.sha256()
+
+    def elevation_map(self, t: float, m, resampled) -> None:
+        self.maps.update(np.array([t, *m.center, m.resolution, *m.heights.shape], np.float64).tobytes())
+        if resampled is None:
+            self.maps.update(b"unusable")
+        else:
+            self.maps.update(np.ascontiguousarray(resampled[0], np.float32).data)
+            self.maps.update(np.ascontiguousarray(resampled[1], np.bool_).data)
+
+    def event(self, t: float, v) -> None:
+        self.events.update(json.dumps([t, v], sort_keys=True).encode() + b"\n")
+
+    def hexdigest(self, odom: np.ndarray, cmds: np.ndarray) -> str:
+        h = hashlib.sha256()
+        for part in (np.ascontiguousarray(odom, np.float64).tobytes(), np.ascontiguousarray(cmds, np.float64).tobytes(),
+                     self.maps.digest(), self.events.digest()):
+            h.update(hashlib.sha256(part).digest())
+        return h.hexdigest()
+
+
+def _check_map(path: str, topic: str, k: int, t: float, h: np.ndarray) -> None:
+    """Refuse absurd heights in the ``k``-th map (:data:`MAX_ABS_HEIGHT_M`, :data:`MAX_MAP_RELIEF_M`);
+    unknown cells (NaN, +-inf) are left to :func:`taljax.terrain.fill_nearest`."""
+    flat = h.reshape(-1)
+    lo, hi = np.fmin.reduce(flat), np.fmax.reduce(flat)   # NaN-ignoring, no copies: the common case
+    if -MAX_ABS_HEIGHT_M <= lo and hi <= MAX_ABS_HEIGHT_M and hi - lo <= MAX_MAP_RELIEF_M:
+        return
+    known = flat[np.isfinite(flat)]
+    if not known.size:
+        return
+    lo, hi = float(known.min()), float(known.max())
+    where = f"{path}: elevation map {k + 1} on {topic} ({_stamp(t)})"
+    if max(-lo, hi) > MAX_ABS_HEIGHT_M:
+        bad = lo if -lo > hi else hi
+        n = int((np.abs(known) > MAX_ABS_HEIGHT_M).sum())
+        raise BagError(f"{where} has {n} cell(s) at heights like {bad:g} m, beyond +-{MAX_ABS_HEIGHT_M:g} m "
+                       f"(unknown cells must be NaN)")
+    if hi - lo > MAX_MAP_RELIEF_M:
+        raise BagError(f"{where} has heights from {lo:g} m to {hi:g} m, more than {MAX_MAP_RELIEF_M:g} m apart "
+                       f"within one map (unknown cells must be NaN)")
+
+
+def _check_odometry(path: str, topic: str, t: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> None:
+    """Refuse odometry with non-finite positions or non-unit orientations (:data:`QUAT_NORM2_TOL`):
+    its poses would be NaN."""
+    n2 = np.einsum("ij,ij->i", quat, quat)
+    bad = ~(np.abs(n2 - 1.0) <= QUAT_NORM2_TOL)     # NaN fails too
+    if bad.any():
+        i = int(np.argmax(bad))
+        w, x, y, z = quat[i]
+        more = f" (and {int(bad.sum()) - 1} more of {len(t)})" if bad.sum() > 1 else f" (of {len(t)})"
+        raise BagError(f"{path}: odometry on {topic} at {_stamp(t[i])} has orientation (x, y, z, w) = "
+                       f"({x:g}, {y:g}, {z:g}, {w:g}), not a unit quaternion{more}: |norm^2 - 1| must be at "
+                       f"most {QUAT_NORM2_TOL:g}")
+    bad = ~np.isfinite(pos).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise BagError(f"{path}: odometry on {topic} at {_stamp(t[i])} has position {pos[i].tolist()}, not finite "
+                       f"({int(bad.sum())} of {len(t)} messages)")
+
+
 def read_streams(path: str, topics: Topics, cfg: DatasetConfig) -> Streams:
     """Step 1: every message of the bag once. Raises :class:`BagError` for a bag without
-    odometry or usable maps."""
+    odometry or usable maps, or with data no data set may hold, naming the message's stamp:
+    odometry of non-finite positions or non-unit orientations, non-finite commands, maps of
+    absurd heights (:data:`~taljax.dataset.config.QUAT_NORM2_TOL`, ``MAX_ABS_HEIGHT_M``,
+    ``MAX_MAP_RELIEF_M``)."""
     odom, cmds, maps, resets = [], [], [], []
     chunk, last_t = 0, -math.inf
     n_dup = n_back = n_maps_in = n_maps_empty = 0
     src_geom = None
+    digest = _Digest()
     for role, t, v in iter_bag(path, topics):
         if role == "odometry":
             if abs(t - last_t) < 1e-9:
@@ -99,17 +187,24 @@ def read_streams(path: str, topics: Topics, cfg: DatasetConfig) -> Streams:
             last_t = t
             odom.append((chunk, t, *v))
         elif role == "command":
+            if not (math.isfinite(v[0]) and math.isfinite(v[1])):
+                raise BagError(f"{path}: command on {topics.command} at {_stamp(t)} is (throttle, steering) = "
+                               f"({v[0]:g}, {v[1]:g}), not finite")
             cmds.append((chunk, t, *v))
         elif role == "elevation_map":
+            _check_map(path, topics.elevation_map, n_maps_in, t, v.heights)
             n_maps_in += 1
             src_geom = {"shape": list(v.heights.shape), "resolution": v.resolution}
             r = resample_map(v, cfg)
+            digest.elevation_map(t, v, r)
             if r is None:
                 n_maps_empty += 1
                 continue
             maps.append((chunk, t, v.center, r[0], r[1]))
-        elif role == "events" and v.get("event") == "reset":
-            resets.append((chunk, t))
+        elif role == "events":
+            digest.event(t, v)
+            if v.get("event") == "reset":
+                resets.append((chunk, t))
     if not odom:
         raise BagError(f"{path}: no odometry messages on {topics.odometry}")
     if n_maps_in == 0:
@@ -117,12 +212,14 @@ def read_streams(path: str, topics: Topics, cfg: DatasetConfig) -> Streams:
     if not maps:
         raise BagError(f"{path}: all {n_maps_in} elevation maps on {topics.elevation_map} are empty (NaN)")
     n, c = len(odom), len(cmds)
+    odom_t, pos, quat = np.array([o[1] for o in odom]), np.array([o[2] for o in odom]), np.array([o[3] for o in odom])
+    _check_odometry(path, topics.odometry, odom_t, pos, quat)
+    twist = np.array([np.concatenate([o[4], o[5]]) for o in odom]).reshape(n, 6)
+    cmd_t, cmd = np.array([x[1] for x in cmds]).reshape(c), np.array([x[2:] for x in cmds]).reshape(c, 2)
+    odom_all = np.concatenate([odom_t[:, None], pos, quat, twist], axis=1)
     return Streams(
-        odom_chunk=np.array([o[0] for o in odom]), odom_t=np.array([o[1] for o in odom]),
-        pos=np.array([o[2] for o in odom]), quat=np.array([o[3] for o in odom]),
-        twist=np.array([np.concatenate([o[4], o[5]]) for o in odom]).reshape(n, 6),
-        cmd_chunk=np.array([x[0] for x in cmds], np.int64).reshape(c), cmd_t=np.array([x[1] for x in cmds]).reshape(c),
-        cmd=np.array([x[2:] for x in cmds]).reshape(c, 2),
+        odom_chunk=np.array([o[0] for o in odom]), odom_t=odom_t, pos=pos, quat=quat, twist=twist,
+        cmd_chunk=np.array([x[0] for x in cmds], np.int64).reshape(c), cmd_t=cmd_t, cmd=cmd,
         map_chunk=np.array([m[0] for m in maps]), map_t=np.array([m[1] for m in maps]),
         map_center=np.array([m[2] for m in maps], np.float64).reshape(-1, 2),
         map_heights=[m[3] for m in maps], map_known=[m[4] for m in maps],
@@ -130,7 +227,8 @@ def read_streams(path: str, topics: Topics, cfg: DatasetConfig) -> Streams:
         reset_t=np.array([r[1] for r in resets]).reshape(-1),
         counts={"odometry": n + n_dup, "commands": c, "maps": n_maps_in, "maps_empty": n_maps_empty,
                 "duplicate_stamps": n_dup, "backward_stamps": n_back, "resets": len(resets)},
-        map_source=src_geom)
+        map_source=src_geom,
+        content_sha256=digest.hexdigest(odom_all, np.concatenate([cmd_t[:, None], cmd], axis=1)))
 
 
 def _groups(ids: np.ndarray, chunk_ids: np.ndarray) -> dict[int, np.ndarray]:
@@ -262,7 +360,8 @@ def process_bag(path: str, topics: Topics, cfg: DatasetConfig, index: int = 0, k
                 sha256: str | None = None) -> BagPart:
     """Align one bag (any format :mod:`taljax.bag` reads) into ticks, maps and patches.
     Raises :class:`BagError` with the reason. ``sha256``: the bag's digest if already known
-    (:func:`taljax.dataset.build` hashes every input first)."""
+    (:func:`taljax.dataset.build` hashes every input first); ``info["content_sha256"]`` is
+    that of what the data set takes from it (the same recording in any format: :class:`_Digest`)."""
     src = open_source(path)
     check_topics(path, topics)
     meta = read_metadata(path)
@@ -277,7 +376,8 @@ def process_bag(path: str, topics: Topics, cfg: DatasetConfig, index: int = 0, k
     patches = _patches(mp_out, ticks, cfg, np.random.default_rng([cfg.seed, index]))
     n_segments = int(ticks["segment"].max()) + 1
     c = s.counts
-    info = {"path": os.path.abspath(path), "sha256": sha256 or src.sha256(), "bytes": src.size_bytes, "kind": kind,
+    info = {"path": os.path.abspath(path), "sha256": sha256 or src.sha256(), "content_sha256": s.content_sha256,
+            "bytes": src.size_bytes, "kind": kind,
             "counts": {"odometry": c["odometry"], "commands": c["commands"], "maps": c["maps"],
                        "maps_empty": c["maps_empty"], "maps_used": len(order), "duplicate_stamps": c["duplicate_stamps"],
                        "backward_stamps": c["backward_stamps"], "resets": c["resets"], "segments": n_segments,
@@ -285,6 +385,12 @@ def process_bag(path: str, topics: Topics, cfg: DatasetConfig, index: int = 0, k
             "rates_hz": {"odometry": _rate(s.odom_t), "commands": _rate(s.cmd_t), "maps": _rate(s.map_t)},
             "map_source": s.map_source, "sim_metadata": bool(meta), "format": src.format}
     return BagPart(ticks, mp_out, patches, info)
+
+
+def redraw_patches(part: BagPart, cfg: DatasetConfig, index: int) -> None:
+    """Draw ``part``'s patches again as :func:`process_bag` would for the bag at ``index``
+    (the data-set builder, when a bag before it turned out to repeat another's messages)."""
+    part.patches = _patches(part.maps, part.ticks, cfg, np.random.default_rng([cfg.seed, index]))
 
 
 def _patches(maps, ticks, cfg: DatasetConfig, rng) -> dict[str, np.ndarray]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import json
 import multiprocessing as mp
 import os
@@ -15,11 +16,12 @@ import zlib
 
 import numpy as np
 
-from taljax import _interrupt, geometry
+from taljax import _fs, _interrupt, geometry
 from taljax._fs import publish, within
 from taljax.bag import SIM_TOPICS, BagError, Topics
+from taljax.bag.common import parent_problem
 from taljax.bag.sources import find_bags, open_source
-from taljax.dataset.align import BagPart, process_bag
+from taljax.dataset.align import BagPart, process_bag, redraw_patches
 from taljax.dataset.config import FORMAT_VERSION, GUARD, SPLITS, DatasetConfig, DatasetError
 
 # ---------------------------------------------------------------------------------------
@@ -139,7 +141,9 @@ def _unique_bags(paths: list[str]) -> tuple[list[tuple[str, str | None]], list[d
 
     A bag given twice (a directory and a file in it, two paths to one file, a link) or a
     copy with the same content would be read twice, and a copy's ticks could land on both
-    sides of the split. The first of each is kept; each file is hashed once.
+    sides of the split. The first of each is kept; each file is hashed once. The same
+    recording in other bytes (a ROS 1 bag and its MCAP conversion) is found once read:
+    :func:`_unique_recordings`.
     """
     kept, dups, by_real, by_digest = [], [], {}, {}
     for p in paths:
@@ -158,6 +162,29 @@ def _unique_bags(paths: list[str]) -> tuple[list[tuple[str, str | None]], list[d
             continue
         by_real[rp] = by_digest[digest] = os.path.abspath(p)
         kept.append((p, digest))
+    return kept, dups
+
+
+def _unique_recordings(results: list[tuple[int, BagPart]], cfg: DatasetConfig) -> tuple[list[BagPart], list[dict]]:
+    """Drop bags whose content repeats an earlier bag's (``info["content_sha256"]``: the
+    decoded messages as the data set takes them; the same recording in another format or
+    encoding, e.g. a ROS 1 bag and its ``bag convert``ed MCAP, whose bytes differ):
+    ``(kept parts, duplicates [{path, same_as, reason "same recording"}])``. ``results``:
+    ``(index, part)`` in input order. The bags after a dropped one have their patches drawn
+    again for the index they would have had without it, so a duplicate changes nothing in
+    the data set."""
+    kept, dups, first = [], [], {}
+    dropped = 0
+    for index, part in results:
+        d = part.info["content_sha256"]
+        if d in first:
+            dups.append({"path": part.info["path"], "same_as": first[d], "reason": "same recording"})
+            dropped += 1
+            continue
+        first[d] = part.info["path"]
+        if dropped:
+            redraw_patches(part, cfg, index - dropped)
+        kept.append(part)
     return kept, dups
 
 
@@ -208,7 +235,9 @@ def _move_into_place(tmp: str, out: str) -> None:
             if old is not None:
                 shutil.rmtree(old, ignore_errors=True)
     except OSError as e:
-        raise DatasetError(f"cannot move the data set into {out} ({e.strerror})") from None
+        kept = "the data set there before is unchanged" if old is not None else "nothing written"
+        raise DatasetError(f"cannot move the data set into {out} ({e.strerror}); {kept}, no partial data set left") \
+            from None
 
 
 def build(inputs: list[str], out: str, topics: Topics = SIM_TOPICS, cfg: DatasetConfig = DatasetConfig(),
@@ -216,58 +245,98 @@ def build(inputs: list[str], out: str, topics: Topics = SIM_TOPICS, cfg: Dataset
           show_progress: bool = True) -> dict:
     """Build a data set from bags into directory ``out``; returns the manifest.
 
-    ``out`` is checked before any bag is read (:func:`_check_out`: never one of the inputs
-    or a folder holding one; with ``overwrite`` only a data set is replaced). The directory
-    appears only when complete (built under a temporary name, then renamed); until then an
-    old data set there is untouched, and an error or interrupt leaves it as it was and no
-    temporary directory behind. A bag given twice or a copy of one is read once and listed
-    in the manifest's ``duplicates`` (:func:`_unique_bags`). A bad bag stops the build with
-    its reason, or with ``skip_bad`` is listed in the manifest's ``skipped`` and left out.
+    One build at a time writes ``out``: its lock (:func:`taljax._fs.exclusive`) is held from
+    before ``out`` is checked until the data set is in place, and a second build of the same
+    ``out`` is refused at once. ``out`` is checked before any bag is read (:func:`_check_out`:
+    never one of the inputs or a folder holding one; with ``overwrite`` only a data set is
+    replaced). The directory appears only when complete (built under a temporary name, then
+    renamed); until then an old data set there is untouched, and an error (a full disk, a
+    read-only or vanished folder: :class:`DatasetError`, one line) or interrupt leaves it as it
+    was and no temporary directory behind. A bag given twice, a copy of one, or the same
+    recording in another format is read once and listed in the manifest's ``duplicates``
+    (:func:`_unique_bags`, :func:`_unique_recordings`). A bad bag stops the build with its
+    reason, or with ``skip_bad`` is listed in the manifest's ``skipped`` and left out.
     """
-    from tqdm import tqdm
-
     cfg.validate()
     all_paths = expand_inputs(inputs)
     out = os.path.abspath(out)
+    existed = os.path.lexists(out)
+    problem = None if existed else parent_problem(out, "--out")
+    if problem:
+        raise DatasetError(problem)
+    try:
+        with _fs.exclusive(out, "--out"):
+            return _build(all_paths, out, topics, cfg, jobs, skip_bad, kind, overwrite, show_progress)
+    except _fs.OutputBusy as e:
+        raise DatasetError(str(e)) from None
+    except OSError as e:     # the lock file or --out's missing parent folders
+        raise DatasetError(_write_error(out, e, existed)) from None
+
+
+def _write_error(out: str, e: OSError, existed: bool, tmp: str | None = None) -> str:
+    """One line for a write the file system refused: where, why, and what was kept."""
+    name = os.fspath(e.filename) if e.filename else None
+    if name and tmp and within(name, tmp):
+        name = os.path.relpath(name, tmp)      # a file of the data set being built
+    elif name and os.path.basename(name).startswith("." + os.path.basename(out) + ".partial-"):
+        name = os.path.dirname(name)           # its temporary folder, not made: where it would be
+    where = f" ({name})" if name and os.path.abspath(name) != out else ""
+    kept = "the data set there before is unchanged" if existed else "nothing written"
+    return f"cannot write the data set {out}: {e.strerror or e}{where}; {kept}, no partial data set left"
+
+
+def _build(all_paths, out, topics, cfg, jobs, skip_bad, kind, overwrite, show_progress) -> dict:
+    from tqdm import tqdm
+
     _check_out(out, all_paths, overwrite)
+    existed = os.path.lexists(out)
     parent = os.path.dirname(out)
     try:
         os.makedirs(parent, exist_ok=True)
         tmp = tempfile.mkdtemp(prefix="." + os.path.basename(out) + ".partial-", dir=parent)
     except OSError as e:
-        raise DatasetError(f"cannot write to {parent} ({e.strerror})") from None
+        raise DatasetError(_write_error(out, e, existed)) from None
     try:
         bags, duplicates = _unique_bags(all_paths)
-        parts, skipped = [], []
+        results, skipped = [], []
         jobs = max(1, min(jobs or os.cpu_count() or 1, len(bags)))
         # The index (the seed of the bag's patch draw) counts unique bags: a duplicate
         # changes nothing in the data set.
         args = [(p, topics, cfg, i, kind, digest) for i, (p, digest) in enumerate(bags)]
         bar = tqdm(total=len(bags), unit="bag", desc="building data set", disable=not show_progress)
         if jobs == 1:
-            results = map(_work, args)
+            parts_in = map(_work, args)
             pool = None
         else:
-            pool = mp.get_context("spawn").Pool(jobs, initializer=_ignore_sigint)
-            results = pool.imap(_work, args)
+            try:
+                pool = mp.get_context("spawn").Pool(jobs, initializer=_ignore_sigint)
+            except OSError as e:
+                raise DatasetError(f"cannot start {jobs} worker processes ({e.strerror or e}); try --jobs 1") \
+                    from None
+            parts_in = pool.imap(_work, args)
         try:
-            for (p, _), r in zip(bags, results):
+            for i, ((p, _), r) in enumerate(zip(bags, parts_in)):
                 bar.update()
                 if isinstance(r, str):
                     if not skip_bad:
                         raise DatasetError(r)
                     skipped.append({"path": os.path.abspath(p), "reason": r})
                 else:
-                    parts.append(r)
+                    results.append((i, r))
         finally:
             bar.close()
             if pool is not None:
                 pool.terminate()
                 pool.join()
+        parts, same = _unique_recordings(results, cfg)
+        duplicates = duplicates + same
         if not parts:
             raise DatasetError("no usable bags" + (f" ({len(skipped)} skipped)" if skipped else ""))
-        manifest = _assemble(parts, skipped, tmp, topics, cfg, duplicates)
-        publish(tmp, directory=True)
+        try:
+            manifest = _assemble(parts, skipped, tmp, topics, cfg, duplicates)
+            publish(tmp, directory=True)
+        except OSError as e:
+            raise DatasetError(_write_error(out, e, existed, tmp)) from None
         _move_into_place(tmp, out)
         return manifest
     except BaseException:
@@ -351,6 +420,34 @@ def _statistics(T, M, P, tr, cfg: DatasetConfig) -> dict:
     return stats
 
 
+@contextlib.contextmanager
+def _writing(path: str):
+    """Writes to ``path`` in the block: their OSError names ``path`` (a write's names no file;
+    numpy's own error of a short write carries no errno either: a full disk is then said so)."""
+    try:
+        yield
+    except OSError as e:
+        if e.errno is None:
+            code = errno.ENOSPC if _no_space(os.path.dirname(path)) else errno.EIO
+            raise OSError(code, os.strerror(code), path) from None
+        if e.filename is None:
+            raise OSError(e.errno, e.strerror, path) from None
+        raise
+
+
+# A short write with less than this left free on the disk: the disk is full (a file system
+# hands out whole blocks and may keep some back, so "full" is not always exactly 0 bytes).
+FULL_DISK_BYTES = 1 << 20
+
+
+def _no_space(d: str) -> bool:
+    try:
+        st = os.statvfs(d)
+    except OSError:
+        return False
+    return st.f_bavail * st.f_frsize < FULL_DISK_BYTES
+
+
 def _write(d, T, M, P, tr, kinds, stats, parts, skipped, topics, cfg, duplicates) -> dict:
     """Every array as ``.npy``, ``stats.json`` and ``manifest.json`` into ``d``; the manifest."""
     map_split = M["split"]
@@ -358,7 +455,8 @@ def _write(d, T, M, P, tr, kinds, stats, parts, skipped, topics, cfg, duplicates
               **{f"map_{k}": v for k, v in M.items()}, **{f"patch_{k}": v for k, v in P.items()}}
     arrays["map_known"] = arrays["map_known"].astype(np.uint8)
     for name, a in arrays.items():
-        np.save(os.path.join(d, name + ".npy"), np.ascontiguousarray(a))
+        with _writing(os.path.join(d, name + ".npy")):
+            np.save(os.path.join(d, name + ".npy"), np.ascontiguousarray(a))
     kinds_list = sorted(set(kinds.tolist()))
     split_counts = {}
     for name, s in SPLITS.items():
@@ -374,10 +472,9 @@ def _write(d, T, M, P, tr, kinds, stats, parts, skipped, topics, cfg, duplicates
                 "patch_geometry": {"shape": list(cfg.patch_geometry.shape), "footprint": list(cfg.footprint)},
                 "split": split_counts,
                 "arrays": {name: {"shape": list(a.shape), "dtype": str(a.dtype)} for name, a in arrays.items()}}
-    with open(os.path.join(d, "stats.json"), "w") as f:
-        json.dump(stats, f, indent=1)
-    with open(os.path.join(d, "manifest.json"), "w") as f:
-        json.dump(manifest, f, indent=1)
+    for name, obj in (("stats.json", stats), ("manifest.json", manifest)):
+        with _writing(os.path.join(d, name)), open(os.path.join(d, name), "w") as f:
+            json.dump(obj, f, indent=1)
     return manifest
 
 

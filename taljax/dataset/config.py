@@ -21,6 +21,19 @@ GUARD = -1
 # Stamps are integer nanoseconds; the tick grid is k / rate in float64. A microsecond of
 # slack makes "at or before the tick" immune to that rounding.
 TIME_EPS = 1e-6
+# What a bag's data must be for a data set (refused with the bag and the message's stamp):
+# Orientation quaternions: |w^2 + x^2 + y^2 + z^2 - 1| at most this. ROS's own bound (tf's, and
+# RViz's QUATERNION_NORMALIZATION_TOLERANCE): what passes is normalised where it is used
+# (geometry.slerp, euler_from_quat); what fails, zeros above all, would be NaN poses.
+QUAT_NORM2_TOL = 1e-2
+# Heights of an elevation map's known cells (NaN and +-inf cells are unknown, filled as
+# before), metres: beyond +-1e4 m no terrain on Earth lies (8849 m up, 430 m down on land),
+# whatever the map frame (odom, or one at absolute altitude); -1e30, -FLT_MAX are sentinels.
+MAX_ABS_HEIGHT_M = 1e4
+# ... and their spread within one map: a robot-centric map spans metres to tens of metres, over
+# which a ground robot's terrain varies by metres (1 km would be a kilometre-high wall beside
+# the robot), so a larger spread is a sentinel among real cells (-9999, a common no-data value).
+MAX_MAP_RELIEF_M = 1e3
 
 
 class DatasetError(ValueError):

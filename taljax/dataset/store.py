@@ -4,15 +4,78 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from typing import Iterator
 
 import numpy as np
 
-from taljax.dataset.config import FORMAT_VERSION, SPLITS, DatasetConfig, DatasetError
+from taljax._fs import within
+from taljax.dataset.config import FORMAT_VERSION, GUARD, SPLITS, DatasetConfig, DatasetError
 
 
 # ---------------------------------------------------------------------------------------
 # Loading
+
+# The arrays of a data set, by group (every array of a group has one row per tick,
+# transition, map or patch), as the builder writes them.
+GROUPS = {"tick": ("time", "pose", "quat", "twist", "control", "map", "segment", "pose_map", "bag", "split", "block"),
+          "trans": ("tick", "split", "has_prev"),
+          "map": ("heights", "known", "center", "time", "split"),
+          "patch": ("pose", "map", "patch", "known", "from_path", "split")}
+ARRAYS = tuple(f"{g}_{k}" for g, names in GROUPS.items() for k in names)
+# Index arrays: (what they index, how many of it may be indexed less than its count). A
+# transition at tick i goes to tick i + 1, so the last tick starts none.
+INDEX_RANGES = {"trans_tick": ("tick", 1), "tick_map": ("map", 0), "patch_map": ("map", 0), "tick_bag": ("sources", 0)}
+_COUNTED = {"tick": "ticks", "map": "maps", "sources": "source bag(s)"}
+# Split labels: GUARD (-1), train (0), test (1).
+SPLIT_ARRAYS = ("tick_split", "trans_split", "map_split", "patch_split")
+_NAME = re.compile(r"[a-z][a-z0-9_]*\Z")
+
+
+def _array_file(path: str, name) -> str:
+    """The ``.npy`` file of array ``name``: a plain name, and a file inside the data set
+    (a manifest naming ``../x`` or a link out of the data set is refused, not followed)."""
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise DatasetError(f"{path}: manifest.json names an array {name!r}, not a file of the data set; "
+                           f"the data set is damaged or tampered with")
+    file = os.path.join(path, name + ".npy")
+    if os.path.lexists(file) and not within(file, path):
+        raise DatasetError(f"{file} leads outside the data set (to {os.path.realpath(file)}); "
+                           f"the data set is damaged or tampered with")
+    return file
+
+
+def _check_arrays(path: str, a: dict[str, np.ndarray], n_sources: int) -> None:
+    """One length per group; every index within what it indexes; split labels known."""
+    n = {}
+    for g, names in GROUPS.items():
+        lengths = {k: len(a[f"{g}_{k}"]) if a[f"{g}_{k}"].ndim else None for k in names}
+        first = lengths[names[0]]
+        odd = next((k for k in names if lengths[k] != first), None)
+        if odd is not None:
+            raise DatasetError(f"{os.path.join(path, f'{g}_{odd}.npy')}: {lengths[odd]} rows, {g}_{names[0]}.npy "
+                               f"has {first}; the data set is damaged")
+        n[g] = first
+    n["sources"] = n_sources
+    for name, (target, spare) in INDEX_RANGES.items():
+        _check_range(path, name, a[name], 0, n[target] - spare, f"the data set has {n[target]} {_COUNTED[target]}")
+    for name in SPLIT_ARRAYS:
+        _check_range(path, name, a[name], GUARD, 2, "labels -1 guard, 0 train, 1 test")
+
+
+def _check_range(path: str, name: str, x: np.ndarray, lo: int, hi: int, what: str) -> None:
+    """``x`` (an integer array) within ``[lo, hi)``, by its min and max."""
+    file = os.path.join(path, name + ".npy")
+    if x.dtype.kind not in "iu":
+        raise DatasetError(f"{file}: dtype {x.dtype}, not an integer index; the data set is damaged")
+    if x.size == 0:
+        return
+    x_min, x_max = int(x.min()), int(x.max())
+    bad = x_min if x_min < lo else x_max if x_max >= hi else None
+    if bad is not None:
+        raise DatasetError(f"{file} holds {bad}, outside [{lo}, {hi}) ({what}); the data set is damaged: "
+                           f"rebuild it")
+
 
 class Dataset:
     """A built data set, arrays memory-mapped. ``ds.train`` / ``ds.test`` are views."""
@@ -25,6 +88,15 @@ class Dataset:
 
     @classmethod
     def load(cls, path: str | os.PathLike, mmap: bool = True) -> "Dataset":
+        """The data set at ``path``, its arrays memory-mapped (or read, ``mmap=False``).
+
+        Checked before anything uses it (:class:`DatasetError`, one line naming the file):
+        the manifest's format, that every array it lists is a file of the data set (a plain
+        name, not a link out of it: never read outside), of the listed shape and dtype, the
+        arrays of each group (ticks, transitions, maps, patches) of one length, and every
+        index array within what it indexes (:data:`INDEX_RANGES`: min / max, cheap on the
+        memory maps), so that a damaged or tampered data set is refused here, not halfway
+        through training (an index past the end) or silently (negative ones wrap)."""
         path = os.fspath(path)
         try:
             with open(os.path.join(path, "manifest.json")) as f:
@@ -35,18 +107,30 @@ class Dataset:
             raise DatasetError(f"{path}: not a taljax data set (no manifest.json / stats.json)") from None
         except ValueError as e:
             raise DatasetError(f"{path}: unreadable manifest ({e})") from None
-        if manifest.get("format") != "taljax-dataset" or manifest.get("format_version") != FORMAT_VERSION:
-            raise DatasetError(f"{path}: data set format {manifest.get('format_version')}, "
-                               f"this taljax reads {FORMAT_VERSION}")
+        if not isinstance(manifest, dict) or manifest.get("format") != "taljax-dataset" \
+                or manifest.get("format_version") != FORMAT_VERSION:
+            version = manifest.get("format_version") if isinstance(manifest, dict) else None
+            raise DatasetError(f"{path}: data set format {version}, this taljax reads {FORMAT_VERSION}")
+        specs = manifest.get("arrays")
+        if not isinstance(specs, dict) or not isinstance(manifest.get("sources"), list):
+            raise DatasetError(f"{path}: manifest.json lists no arrays or sources; the data set is damaged")
+        missing = sorted(set(ARRAYS) - set(specs))
+        if missing:
+            raise DatasetError(f"{path}: manifest.json lists no array {missing[0]}; the data set is damaged")
         arrays = {}
-        for name, spec in manifest["arrays"].items():
+        for name, spec in specs.items():
+            file = _array_file(path, name)
             try:
-                a = np.load(os.path.join(path, name + ".npy"), mmap_mode="r" if mmap else None)
+                a = np.load(file, mmap_mode="r" if mmap else None)
             except (OSError, ValueError) as e:
                 raise DatasetError(f"{path}: array {name} missing or unreadable ({e})") from None
-            if list(a.shape) != spec["shape"]:
-                raise DatasetError(f"{path}: array {name} has shape {list(a.shape)}, manifest says {spec['shape']}")
+            shape, dtype = (spec.get("shape"), spec.get("dtype")) if isinstance(spec, dict) else (None, None)
+            if list(a.shape) != shape:
+                raise DatasetError(f"{path}: array {name} has shape {list(a.shape)}, manifest says {shape}")
+            if str(a.dtype) != dtype:
+                raise DatasetError(f"{file}: dtype {a.dtype}, manifest.json says {dtype}; the data set is damaged")
             arrays[name] = a
+        _check_arrays(path, arrays, len(manifest["sources"]))
         return cls(path, arrays, manifest, stats)
 
     @property
@@ -186,5 +270,6 @@ class DatasetView:
 
 
 def info(path: str) -> dict:
-    """Summary of a built data set (its manifest plus split sizes)."""
+    """Summary of a built data set (its manifest plus split sizes), after every check of
+    :meth:`Dataset.load`."""
     return Dataset.load(path).manifest

@@ -174,19 +174,30 @@ class _BagPredictions:
         return pose[i:i + h + 1, :3], preds
 
 
+def read_replay(path: str, topics=None):
+    """What :func:`replay_bag` shows of bag ``path`` (any format :func:`taljax.bag.read_bag`
+    reads: an MCAP file, a ROS 1 bag, a ROS 2 sqlite3 or MCAP folder), on ``topics``
+    (default the simulator's): ``(BagData, BagPart)``, the bag's messages and its 10 Hz
+    ticks. Raises :class:`~taljax.bag.BagError` with the reason, one line (a bag without
+    elevation maps says so)."""
+    from taljax.bag import SIM_TOPICS, BagError, read_bag
+    from taljax.dataset import DatasetConfig, process_bag
+
+    topics = topics or SIM_TOPICS
+    data = read_bag(path, topics)
+    if len(data.map_t) == 0:
+        raise BagError(f"{path}: the bag has no elevation maps (no messages on {topics.elevation_map})")
+    return data, process_bag(path, topics, DatasetConfig())
+
+
 def replay_bag(path: str, port: int = 8080, horizon: int = 40, speed: float = 1.0, seconds: float | None = None,
                out=print) -> Viewer:
     """Replay a bag: the robot along its odometry and, from each tick, TAL's and WMVCT's
     open-loop predictions ``horizon`` steps ahead against what really happened (the
     paper's trajectory figure, in 3-D). It plays at ``speed`` times real time; the
-    timeline slider scrubs to any tick and the replay goes on from there."""
-    from taljax.bag import SIM_TOPICS, BagError, read_bag
-    from taljax.dataset import DatasetConfig, process_bag
-
-    data = read_bag(path)
-    if len(data.map_t) == 0:
-        raise BagError(f"{path}: the bag has no elevation maps (topic {SIM_TOPICS.elevation_map})")
-    part = process_bag(path, SIM_TOPICS, DatasetConfig())
+    timeline slider scrubs to any tick and the replay goes on from there. Any bag
+    :func:`taljax.bag.read_bag` reads (:func:`read_replay`)."""
+    data, part = read_replay(path)
     predict = _BagPredictions(part.ticks, part.maps, horizon)
     v = Viewer(port=port, controls=False)
     if data.terrain is not None:
