@@ -176,7 +176,7 @@ def _dataset_build(args) -> int:
     except dataset.DatasetError as e:
         return c.fail(str(e))
     for d in m.get("duplicates", []):
-        print(f"taljax: note: {d['path']} is the {d['reason']} as {d['same_as']}; read once", file=sys.stderr)
+        print(f"taljax: note: {d['path']} is the {d['reason']} as {d['same_as']}; used once", file=sys.stderr)
     if args.json:
         print(json.dumps(m, indent=1))
     else:
@@ -199,7 +199,7 @@ def _dataset_summary(m: dict, path: str) -> str:
     lines = [f"data set {path}",
              f"  sources:     {len(m['sources'])} bag(s) ({_formats(m['sources'])})"
              + (f", {len(m['skipped'])} skipped" if m["skipped"] else "")
-             + (f", {len(m['duplicates'])} duplicate(s) read once" if m.get("duplicates") else ""),
+             + (f", {len(m['duplicates'])} duplicate(s) used once" if m.get("duplicates") else ""),
              f"  kinds:       {', '.join(m['kinds'])}",
              f"  rate:        {m['config']['rate_hz']:g} Hz",
              f"  maps:        {g['cells']} x {g['cells']} cells over {g['length']:g} m ({g['resolution']:.4f} m)",
