@@ -30,6 +30,7 @@ import signal
 import socket
 import sys
 import tempfile
+import threading
 from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 INSTALL = "pip install 'taljax[cluster]' (or: pip install 'ray>=2.9')"
@@ -55,12 +56,71 @@ def report(amount: float) -> None:
         _progress.put(amount)
 
 
+@contextlib.contextmanager
+def starting_children():
+    """Around starting processes (``multiprocessing``'s spawn: fork + exec) that leave
+    Ctrl-C to this one: they begin with SIGINT blocked, from their first instruction,
+    and this process acts on an interrupt once they all started.
+
+    A terminal's Ctrl-C reaches the whole process group. A child still bootstrapping
+    (starting Python, importing the main module and its unit's: up to a second) would
+    print a ``KeyboardInterrupt`` traceback; blocked, the signal stays pending there until
+    the child ignores SIGINT (:func:`_init_local`), which discards it. A child inherits
+    the blocking thread's mask across fork and exec. This process: a SIGINT or SIGTERM
+    meanwhile is held and its handler (:mod:`taljax._interrupt`'s) called when the
+    block ends: an interrupt in the middle of starting a child would leave that child
+    without its start-up data (an ``EOFError`` traceback) or a server process without
+    its parent. The wait is the children's start (the progress queue's server answering:
+    a fraction of a second); a second signal meanwhile is acted on at once.
+
+    Not SIG_IGN in this process (a Ctrl-C landing meanwhile would be lost), nor a session
+    of their own for the children (a parent killed outright would leave them running).
+    SIGTERM is never blocked: the pool's terminate sends it, and it stops a child at any
+    moment."""
+    if threading.current_thread() is not threading.main_thread():
+        yield           # signal handlers and the mask that children inherit: main thread only
+        return
+    # multiprocessing starts its resource tracker with the first spawned process, and
+    # unblocks SIGINT and SIGTERM after it, whatever the mask was: start it first.
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    handlers = {s: h for s, h in handlers.items() if callable(h)}   # SIG_IGN / SIG_DFL: left as they are
+    state = {"holding": True, "held": None}
+
+    def hold(signum, frame):
+        if state["holding"] and state["held"] is None:
+            state["held"] = signum
+            return
+        handlers[signum](signum, frame)     # a second one (the start takes too long), or after the hold
+
+    for s in handlers:
+        signal.signal(s, hold)
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        try:
+            if signal.SIGINT not in mask:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})   # a pending one: to `hold`
+            for s, h in handlers.items():
+                signal.signal(s, h)
+        finally:
+            state["holding"] = False        # a `hold` left in place (a signal cut this short) passes on
+        if state["held"] is not None:
+            handlers[state["held"]](state["held"], sys._getframe())   # the interrupt, the children started
+
+
 def _init_local(queue, initializer, initargs):
     global _progress
     _progress = queue
     # A terminal's Ctrl-C reaches the whole process group: the parent alone handles it
     # (stops the pool, removes what was being written); workers print no traceback.
+    # Started with SIGINT blocked (starting_children): ignoring it discards one that came
+    # while this process bootstrapped; then it need not be blocked any more.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     if initializer is not None:
         initializer(*initargs)
 
@@ -86,15 +146,20 @@ class LocalPool:
         if not items:
             return
         ctx = mp.get_context("spawn")
-        manager = ctx.Manager() if progress is not None else None
-        q = manager.Queue() if manager is not None else None
-        pool = ctx.Pool(min(self.workers, len(items)), initializer=_init_local, initargs=(q, *self._init))
+        manager = pool = q = None
 
         def drain():
             while q is not None and not q.empty():
                 progress(q.get())
 
         try:
+            # The progress queue's server process and the workers start with SIGINT blocked
+            # (starting_children): a Ctrl-C while they bootstrap is this process's alone.
+            with starting_children():
+                if progress is not None:
+                    manager = _start_manager(ctx)
+                    q = manager.Queue()
+                pool = ctx.Pool(min(self.workers, len(items)), initializer=_init_local, initargs=(q, *self._init))
             pending = {i: pool.apply_async(fn, (*shared, *it)) for i, it in enumerate(items)}
             while pending:
                 for i in [i for i, r in pending.items() if r.ready()]:
@@ -106,13 +171,34 @@ class LocalPool:
                     next(iter(pending.values())).wait(POLL_S)
             pool.close()
         except BaseException:
-            pool.terminate()
+            if pool is not None:
+                pool.terminate()
             raise
         finally:
-            pool.join()
+            if pool is not None:
+                pool.join()
             if manager is not None:
-                drain()
+                if pool is not None:
+                    drain()
                 manager.shutdown()
+
+
+def _start_manager(ctx):
+    """A started ``SyncManager`` (its server process holds the progress queue); if the
+    start fails or is cut short (a second Ctrl-C while it waits for the server's address,
+    :func:`starting_children`), its server process is ended, not left behind."""
+    from multiprocessing.managers import SyncManager
+
+    manager = SyncManager(ctx=ctx)
+    try:
+        manager.start()
+    except BaseException:
+        proc = getattr(manager, "_process", None)
+        if proc is not None and proc.is_alive():
+            proc.terminate()
+            proc.join()
+        raise
+    return manager
 
 
 # -- Ray ----------------------------------------------------------------------------------

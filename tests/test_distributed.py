@@ -121,6 +121,90 @@ def test_unreachable_coordinator_is_one_line_within_30s(tmp_path, capsys, monkey
     assert not (tmp_path / "x").exists()
 
 
+# Process 0's wait for the others, cut from JOIN_TIMEOUT_S for the test; and a bound on the
+# whole command around it (a Python start and taljax's CLI imports: JAX is not loaded
+# before the others have joined).
+TEST_JOIN_S = 2
+ALONE_BOUND_S = 30.0
+# Guards against a hang only, in the check-in's test (its threads meet in milliseconds).
+CHECK_IN_GUARD_S = 20.0
+
+
+def test_process_0_without_its_peers_is_one_line_within_its_timeout(tmp_path):
+    """Process 0 whose peers never come: one line naming the missing process after its
+    wait (JOIN_TIMEOUT_S, cut to TEST_JOIN_S), exit 2, the port free again; not JAX's
+    abort (exit 134 and a C++ stack trace from its coordination service). A subprocess:
+    that abort would end this one."""
+    import time
+
+    port = _free_port()
+    code = ("import sys; from taljax import distributed; from taljax.cli import main; "
+            f"distributed.JOIN_TIMEOUT_S = {TEST_JOIN_S}; sys.exit(main(sys.argv[1:]))")
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code, "train", "kd", "--data", str(tmp_path / "data"), "--tal",
+                        SHIPPED_TAL, "--out", str(tmp_path / "x"), "--no-progress", *STEPS, "--coordinator",
+                        f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "0"],
+                       capture_output=True, text=True, timeout=ALONE_BOUND_S, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    took = time.monotonic() - t0
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr[-3000:]
+    assert lines[0].startswith(f"taljax: error: --coordinator 127.0.0.1:{port}: process 0 waited 2 s for the other "
+                               "processes, process 1 did not join (0 of 1 did)"), lines
+    assert TEST_JOIN_S <= took < ALONE_BOUND_S
+    assert not (tmp_path / "x").exists()
+    with socket.socket() as s:                       # process 0 let go of the port
+        s.bind(("127.0.0.1", port))
+
+
+def test_the_check_in_names_a_mismatch_and_ignores_strangers():
+    """The meeting before JAX (threads, no JAX): connections that say nothing or something
+    else are no process; a second process 1 is refused and the run goes on; once all are
+    there each process hears go. A process given another --num-processes ends both with
+    the same line."""
+    import threading
+    import time
+
+    from taljax import distributed as dist
+
+    def run(box, f, *args):
+        def target():
+            try:
+                f(*args)
+                box.append("go")
+            except dist.DistributedError as e:
+                box.append(str(e))
+        t = threading.Thread(target=target)
+        t.start()
+        return t
+
+    address = f"127.0.0.1:{_free_port()}"
+    got = {k: [] for k in ("p0", "p1", "p1 again", "p2")}
+    threads = [run(got["p0"], dist._gather, address, 3, CHECK_IN_GUARD_S)]
+    dist._connect(address, CHECK_IN_GUARD_S).close()                 # a port probe
+    with dist._connect(address, CHECK_IN_GUARD_S) as s:              # something else, talking
+        s.sendall(b"GET / HTTP/1.1\r\n\r\n")
+    threads += [run(got[k], dist._check_in, address, 3, 1, CHECK_IN_GUARD_S, CHECK_IN_GUARD_S)
+                for k in ("p1", "p1 again")]
+    deadline = time.monotonic() + CHECK_IN_GUARD_S
+    while not (got["p1"] or got["p1 again"]) and time.monotonic() < deadline:   # one is refused at once
+        time.sleep(0.02)
+    threads.append(run(got["p2"], dist._check_in, address, 3, 2, CHECK_IN_GUARD_S, CHECK_IN_GUARD_S))
+    for t in threads:
+        t.join(2 * CHECK_IN_GUARD_S)
+    refused = f"--coordinator {address}: --process-id 1 has joined already: give each process its own"
+    assert got["p0"] == got["p2"] == ["go"] and sorted(got["p1"] + got["p1 again"]) == sorted(["go", refused]), got
+
+    address = f"127.0.0.1:{_free_port()}"
+    got = {k: [] for k in ("p0", "p1")}
+    threads = [run(got["p0"], dist._gather, address, 2, CHECK_IN_GUARD_S)]
+    threads.append(run(got["p1"], dist._check_in, address, 3, 1, CHECK_IN_GUARD_S, CHECK_IN_GUARD_S))
+    for t in threads:
+        t.join(2 * CHECK_IN_GUARD_S)
+    want = (f"--coordinator {address}: process 1 was started with --num-processes 3, process 0 with 2; give every "
+            "process the same")
+    assert got == {"p0": [want], "p1": [want]}
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--coordinator", "nowhere", "--num-processes", "2", "--process-id", "0"], "not HOST:PORT"),
     (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"], "--process-id 2"),

@@ -3,6 +3,7 @@ previous output intact and nothing partial: from 0.2 s after start (imports, bef
 first JAX computation) to seconds into the work. The commands run as subprocesses: the
 signal, the exit code and the files left behind are what is tested."""
 
+import contextlib
 import hashlib
 import json
 import os
@@ -25,10 +26,30 @@ MOMENTS = (0.2, 0.5, 1.0, 2.0, 4.0)
 EXIT_GUARD_S = 90
 
 
-def _default_sigint():
-    # A test run started in the background of a non-interactive shell inherits SIGINT
-    # ignored, and so would the CLI: give it the default, as a terminal does.
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+@contextlib.contextmanager
+def _sigint_not_ignored():
+    """Around starting a command: a test run in the background of a non-interactive shell
+    inherits SIGINT ignored, and so would the command (the CLI keeps an inherited
+    SIG_IGN). For the moment of the start this process handles SIGINT instead, which exec
+    resets to the default: the command starts with SIGINT as from a terminal. Not a
+    ``preexec_fn``: that makes subprocess fork with Python's fork hooks, where JAX (once
+    this test process has used it) warns "os.fork() was called ... JAX is multithreaded";
+    nor a trampoline process, which would shift every moment below by its start."""
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        yield
+        return
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run(argv) -> subprocess.CompletedProcess:
+    with _sigint_not_ignored():
+        p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, err = p.communicate(timeout=EXIT_GUARD_S)
+    return subprocess.CompletedProcess(argv, p.returncode, out, err)
 
 
 def _tree_digest(path) -> str:
@@ -48,8 +69,9 @@ def _tree_digest(path) -> str:
 
 def _interrupt_at(argv, moment, sig=signal.SIGINT):
     """Run ``taljax argv``, send ``sig`` after ``moment`` s; returns (returncode, stderr)."""
-    p = subprocess.Popen([sys.executable, "-m", "taljax", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, preexec_fn=_default_sigint)
+    with _sigint_not_ignored():
+        p = subprocess.Popen([sys.executable, "-m", "taljax", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
     time.sleep(moment)
     assert p.poll() is None, f"finished before the signal at {moment} s: {p.communicate()}"
     p.send_signal(sig)
@@ -93,12 +115,10 @@ SWALLOW = textwrap.dedent("""
 
 
 def test_an_interrupt_swallowed_by_a_gc_callback_is_raised_again():
-    plain = subprocess.run([sys.executable, "-c", SWALLOW, "plain"], capture_output=True, text=True,
-                           timeout=EXIT_GUARD_S, preexec_fn=_default_sigint)
+    plain = _run([sys.executable, "-c", SWALLOW, "plain"])
     # Python's own handler: the KeyboardInterrupt is "ignored" and the program runs on.
     assert plain.stdout.strip() == "ran on" and "Exception ignored" in plain.stderr
-    ours = subprocess.run([sys.executable, "-c", SWALLOW, "ours"], capture_output=True, text=True,
-                          timeout=EXIT_GUARD_S, preexec_fn=_default_sigint)
+    ours = _run([sys.executable, "-c", SWALLOW, "ours"])
     assert ours.stdout.strip() == "interrupted", ours.stderr
     assert "Exception ignored" not in ours.stderr
 
@@ -184,3 +204,137 @@ def test_every_command_names_what_an_interrupt_before_parsing_kept(capsys, monke
         assert len(lines) == 1 and lines[0].startswith("taljax: interrupted (SIG"), (command, lines)
     cli._interrupted("ros1", None)
     assert "stopped while starting" in capsys.readouterr().err
+
+
+# -- Ctrl-C while a local pool's workers start ----------------------------------------------
+
+# A parent with a LocalPool (progress on: its queue's server process too) handling
+# interrupts as the CLI does. Each spawned child imports the script first ("__mp_main__"):
+# here that import is a sleep of POOL_BOOT_S, a bootstrap as slow as taljax's (a unit's
+# module, taljax.record with MuJoCo, takes 0.8 s to import on the 2-core machine).
+POOL_SCRIPT = textwrap.dedent("""
+    import os, sys, time
+    if __name__ == "__mp_main__":
+        time.sleep(float(os.environ["POOL_BOOT_S"]))
+
+    def unit(i):
+        time.sleep(float(os.environ["POOL_UNIT_S"]))
+        return i * i
+
+    if __name__ == "__main__":
+        from taljax import _interrupt, executor
+        with _interrupt.handling():
+            try:
+                got = sorted(executor.LocalPool(2).run(unit, [(i,) for i in range(4)], progress=lambda x: None))
+            except KeyboardInterrupt:
+                print(f"taljax: interrupted ({_interrupt.received()})", file=sys.stderr)
+                sys.exit(130)
+        print(got)
+""")
+POOL_BOOT_S = 0.6
+# A unit's time in the runs that are to be interrupted: a signal sent late (a loaded test
+# machine) still lands mid-run. The runs whose children alone get the signal complete.
+POOL_UNIT_S = {"group": 30.0, "sigterm": 30.0, "children": 0.0}
+# When the signal goes, after a spawned child first shows (s): as its Python starts, and
+# twice into its bootstrap (each under POOL_BOOT_S: the child is still importing).
+POOL_MOMENTS = (0.02, 0.2, 0.45)
+POLL_S = 0.005            # s between looks at the processes' children
+LEFTOVER_GUARD_S = 10.0   # s for a terminated child to be gone after its parent exited (ms normally)
+
+
+def _spawned_children(pid) -> list[int]:
+    """The children of ``pid`` (any of its threads') that run multiprocessing's spawn_main."""
+    kids = []
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return kids
+    for t in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{t}/children") as f:
+                kids += [int(k) for k in f.read().split()]
+        except OSError:
+            pass
+    out = []
+    for k in kids:
+        try:
+            with open(f"/proc/{k}/cmdline", "rb") as f:
+                if b"spawn_main" in f.read():
+                    out.append(k)
+        except OSError:
+            pass
+    return out
+
+
+def _alive(pid) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.exists(f"/proc/{os.getpid()}/task/{os.getpid()}/children"),
+                    reason="needs Linux's /proc/PID/task/TID/children to see the pool's children start")
+def test_ctrl_c_while_pool_workers_start_prints_no_worker_traceback(tmp_path):
+    """SIGINT at several moments of a LocalPool's start-up, while its children (the
+    progress queue's server, the workers) are still bootstrapping: to the whole process
+    group, as a terminal's Ctrl-C, the parent ends with exit 130 and its one line; to the
+    children alone, they carry on and the run completes. No child prints a
+    KeyboardInterrupt traceback, and none is left running. SIGTERM to the parent alone
+    still stops everything."""
+    script = tmp_path / "pool_script.py"
+    script.write_text(POOL_SCRIPT)
+    env = dict(os.environ, POOL_BOOT_S=str(POOL_BOOT_S),
+               PYTHONPATH=os.pathsep.join([os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                           os.environ.get("PYTHONPATH", "")]))
+    plans = [("group", m) for m in POOL_MOMENTS] + [("children", m) for m in POOL_MOMENTS] + [("sigterm", 0.2)]
+    runs = []
+    for target, moment in plans:
+        with _sigint_not_ignored():
+            p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True, env=dict(env, POOL_UNIT_S=str(POOL_UNIT_S[target])),
+                                 start_new_session=True)   # its own group, as a terminal's job
+        runs.append({"target": target, "moment": moment, "p": p, "seen": {}, "signalled": set()})
+    deadline = time.monotonic() + EXIT_GUARD_S
+    while any(r["p"].poll() is None for r in runs) and time.monotonic() < deadline:
+        now = time.monotonic()
+        for r in runs:
+            p = r["p"]
+            if p.poll() is not None:
+                continue
+            for k in _spawned_children(p.pid):
+                r["seen"].setdefault(k, now)
+            if r["target"] == "children":           # each child, its moment after it showed
+                for k, t in r["seen"].items():
+                    if k not in r["signalled"] and now - t >= r["moment"]:
+                        r["signalled"].add(k)
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(k, signal.SIGINT)
+            elif r["seen"] and not r["signalled"] and now - min(r["seen"].values()) >= r["moment"]:
+                r["signalled"].add(p.pid)
+                if r["target"] == "group":
+                    os.killpg(p.pid, signal.SIGINT)
+                else:
+                    p.send_signal(signal.SIGTERM)
+        time.sleep(POLL_S)
+    failed = []
+    for r in runs:
+        p = r["p"]
+        out, err = p.communicate(timeout=EXIT_GUARD_S)
+        what = f"{r['target']} at {r['moment']} s: exit {p.returncode}: {err[-1500:]}"
+        sig = "SIGINT" if r["target"] == "group" else "SIGTERM"
+        ok = (bool(r["signalled"]) and "Traceback" not in err and "KeyboardInterrupt" not in err
+              and ((p.returncode == 0 and out.strip() == "[(0, 0), (1, 1), (2, 4), (3, 9)]")
+                   if r["target"] == "children"
+                   else (p.returncode == 130 and err.strip().splitlines() == [f"taljax: interrupted ({sig})"])))
+        t_end = time.monotonic() + LEFTOVER_GUARD_S
+        while any(_alive(k) for k in r["seen"]) and time.monotonic() < t_end:
+            time.sleep(POLL_S)
+        left = [k for k in r["seen"] if _alive(k)]
+        for k in left:                              # not to outlive the test
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(k, signal.SIGKILL)
+        if not ok or left:
+            failed.append(what + (f" (children left running: {left})" if left else ""))
+    assert not failed, "\n\n".join(failed)

@@ -241,6 +241,35 @@ def _stop(p, sig=signal.SIGINT, timeout=60):
     return out
 
 
+# Guards against a hang only: refused, the node exits in the seconds its imports take; a
+# node that ran instead would compile its planner first (tens of seconds) and drive on.
+PARAM_CHECK_GUARD_S = 240
+
+
+@needs_ros
+def test_a_parameter_servers_topic_is_checked_before_the_planner_compiles(core):
+    """A launch file's ``<param>`` (set here through the master) that puts the command onto
+    the odometry topic: one line naming the parameter, exit 2, before the planner
+    compiles and before any node starts (nothing published)."""
+    env = _core_env(core)
+    node = "/checked_drive"              # __name:= below: the module's other tests keep their node's parameters
+    setter = ("import sys; from taljax.ros1 import import_rospy; import_rospy(); import rosgraph; "
+              "m = rosgraph.Master('/test'); "
+              "m.setParam(sys.argv[1], sys.argv[2]) if len(sys.argv) > 2 else m.deleteParam(sys.argv[1])")
+    r = subprocess.run([sys.executable, "-c", setter, f"{node}/cmd_topic", "odom"], capture_output=True, text=True,
+                       timeout=60, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    try:
+        p = _taljax("ros1", "drive", "--topics", "sim", "--duration", "1", "__name:=checked_drive", env=env)
+        out, _ = p.communicate(timeout=PARAM_CHECK_GUARD_S)
+    finally:
+        subprocess.run([sys.executable, "-c", setter, f"{node}/cmd_topic"], timeout=60, env=env)
+    assert p.returncode == 2, out[-3000:]
+    assert out.strip().splitlines() == [
+        "taljax: error: the sim robot's odometry topic /odom and ~cmd_topic (the parameter server's 'odom') are the "
+        "same topic, /odom: the odometry (nav_msgs/Odometry) and the command (geometry_msgs/Twist) need a topic each"]
+
+
 @needs_ros
 def test_closed_loop_through_roscore_reaches_the_goal(tmp_path, core):
     """``taljax ros1 sim`` on a tricky layout and ``taljax ros1 drive`` with the shipped TAL,

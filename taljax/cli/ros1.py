@@ -112,6 +112,7 @@ def _drive(args) -> int:
                                                       map_timeout_s=args.map_timeout))
     try:
         cfg.validate()
+        drive.settings(cfg, args.remaps)    # topics, remappings, _param:= values: before any node starts
     except ValueError as e:
         return c.fail(str(e))
     if (why := _master_missing()) is not None:
@@ -140,17 +141,23 @@ def _drive(args) -> int:
 
 
 def _sim(args) -> int:
-    if (why := _master_missing()) is not None:
-        return c.fail(why, 1)
-    from taljax import navigate
-    from taljax._fs import check_output_file
-    from taljax.ros1 import RosUnavailable, sim
-    from taljax.ros1._node import RosError
+    from taljax.ros1 import sim
 
     cfg = sim.SimConfig(seed=args.seed, course=args.course, terrain_path=args.terrain,
                         goal=tuple(args.goal) if args.goal else None, time_limit_s=args.time_limit,
                         goal_tolerance=args.goal_tolerance, topics=args.topics, row_major=args.row_major,
                         wait_command_s=args.wait)
+    try:
+        sim.check_arguments(cfg, args.remaps)   # remappings and topics: before any node starts
+    except ValueError as e:
+        return c.fail(str(e))
+    if (why := _master_missing()) is not None:
+        return c.fail(why, 1)
+    from taljax import navigate
+    from taljax._fs import check_output_file
+    from taljax.ros1 import RosUnavailable
+    from taljax.ros1._node import RosError
+
     try:
         if args.json:
             check_output_file(args.json, args.overwrite, "--json")

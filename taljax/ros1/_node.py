@@ -38,6 +38,27 @@ def check_master(timeout: float = MASTER_TIMEOUT_S, uri: str | None = None) -> N
         socket.setdefaulttimeout(old)
 
 
+def private_params(node: str, params, timeout: float = MASTER_TIMEOUT_S, uri: str | None = None) -> dict:
+    """The private parameters ``params`` (names without ``~``) of the node ``node`` (its
+    global name) that the parameter server holds, read before the node starts (a launch
+    file's ``<param>``); raises :class:`RosError` if the master does not answer."""
+    from taljax.ros1 import import_rospy
+
+    import_rospy()
+    import rosgraph
+
+    uri = uri or master_uri()
+    old = socket.getdefaulttimeout()
+    socket.setdefaulttimeout(timeout)
+    try:
+        m = rosgraph.Master("/taljax_check", master_uri=uri)
+        return {p: m.getParam(f"{node}/{p}") for p in params if m.hasParam(f"{node}/{p}")}
+    except Exception as e:  # the master went away since check_master, or refused the call
+        raise RosError(f"ROS master at {uri}: cannot read {node}'s parameters ({type(e).__name__}: {e})") from None
+    finally:
+        socket.setdefaulttimeout(old)
+
+
 def init_node(rospy, name: str, argv=None) -> None:
     """``rospy.init_node`` without rospy's signal handlers: SIGINT / SIGTERM stay with
     :mod:`taljax._interrupt` (a ``KeyboardInterrupt`` in the loop, which then stops cleanly);

@@ -20,7 +20,10 @@ never repeated: each tick publishes the plan made on that tick's data, or zero.
 Topic names: the real robot's by default (:data:`taljax.bag.REAL_TOPICS`), the
 simulator's with ``topics="sim"``; private parameters (``~odom_topic``, ``~map_topic``,
 ``~cmd_topic``, ``~goal_topic``, ``~goal``, ``~rate``) override the defaults and command-line
-values override both.
+values override both. All of them, and the remappings, are checked before the node starts
+and before the planner compiles (:func:`settings`): legal ROS names, parameters of the right
+type, and no two of the node's topics one once resolved (a command published onto the
+odometry it reads); each fault is one line naming the argument or parameter.
 """
 
 from __future__ import annotations
@@ -34,11 +37,12 @@ from typing import Any
 
 import numpy as np
 
-from taljax.ros1 import state
-from taljax.ros1._node import RosError, init_node, publisher
+from taljax.ros1 import names, state
+from taljax.ros1._node import init_node, publisher
 
 TOPIC_SETS = ("real", "sim")
 GOAL_TOPIC = "/move_base_simple/goal"        # RViz's "2D Nav Goal"
+MAX_RATE_HZ = 1000.0                         # Hz: the planning rate's bound (--rate, ~rate)
 RESOLUTION_TOLERANCE = 0.01                  # relative: maps within 1% of the model's cell size are planned on
 KEEP_TIMES = 36_000                          # plan and latency times kept for the report: the last hour at 10 Hz
 
@@ -72,36 +76,81 @@ class DriveConfig:
             raise ValueError(f"unknown topic set {self.topics!r}; choose from {', '.join(TOPIC_SETS)}")
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
             raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
-        if self.rate_hz is not None and not 0 < self.rate_hz <= 1000:
-            raise ValueError(f"rate must be in (0, 1000] Hz, got {self.rate_hz}")
+        if self.rate_hz is not None and not 0 < self.rate_hz <= MAX_RATE_HZ:
+            raise ValueError(f"rate must be in (0, {MAX_RATE_HZ:g}] Hz, got {self.rate_hz}")
         if self.goal is not None and not all(math.isfinite(v) for v in self.goal):
             raise ValueError(f"goal must be finite, got {self.goal}")
         self.safety.validate()
 
 
-def _resolved(cfg: DriveConfig, rospy) -> dict[str, Any]:
-    """Topic names, rate and goal: command line, else ~parameters, else the defaults."""
+# The private parameters the node reads, each with its check (taljax.ros1.names).
+PARAMS = {"odom_topic": names.topic_param, "map_topic": names.topic_param, "cmd_topic": names.topic_param,
+          "goal_topic": names.topic_param, "goal": names.xy_param, "rate": names.rate_param(0.0, MAX_RATE_HZ)}
+# Each DriveConfig field as the command line (taljax ros1 drive) names it, in messages.
+FLAGS = {"odometry_topic": "--odom-topic", "map_topic": "--map-topic", "command_topic": "--cmd-topic",
+         "goal_topic": "--goal-topic", "goal": "--goal", "rate_hz": "--rate"}
+
+
+def ros_arguments(argv=None) -> list[str]:
+    """The ``name:=value`` arguments rospy reads from ``argv`` (default ``sys.argv``)."""
+    import sys
+
+    return [a for a in (sys.argv if argv is None else argv) if names.REMAP in a]
+
+
+def settings(cfg: DriveConfig, args=(), server: dict[str, Any] | None = None, resolve=None,
+             env=None) -> dict[str, Any]:
+    """Topic names, rate and goal as the node will use them: ``cfg``'s (the command line),
+    else the ``_param:=value`` arguments in ``args``, else ``server`` (the parameter
+    server's private parameters, keys without ``~``), else the defaults. Every ROS
+    argument, parameter and topic name is checked (:mod:`taljax.ros1.names`), and no two
+    of the node's topics may resolve to one (``resolve``: name -> (global name, remapping
+    or None); default: as rospy will, from ``args`` and ``ROS_NAMESPACE``). Raises
+    :class:`~taljax.ros1.names.ArgumentError` (a ``ValueError``) naming the argument."""
     from taljax.bag import REAL_TOPICS, SIM_TOPICS
 
     t = REAL_TOPICS if cfg.topics == "real" else SIM_TOPICS
+    a = names.parse(args, cfg.node_name, PARAMS, env)
+    server = server or {}
 
-    def pick(value, param, default):
-        return value if value is not None else rospy.get_param(f"~{param}", default)
+    def pick(field, param, default, default_what):
+        value = getattr(cfg, field)
+        if value is not None:
+            shown = " ".join(f"{v:g}" for v in value) if field == "goal" else names.shown(str(value))
+            return value, f"{FLAGS[field]} {shown}"
+        if param in a.params:
+            return a.params[param]
+        if param in server:
+            try:
+                value = PARAMS[param](server[param])
+            except ValueError as e:
+                raise names.ArgumentError(f"~{param} on the parameter server ({a.node}/{param}) {e}") from None
+            return value, f"~{param} (the parameter server's {server[param]!r})"
+        return default, f"{default_what} {default}"
 
-    goal = cfg.goal if cfg.goal is not None else rospy.get_param("~goal", None)
-    if goal is not None:
-        try:
-            goal = tuple(float(v) for v in goal)
-            assert len(goal) == 2 and all(math.isfinite(v) for v in goal)
-        except (TypeError, ValueError, AssertionError):
-            raise RosError(f"~goal must be [x, y] (finite metres), got {goal!r}") from None
-    rate = float(pick(cfg.rate_hz, "rate", 10.0))
-    if not 0 < rate <= 1000:
-        raise RosError(f"~rate must be in (0, 1000] Hz, got {rate}")
-    return {"odometry": pick(cfg.odometry_topic, "odom_topic", t.odometry),
-            "elevation_map": pick(cfg.map_topic, "map_topic", t.elevation_map),
-            "command": pick(cfg.command_topic, "cmd_topic", t.command),
-            "goal": pick(cfg.goal_topic, "goal_topic", GOAL_TOPIC), "rate_hz": rate, "goal_xy": goal}
+    roles = (("odometry", "nav_msgs/Odometry", "odometry_topic", "odom_topic", t.odometry,
+              f"the {cfg.topics} robot's odometry topic"),
+             ("elevation map", "grid_map_msgs/GridMap", "map_topic", "map_topic", t.elevation_map,
+              f"the {cfg.topics} robot's map topic"),
+             ("goal", "geometry_msgs/PoseStamped", "goal_topic", "goal_topic", GOAL_TOPIC, "the default goal topic"),
+             ("command", "geometry_msgs/Twist", "command_topic", "cmd_topic", t.command, "the default command topic"))
+    topics = [names.Topic(role, kind, *pick(field, param, default, what))
+              for role, kind, field, param, default, what in roles]
+    if cfg.publish_plan:
+        topics += [names.Topic("plan", "nav_msgs/Path", "~plan", "--publish-plan's ~plan"),
+                   names.Topic("rollouts", "visualization_msgs/MarkerArray", "~rollouts", "--publish-plan's ~rollouts")]
+    resolved = names.check_topics(topics, resolve or a.remapped)
+    rate, _ = pick("rate_hz", "rate", 10.0, "the default rate")
+    goal, _ = pick("goal", "goal", None, "no goal")
+    by_role = {x.role: x.name for x in topics}
+    return {"odometry": by_role["odometry"], "elevation_map": by_role["elevation map"], "command": by_role["command"],
+            "goal": by_role["goal"], "rate_hz": float(rate), "goal_xy": None if goal is None else tuple(goal),
+            "node": a.node, "resolved": resolved}
+
+
+def _node_params(rospy) -> dict[str, Any]:
+    """The node's private parameters on the parameter server (after ``init_node``)."""
+    return {p: rospy.get_param(f"~{p}") for p in PARAMS if rospy.has_param(f"~{p}")}
 
 
 def build_planner(cfg: DriveConfig):
@@ -309,16 +358,23 @@ def _twist(u):
 
 def run(cfg: DriveConfig, argv=None, duration_s: float | None = None, on_ready=None) -> dict[str, Any]:
     """Run the node until ROS shuts it down, an interrupt, or ``duration_s``; returns
-    :meth:`DriveNode.report`. Raises :class:`RosError` (no master, bad parameters)."""
+    :meth:`DriveNode.report`. Raises :class:`~taljax.ros1._node.RosError` (no master) or
+    :class:`~taljax.ros1.names.ArgumentError` (bad arguments or parameters, :func:`settings`),
+    both before the planner compiles."""
     from taljax.ros1 import import_rospy
-    from taljax.ros1._node import check_master
+    from taljax.ros1._node import check_master, private_params
 
     cfg.validate()
+    args = ros_arguments(argv)
+    node_name = settings(cfg, args)["node"]     # the command line's arguments: before anything starts
     rospy = import_rospy()
-    check_master()                      # before minutes of compiling, not after
+    check_master()                              # before minutes of compiling, not after
+    settings(cfg, args, private_params(node_name, PARAMS))   # and the parameter server's
     planner, resolution, cells = build_planner(cfg)
     init_node(rospy, cfg.node_name, argv)
-    node = DriveNode(rospy, cfg, planner, resolution, cells, _resolved(cfg, rospy))
+    # Once more as the node reads them now, resolved by rospy itself.
+    chosen = settings(cfg, args, _node_params(rospy), resolve=lambda n: (rospy.resolve_name(n), None))
+    node = DriveNode(rospy, cfg, planner, resolution, cells, chosen)
     period = 1.0 / node.names["rate_hz"]
     rospy.loginfo(f"{cfg.planner} planning at {node.names['rate_hz']:g} Hz: {node.names['elevation_map']} + "
                   f"{node.names['odometry']} -> {node.names['command']}")

@@ -29,6 +29,7 @@ from taljax.ros1._node import RosError, init_node, publisher
 
 ODOMETRY_HZ = 50.0
 WAIT_COMMAND_S = 300.0   # s: how long the robot stands waiting for a planner's first command
+GOAL_TOPIC = "/move_base_simple/goal"    # the course's goal, latched, as RViz would publish it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,14 +174,36 @@ def _drive(rospy, robot: _Robot, commands: _Commands, cfg: SimConfig, tc, goal) 
             "realtime_factor": (times[-1] / wall) if wall > 0 else None}
 
 
-def run(cfg: SimConfig, argv=None) -> dict[str, Any]:
-    """Run one trial through ROS; returns its record (``taljax navigate``'s trial format plus
-    ``ros``). Raises :class:`RosError` (no master, no planner) or NavigationError (bad course)."""
-    from taljax.ros1 import import_rospy
-    from taljax.ros1._node import check_master
+def check_arguments(cfg: SimConfig, args=(), env=None) -> dict[str, str]:
+    """The node's ROS arguments (``name:=value``; it reads no private parameters) and
+    topics as rospy will resolve them: each legal, no two the same (the command it
+    reads remapped onto the odometry it publishes, say). Returns role -> global name;
+    raises :class:`~taljax.ros1.names.ArgumentError` naming the argument."""
+    from taljax.bag import REAL_TOPICS, SIM_TOPICS
+    from taljax.ros1 import names
 
     if cfg.topics not in ("sim", "real"):
         raise ValueError(f"unknown topic set {cfg.topics!r}; choose from real, sim")
+    t = SIM_TOPICS if cfg.topics == "sim" else REAL_TOPICS
+    a = names.parse(args, cfg.node_name, {}, env)
+    what = f"the {cfg.topics} robot's"
+    return names.check_topics([
+        names.Topic("odometry", "nav_msgs/Odometry", t.odometry, f"{what} odometry topic {t.odometry}"),
+        names.Topic("elevation map", "grid_map_msgs/GridMap", t.elevation_map, f"{what} map topic {t.elevation_map}"),
+        names.Topic("goal", "geometry_msgs/PoseStamped", GOAL_TOPIC, f"the goal topic {GOAL_TOPIC}"),
+        names.Topic("command", "geometry_msgs/Twist", t.command, f"{what} command topic {t.command}")], a.remapped)
+
+
+def run(cfg: SimConfig, argv=None) -> dict[str, Any]:
+    """Run one trial through ROS; returns its record (``taljax navigate``'s trial format plus
+    ``ros``). Raises :class:`RosError` (no master, no planner), NavigationError (bad course)
+    or :class:`~taljax.ros1.names.ArgumentError` (bad ROS arguments: :func:`check_arguments`)."""
+    from taljax.ros1 import import_rospy
+    from taljax.ros1._node import check_master
+
+    import sys
+
+    check_arguments(cfg, [a for a in (sys.argv if argv is None else argv) if ":=" in a])
     if not (cfg.odometry_hz > 0 and cfg.wait_command_s > 0):
         raise ValueError("odometry rate and command wait must be positive")
     tc, ter, start, goal = _setup(cfg)
@@ -195,7 +218,7 @@ def run(cfg: SimConfig, argv=None) -> dict[str, Any]:
         robot = _Robot(rospy, cfg, ter, start, tc)
         commands = _Commands()
         rospy.Subscriber(robot.topics.command, Twist, commands, queue_size=10)
-        goal_pub = publisher(rospy, "/move_base_simple/goal", PoseStamped, queue_size=1, latch=True)
+        goal_pub = publisher(rospy, GOAL_TOPIC, PoseStamped, queue_size=1, latch=True)
         g = PoseStamped()
         g.header.stamp, g.header.frame_id = rospy.Time.now(), "odom"
         g.pose.position.x, g.pose.position.y, g.pose.orientation.w = float(goal[0]), float(goal[1]), 1.0
