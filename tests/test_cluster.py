@@ -137,8 +137,8 @@ def test_interrupted_ray_recording_resumes_without_redoing_bags(cluster, local_b
     real = record.atomic_file
 
     @contextlib.contextmanager
-    def commit_then_interrupt(path, mode="wb"):
-        with real(path, mode) as f:
+    def commit_then_interrupt(path, mode="wb", **kw):
+        with real(path, mode, **kw) as f:
             yield f
         raise KeyboardInterrupt
 

@@ -18,6 +18,8 @@ import pytest
 
 from taljax import checkpoint as ckpt
 
+from _signals import sigint_not_ignored
+
 # Moments after the start at which the signal is sent (s): during the imports, before and
 # while JAX compiles, and into the work. Each command below is given far more work than
 # the last moment takes on a loaded 2-core machine, so the signal always lands mid-run.
@@ -26,27 +28,8 @@ MOMENTS = (0.2, 0.5, 1.0, 2.0, 4.0)
 EXIT_GUARD_S = 90
 
 
-@contextlib.contextmanager
-def _sigint_not_ignored():
-    """Around starting a command: a test run in the background of a non-interactive shell
-    inherits SIGINT ignored, and so would the command (the CLI keeps an inherited
-    SIG_IGN). For the moment of the start this process handles SIGINT instead, which exec
-    resets to the default: the command starts with SIGINT as from a terminal. Not a
-    ``preexec_fn``: that makes subprocess fork with Python's fork hooks, where JAX (once
-    this test process has used it) warns "os.fork() was called ... JAX is multithreaded";
-    nor a trampoline process, which would shift every moment below by its start."""
-    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
-        yield
-        return
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def _run(argv) -> subprocess.CompletedProcess:
-    with _sigint_not_ignored():
+    with sigint_not_ignored():
         p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out, err = p.communicate(timeout=EXIT_GUARD_S)
     return subprocess.CompletedProcess(argv, p.returncode, out, err)
@@ -69,7 +52,7 @@ def _tree_digest(path) -> str:
 
 def _interrupt_at(argv, moment, sig=signal.SIGINT):
     """Run ``taljax argv``, send ``sig`` after ``moment`` s; returns (returncode, stderr)."""
-    with _sigint_not_ignored():
+    with sigint_not_ignored():
         p = subprocess.Popen([sys.executable, "-m", "taljax", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True)
     time.sleep(moment)
@@ -291,7 +274,7 @@ def test_ctrl_c_while_pool_workers_start_prints_no_worker_traceback(tmp_path):
     plans = [("group", m) for m in POOL_MOMENTS] + [("children", m) for m in POOL_MOMENTS] + [("sigterm", 0.2)]
     runs = []
     for target, moment in plans:
-        with _sigint_not_ignored():
+        with sigint_not_ignored():
             p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                  text=True, env=dict(env, POOL_UNIT_S=str(POOL_UNIT_S[target])),
                                  start_new_session=True)   # its own group, as a terminal's job

@@ -16,6 +16,8 @@ from taljax import bag, cli, record
 from taljax import terrain as T
 from taljax.sim.perception import MapConfig
 
+from _signals import sigint_not_ignored
+
 # The issue's bound on tyres below the surface.
 MAX_PENETRATION_M = 0.01
 # Recorded map cells are the terrain plus the configured per-observation noise;
@@ -349,14 +351,6 @@ def test_cli_end_to_end(tmp_path):
     assert info["duration_s"] > 12.0
 
 
-def _default_sigint():
-    # A test run started in the background of a non-interactive shell (`cmd &`, nohup)
-    # inherits SIGINT ignored, and so would the CLI: give it the default, as a terminal does.
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
     """Ctrl-C in a terminal (SIGINT to the whole process group) during `taljax simulate`:
     the workers ignore it, the parent stops them: exit 130 with one message and no worker
@@ -366,10 +360,10 @@ def test_cli_interrupted_keeps_finished_bags_and_nothing_partial(tmp_path):
 
     # 300 short bags: the first is done in about a second, and the whole recording would
     # take minutes, so the interrupt always lands mid-run (30 bags once finished before it).
-    proc = subprocess.Popen([sys.executable, "-m", "taljax", "simulate", "--terrain", "rocks", "--minutes", "30",
-                             "--bag-minutes", "0.1", "--jobs", "2", "--out", str(tmp_path), "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint,
-                            start_new_session=True)
+    with sigint_not_ignored():
+        proc = subprocess.Popen([sys.executable, "-m", "taljax", "simulate", "--terrain", "rocks", "--minutes", "30",
+                                 "--bag-minutes", "0.1", "--jobs", "2", "--out", str(tmp_path), "--no-progress"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not [f for f in os.listdir(tmp_path) if f.endswith(".mcap")
                                                 and not f.startswith(".")]:

@@ -1,6 +1,7 @@
 """The browser view: mesh geometry, a busy port, bad input, and an end-to-end check in a
 real headless Chromium during a short TAL-MPPI episode (screenshots in test-artifacts/)."""
 
+import json
 import os
 import pathlib
 import shutil
@@ -16,6 +17,7 @@ from taljax import geometry
 from taljax import terrain as T
 from taljax import viewer
 from taljax.viewer import scene
+from taljax.viewer.episode import QUIET_CSS
 from taljax.viewer.timeline import Timeline
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -314,6 +316,10 @@ def test_browser_default_view_plots_timeline_and_recording(tmp_path):
     log, result = [], {}
     try:
         assert v.wait_for_client(30.0), "the page never connected"
+        # Headless Chromium renders WebGL in software: viser's toast saying so is this
+        # machine's, not the view's (the README's screenshot shows the view).
+        browser.call("Runtime.evaluate", expression=f"document.head.insertAdjacentHTML('beforeend', "
+                                                    f"{json.dumps(QUIET_CSS)})")
         empty = _settle(browser, a["empty"], lambda px: True)
         # Paused from the start, the episode is at the same simulated time whatever this
         # machine's speed: every tick draws, then waits for Step.

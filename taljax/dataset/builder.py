@@ -16,7 +16,7 @@ import zlib
 
 import numpy as np
 
-from taljax import _fs, _interrupt, geometry
+from taljax import _fs, _interrupt, executor, geometry
 from taljax._fs import publish, within
 from taljax.bag import SIM_TOPICS, BagError, Topics
 from taljax.bag.common import parent_problem
@@ -76,8 +76,11 @@ def _stats(x: np.ndarray) -> dict[str, list[float]]:
 
 def _ignore_sigint() -> None:
     # Pool initializer: a terminal's Ctrl-C reaches the whole process group; only the
-    # parent handles it (terminates the pool, removes the temporary directory).
+    # parent handles it (terminates the pool, removes the temporary directory). Started
+    # with SIGINT blocked (executor.starting_children): ignoring it discards one that came
+    # while this process bootstrapped, then it need not be blocked any more.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def _work(args):
@@ -309,7 +312,8 @@ def _build(all_paths, out, topics, cfg, jobs, skip_bad, kind, overwrite, show_pr
             pool = None
         else:
             try:
-                pool = mp.get_context("spawn").Pool(jobs, initializer=_ignore_sigint)
+                with executor.starting_children():   # no worker prints a Ctrl-C's traceback
+                    pool = mp.get_context("spawn").Pool(jobs, initializer=_ignore_sigint)
             except OSError as e:
                 raise DatasetError(f"cannot start {jobs} worker processes ({e.strerror or e}); try --jobs 1") \
                     from None

@@ -21,6 +21,10 @@ from taljax.viewer.scene import CHASE_CAMERA, CHASE_FOV, Viewer, ViewerError
 from taljax.viewer.timeline import Timeline
 
 TICK_S = 0.1     # the navigation control tick (s): a recording advances this much per plan
+# A replay has no server to report to: the only notifications its page shows are viser's
+# browser checks, whose "Software WebGL rendering detected" covers the view of every replay
+# opened on a machine without a GPU (a laptop's browser in power-saving mode, a headless one).
+QUIET_CSS = "<style>.mantine-Notifications-root{display:none!important}</style>"
 
 
 def check_record_path(path: str, overwrite: bool = False, suffix: str | None = ".html") -> str:
@@ -51,7 +55,7 @@ def check_record_path(path: str, overwrite: bool = False, suffix: str | None = "
 
 def with_camera(html: str, position, look_at, fov: float = CHASE_FOV) -> str:
     """viser's one-file client ``html`` opening at that camera (the view's frame, metres;
-    ``fov`` vertical, radians):
+    ``fov`` vertical, radians), without its notifications (:data:`QUIET_CSS`):
     the client reads its initial camera from the page's URL, so a small script sets it
     there before the client starts, unless the URL already names one."""
     vec = lambda v: ",".join(f"{float(x):.3f}" for x in v)  # noqa: E731
@@ -60,7 +64,7 @@ def with_camera(html: str, position, look_at, fov: float = CHASE_FOV) -> str:
     script = ("<script>try{if(!location.search.includes('initialCamera')){history.replaceState(null,'',"
               f"location.pathname+'?{query}'+location.hash);}}}}catch(e){{}}</script>")
     i = html.index("<head>") + len("<head>")
-    return html[:i] + script + html[i:]
+    return html[:i] + QUIET_CSS + script + html[i:]
 
 
 class EpisodeView:
