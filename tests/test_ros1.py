@@ -210,12 +210,52 @@ def test_unreachable_master_is_one_clear_line(tmp_path):
 
     uri = f"http://127.0.0.1:{free_port()}"
     # ros1 sim checks the master with the same function, first thing as well.
-    p = _taljax("ros1", "drive", "--goal", "1", "0", env=_env(ROS_MASTER_URI=uri, ROS_HOME=str(tmp_path)))
+    env = _env(ROS_MASTER_URI=uri, ROS_HOME=str(tmp_path))
+    p = _taljax("ros1", "drive", "--goal", "1", "0", "--master-wait", "0", env=env)
     out, _ = p.communicate(timeout=120)
     assert p.returncode == 1, out
-    assert out.strip().splitlines() == [f"taljax: error: ROS master at {uri} is not reachable "
-                                        f"(ConnectionRefusedError: [Errno 111] Connection refused); "
+    why = "(ConnectionRefusedError: [Errno 111] Connection refused)"
+    assert out.strip().splitlines() == [f"taljax: error: ROS master at {uri} is not reachable {why}; "
                                         "start roscore or set ROS_MASTER_URI"]
+    # The default waits for a master still starting, saying so once.
+    p = _taljax("ros1", "sim", "--master-wait", str(MASTER_WAIT_TEST_S), env=env)
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 1, out
+    assert out.strip().splitlines() == [
+        f"taljax: waiting up to {MASTER_WAIT_TEST_S:g} s for the ROS master at {uri}",
+        f"taljax: error: ROS master at {uri} is not reachable {why} after {MASTER_WAIT_TEST_S:g} s of waiting; "
+        "start roscore or set ROS_MASTER_URI (--master-wait S waits longer)"]
+
+
+# A wait long enough for a few looks at the master, short for a test.
+MASTER_WAIT_TEST_S = 1.5
+
+
+@needs_ros
+def test_a_node_waits_for_a_master_that_starts_after_it(tmp_path):
+    """``roscore & taljax ros1 drive``: the master answers seconds after the node first
+    looked; the node waits for it, saying so once, and goes on."""
+    import threading
+
+    from taljax.ros1._node import Roscore, free_port, wait_for_master
+
+    port = free_port()
+    cores = []
+
+    def later():
+        time.sleep(MASTER_WAIT_TEST_S)
+        cores.append(Roscore(str(tmp_path), port=port))
+
+    th = threading.Thread(target=later)
+    th.start()
+    said = []
+    try:
+        wait_for_master(60.0, f"http://127.0.0.1:{port}", say=said.append)
+    finally:
+        th.join()
+        for core in cores:
+            core.close()
+    assert said == [f"taljax: waiting up to 60 s for the ROS master at http://127.0.0.1:{port}"]
 
 
 @pytest.fixture(scope="module")

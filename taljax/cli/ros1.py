@@ -52,6 +52,7 @@ def add_parsers(sub) -> None:
     d.add_argument("--duration", type=c.seconds, default=None, help="stop after this many seconds")
     d.add_argument("--json", help="write the run's numbers (rates, plan time, latency, stops) to this file at the end")
     d.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    _add_master_wait(d)
     d.add_argument("remaps", nargs="*", type=_remap, metavar="name:=value", help=REMAP_HELP)
     d.set_defaults(func=_drive, compiles_planners=True)
 
@@ -69,6 +70,7 @@ def add_parsers(sub) -> None:
                    help="seconds to wait for the first command; the trial clock starts with it (default: 300)")
     s.add_argument("--json", help="write the trial record (taljax navigate's format) to this file")
     s.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    _add_master_wait(s)
     s.add_argument("remaps", nargs="*", type=_remap, metavar="name:=value", help=REMAP_HELP)
     s.set_defaults(func=_sim)
 
@@ -86,16 +88,28 @@ def _write(path, obj):
         json.dump(obj, f, indent=1)
 
 
-def _master_missing() -> str | None:
-    """Why no node can start (rospy missing, master unreachable), before JAX or MuJoCo load."""
-    from taljax.ros1 import RosUnavailable
-    from taljax.ros1._node import RosError, check_master
+def _master_missing(wait_s: float) -> str | None:
+    """Why no node can start (rospy missing, no master within ``wait_s``), before JAX or
+    MuJoCo load; one line on stderr while it waits."""
+    import sys
+
+    from taljax.ros1 import RosUnavailable, import_rospy
+    from taljax.ros1._node import RosError, wait_for_master
 
     try:
-        check_master()
+        import_rospy()
+        wait_for_master(wait_s, say=lambda line: print(line, file=sys.stderr, flush=True))
     except (RosUnavailable, RosError) as e:
         return str(e)
     return None
+
+
+def _add_master_wait(p) -> None:
+    from taljax.ros1._node import MASTER_WAIT_S
+
+    p.add_argument("--master-wait", type=c.number(float, 0, inclusive=True, high=86400.0), default=MASTER_WAIT_S,
+                   metavar="S", help=f"wait this long for the ROS master to answer, s (default: {MASTER_WAIT_S:g}; "
+                                     f"0: only look once)")
 
 
 def _drive(args) -> int:
@@ -115,7 +129,7 @@ def _drive(args) -> int:
         drive.settings(cfg, args.remaps)    # topics, remappings, _param:= values: before any node starts
     except ValueError as e:
         return c.fail(str(e))
-    if (why := _master_missing()) is not None:
+    if (why := _master_missing(args.master_wait)) is not None:
         return c.fail(why, 1)
     from taljax import checkpoint
     from taljax._fs import check_output_file
@@ -151,7 +165,7 @@ def _sim(args) -> int:
         sim.check_arguments(cfg, args.remaps)   # remappings and topics: before any node starts
     except ValueError as e:
         return c.fail(str(e))
-    if (why := _master_missing()) is not None:
+    if (why := _master_missing(args.master_wait)) is not None:
         return c.fail(why, 1)
     from taljax import navigate
     from taljax._fs import check_output_file

@@ -38,6 +38,37 @@ def check_master(timeout: float = MASTER_TIMEOUT_S, uri: str | None = None) -> N
         socket.setdefaulttimeout(old)
 
 
+MASTER_WAIT_S = 30.0     # s: how long a node waits for a master still starting (roscore takes 2-3 s)
+MASTER_POLL_S = 0.5      # s between looks
+
+
+def wait_for_master(wait_s: float = MASTER_WAIT_S, uri: str | None = None, say=None) -> None:
+    """As rospy's nodes do, wait for the master at ``uri`` to answer, at most ``wait_s``
+    seconds (``roscore & taljax ros1 drive`` starts both at once); ``say(line)`` is called
+    once if it does not answer at first. Raises :class:`RosError` when the wait is over."""
+    import time
+
+    uri = uri or master_uri()
+    end = time.monotonic() + wait_s
+    told = False
+    while True:
+        left = end - time.monotonic()
+        try:
+            check_master(MASTER_TIMEOUT_S if wait_s == 0 else max(0.1, min(MASTER_TIMEOUT_S, left)), uri)
+            return
+        except RosError as e:
+            if left <= 0:
+                if wait_s == 0:
+                    raise
+                why = str(e).split("; start roscore")[0]
+                raise RosError(f"{why} after {wait_s:g} s of waiting; start roscore or set ROS_MASTER_URI "
+                               f"(--master-wait S waits longer)") from None
+        if not told and say is not None:
+            say(f"taljax: waiting up to {wait_s:g} s for the ROS master at {uri}")
+            told = True
+        time.sleep(max(0.0, min(MASTER_POLL_S, end - time.monotonic())))
+
+
 def private_params(node: str, params, timeout: float = MASTER_TIMEOUT_S, uri: str | None = None) -> dict:
     """The private parameters ``params`` (names without ``~``) of the node ``node`` (its
     global name) that the parameter server holds, read before the node starts (a launch
