@@ -204,3 +204,23 @@ def test_a_command_run_in_process_leaves_the_callers_handlers():
         cli.main(["demo", "--port", "0"])
     assert cli.main(["dataset", "info", "/nonexistent"]) == 2
     assert {s: signal.getsignal(s) for s in before} == before and sys.unraisablehook is hook
+
+
+def test_demo_waits_for_a_browser_only_when_a_person_runs_it(monkeypatch):
+    """In a terminal the demo waits (bounded) for the address it printed to be opened;
+    scripts, tests and --headless drive at once; --wait-client says otherwise."""
+    import argparse
+    import io
+
+    from taljax.cli import drive
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    ask = lambda **k: drive._demo_wait(argparse.Namespace(**{"wait_client": None, "headless": False, **k}))  # noqa: E731
+    assert ask() == 0.0                                   # pytest's streams are no terminal
+    monkeypatch.setattr(sys, "stdin", Tty())
+    monkeypatch.setattr(sys, "stdout", Tty())
+    assert ask() == drive.DEMO_WAIT_S
+    assert ask(headless=True) == 0.0 and ask(wait_client=0.0) == 0.0 and ask(wait_client=5.0) == 5.0

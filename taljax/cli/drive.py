@@ -8,6 +8,11 @@ import os
 from taljax.cli import _common as c
 
 
+# s: in a terminal, how long the demo waits for the address it printed to be opened (the
+# drive itself takes about 8 s: started at once, it is over before a browser is there).
+DEMO_WAIT_S = 30.0
+
+
 def add_parsers(sub) -> None:
     from taljax.navigate import MAX_TRIALS
 
@@ -54,8 +59,10 @@ def add_parsers(sub) -> None:
     de.add_argument("--planner", default="tal", help="planner (default: tal, TAL-MPPI with the shipped checkpoint)")
     de.add_argument("--course", choices=("tricky", "hard"), default="tricky", help="course (default: tricky)")
     de.add_argument("--time-limit", type=c.seconds, default=40.0, help="seconds of driving at most (default: 40)")
-    de.add_argument("--wait-client", type=c.seconds, default=None,
-                    help="wait up to this many seconds for a browser before driving")
+    de.add_argument("--wait-client", type=c.number(float, 0, inclusive=True, high=86400.0), default=None,
+                    metavar="S", help=f"wait up to S seconds for a browser before driving (default: "
+                                      f"{DEMO_WAIT_S:g} in a terminal, so that the drive can be watched "
+                                      f"from its start; 0 otherwise)")
     de.add_argument("--keep-open", action="store_true", help="keep serving the view after the episode")
     de.add_argument("--headless", action="store_true", help="no viewer: drive and report only")
     de.add_argument("--json", help="write the episode record to this file")
@@ -145,6 +152,9 @@ def _navigate(args) -> int:
             with _fs.atomic_file(args.json, "w") as f:
                 json.dump(r, f, indent=1)
             navigate.TrialJournal(_journal(args.json), "").remove()   # the trials are in --json now
+            print(f"trials: {os.path.abspath(args.json)}")
+        if args.record:
+            print(f"replays: {args.trials} HTML file(s) in {os.path.abspath(args.record)} (open any in a browser)")
     return 0
 
 
@@ -233,7 +243,7 @@ def _demo(args) -> int:
                 viewer.check_record_path(args.record, args.overwrite)
             rec = viewer.run_demo(port=args.port, seed=args.seed, planner=args.planner, course=args.course,
                                   time_limit=args.time_limit, keep_open=args.keep_open, headless=args.headless,
-                                  wait_client_s=args.wait_client or 0.0, record=args.record,
+                                  wait_client_s=_demo_wait(args), record=args.record,
                                   overwrite=args.overwrite, workers=args.workers)
         except (navigate.NavigationError, viewer.ViewerError, ValueError) as e:
             return c.fail(str(e))
@@ -241,6 +251,16 @@ def _demo(args) -> int:
             with _fs.atomic_file(args.json, "w") as f:
                 json.dump(rec, f)
     return 0
+
+
+def _demo_wait(args) -> float:
+    """--wait-client, or its default: :data:`DEMO_WAIT_S` when a person runs the demo in a
+    terminal and a view is served, else none (scripts, tests, CI, --headless)."""
+    import sys
+
+    if args.wait_client is not None:
+        return args.wait_client
+    return DEMO_WAIT_S if not args.headless and sys.stdin.isatty() and sys.stdout.isatty() else 0.0
 
 
 def _view(args) -> int:

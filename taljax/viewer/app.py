@@ -14,7 +14,7 @@ import numpy as np
 
 from taljax import _interrupt, geometry
 from taljax.terrain import Terrain
-from taljax.viewer.episode import EpisodeView, check_record_path
+from taljax.viewer.episode import EpisodeView, _free_port, check_record_path
 from taljax.viewer.scene import Viewer
 from taljax.viewer.timeline import Timeline
 
@@ -49,8 +49,11 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
         record = check_record_path(record, overwrite)
     own = viewer is None
     if viewer is None and (not headless or record is not None):
-        viewer = Viewer(port=port, quiet=headless, controls=not headless)
-    if viewer is not None and wait_client_s > 0:
+        # Headless, a recording is still drawn through viser's scene (its serializer needs a
+        # server): on a free loopback port, quiet, not on the port a view would take.
+        viewer = Viewer(port=_free_port() if headless else port, quiet=headless, controls=not headless)
+    if viewer is not None and wait_client_s > 0 and not viewer.clients:
+        out(f"demo: waiting up to {wait_client_s:g} s for a browser at {viewer.url} (--wait-client 0: drive at once)")
         viewer.wait_for_client(wait_client_s)
     if viewer is not None and "planner" in viewer.gui:
         viewer.gui["planner"].value = planner

@@ -14,6 +14,7 @@ thin dark line from the robot to it.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import math
 import socket
@@ -130,6 +131,24 @@ def free_port(host: str, port: int, tries: int = PORT_TRIES) -> int:
     raise ViewerError(f"ports {port}-{min(port + tries, 65536) - 1} on {host} are all busy ({last.strerror})")
 
 
+@contextlib.contextmanager
+def _viser_quiet(quiet: bool):
+    """viser prints its address panel on start and "(viser) Server stopped" on stop to
+    rich's console whatever its ``verbose``: a quiet view (a recording's, that nobody opens)
+    says nothing, least of all into a progress bar."""
+    if not quiet:
+        yield
+        return
+    import rich
+
+    console = rich.get_console()
+    was, console.quiet = console.quiet, True
+    try:
+        yield
+    finally:
+        console.quiet = was
+
+
 class Viewer(Panel):
     """A viser server with the taljax scene and (see :class:`Panel`) controls, plots and
     the timeline. Thread-safe for one writer."""
@@ -140,9 +159,10 @@ class Viewer(Panel):
 
         # viser moves past a port it cannot bind and, when none binds, waits forever:
         # find one first (the same rule, bounded, with the reason when there is none).
-        self.server = viser.ViserServer(host=host, port=free_port(host, port), verbose=False)
+        with _viser_quiet(quiet):
+            self.server = viser.ViserServer(host=host, port=free_port(host, port), verbose=False)
         self.port = int(self.server.get_port())
-        self.host = host
+        self.host, self.quiet = host, quiet
         self.url = f"http://{'localhost' if host in ('0.0.0.0', '127.0.0.1') else host}:{self.port}"
         if not quiet:
             if self.port != port:
@@ -365,4 +385,5 @@ class Viewer(Panel):
         return False
 
     def close(self) -> None:
-        self.server.stop()
+        with _viser_quiet(self.quiet):
+            self.server.stop()
