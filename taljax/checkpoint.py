@@ -7,7 +7,8 @@ A checkpoint is one msgpack file (flax serialisation) holding::
      "meta": "<JSON: stage, data provenance, metrics>", "train_state": {...} (optional)}
 
 Writes are atomic (temporary name, then rename). Loading checks the format, version,
-model kind and (TAL) preset, and that every array has the shape the config implies.
+model kind and (TAL) preset, and that every array has the shape the config implies and
+only finite values.
 """
 
 from __future__ import annotations
@@ -153,18 +154,58 @@ def load(path: str | os.PathLike, preset: str | None = None, model: str | None =
     if bad:
         raise CheckpointError(f"{path}: variable {bad[0]} has shape {got_flat[bad[0]]}, "
                               f"{_what(config)} needs {exp_flat[bad[0]]}")
+    _check_finite(path, got)
     # On the device once, here: numpy arrays would be copied to it again on every call of a
     # jitted function (0.7-1.3 ms of a 6-15 ms plan on a 2-core CPU).
     variables = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x, np.float32)), got)
     return Checkpoint(config, variables, json.loads(blob["meta"]), blob.get("train_state"))
 
 
+def _check_finite(path: str, variables) -> None:
+    """Raise :class:`CheckpointError` naming the first variable (in tree order) that holds
+    a NaN or infinite value, with how many it holds and how many variables do: such a
+    model returns NaN for every input (a planner then has no finite sample), and nothing
+    downstream can tell a diverged training run from a bad map."""
+    bad = []
+    for k, v in jax.tree_util.tree_leaves_with_path(variables):
+        a = np.asarray(v)
+        if np.issubdtype(a.dtype, np.number):
+            n = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+            if n:
+                bad.append((jax.tree_util.keystr(k), n, a.size))
+    if bad:
+        name, n, size = bad[0]
+        more = f" (and {len(bad) - 1} more variables)" if len(bad) > 1 else ""
+        values = "value" if n == 1 else "values"
+        raise CheckpointError(f"{path}: variable {name} has {n} non-finite {values} of {size}{more}: a diverged "
+                              f"or corrupted model")
+
+
 def _what(config) -> str:
     return f"preset {config.preset!r}" if isinstance(config, tal.TALConfig) else f"the {models.from_config(config).name} model"
 
 
+def _checkpoint_path(path: str | os.PathLike) -> str:
+    """``path`` as :func:`load` reads it: a run directory's ``checkpoint.msgpack``."""
+    path = os.fspath(path)
+    return os.path.join(path, "checkpoint.msgpack") if os.path.isdir(path) else path
+
+
+def _same_file(a: str, b: str) -> bool:
+    """Whether paths ``a`` and ``b`` name one file: the same inode where both exist (hard
+    links too), else the same path once symlinks are resolved."""
+    if os.path.exists(a) and os.path.exists(b):
+        return os.path.samefile(a, b)
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
 def export(src: str | os.PathLike, dst: str | os.PathLike) -> Checkpoint:
-    """Copy a run's checkpoint without its resume state (optimiser moments): the file to ship."""
+    """Copy a run's checkpoint without its resume state (optimiser moments): the file to ship.
+    A ``dst`` that is the source's file (itself, through a symlink or a hard link, or the
+    run directory ``src`` names) is refused: writing it would drop the run's resume state."""
+    if _same_file(_checkpoint_path(src), _checkpoint_path(dst)):
+        raise CheckpointError(f"{os.fspath(dst)} is the input checkpoint {_checkpoint_path(src)}: export to "
+                              f"another file")
     c = load(src)
     save(dst, c.config, c.variables, c.meta)
     return load(dst)

@@ -10,7 +10,10 @@ returns a command. Outcomes:
 * ``rollover``: |roll| or |pitch| beyond 75 degrees for 0.5 s (:class:`taljax.sim.driver.MonitorConfig`);
 * ``stuck``: less than 5 cm of progress in 5 s (same monitor as the data collection);
 * ``timeout``: none of these by the time limit (or the robot left the terrain grid upright;
-  leaving it tumbling is a rollover).
+  leaving it tumbling is a rollover);
+* ``non_finite``: an MPPI plan had no sample with a finite cost (``PlanInfo.finite`` 0:
+  the model returned NaN or infinity for every one), so its command is only the kept warm
+  start: the trial ends there, with the reason, rather than drive it until a timeout.
 
 Timing modes:
 
@@ -54,7 +57,7 @@ from taljax.sim.perception import ElevationMapper, MapConfig
 from taljax.sim.world import Simulator
 
 MODES = ("lockstep", "realtime")
-OUTCOMES = ("success", "rollover", "stuck", "timeout")
+OUTCOMES = ("success", "rollover", "stuck", "timeout", "non_finite")
 TICK = 0.1  # s: the control period
 MAX_TRIALS = 100_000  # one run's trials: their records are held in memory until it ends
 
@@ -207,6 +210,10 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         obs = NavObservation(sim.time - t0, p, geometry.heading_delta(prev, poses[-1]), clock["emap"], goal)
         u, dt_plan = _act(planner, obs, timer, plans if cfg.record_plans else None)
         compute.append(dt_plan)
+        bad = _no_finite_sample(planner)
+        if bad:
+            clock["outcome"], clock["reason"] = "non_finite", bad
+            break
         if callback is not None:
             try:
                 callback(sim.time - t0, p, planner, dt_plan)
@@ -251,6 +258,19 @@ def _act(planner, obs, timer, plans: list | None):
     if plans is not None and isinstance(planner.last_plan, PlanInfo):
         plans.append(np.asarray(planner.last_plan.chosen)[:, XYZ])
     return u, dt_plan
+
+
+def _no_finite_sample(planner) -> str:
+    """The reason to end a trial if the planner's last plan (an MPPI plan's
+    :class:`taljax.mppi.PlanInfo`) had no sample with a finite cost, else ``""``. Reads
+    the count the plan computed already (its command is on the host: no wait)."""
+    from taljax.mppi import PlanInfo
+
+    info = getattr(planner, "last_plan", None)
+    if not isinstance(info, PlanInfo) or info.finite is None or int(info.finite) > 0:
+        return ""
+    return (f"no finite sample in the plan: all {np.shape(info.costs)[-1]} samples' costs were NaN or infinite "
+            f"(the model or the cost diverged)")
 
 
 def _start_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig, start, goal):
@@ -387,6 +407,15 @@ def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, wo
     except ValueError as e:
         raise NavigationError(str(e)) from None
     samples = (mppi_kw or {}).get("samples", planners.NAV_MPPI.samples)
+    if planners.REGISTRY[planner].mppi:
+        # Before any trial starts (or a worker or Ray task): a config too large to plan
+        # (mppi.MPPIConfig's size budget) or out of range fails here, in one line.
+        try:
+            dataclasses.replace(planners.NAV_MPPI, **(mppi_kw or {})).validate()
+        except TypeError as e:    # a key that is no MPPIConfig field
+            raise NavigationError(f"mppi_kw: {e}") from None
+        except ValueError as e:
+            raise NavigationError(str(e)) from None
     if cfg.record_plans and not (mppi_kw or {}).get("trajectories", True):
         raise NavigationError("record_plans keeps each plan's chosen trajectory, which trajectories=False "
                               "does not compute")

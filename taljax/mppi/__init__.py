@@ -21,7 +21,11 @@ Nothing fails silently:
   navigation passes in, fills with OpenCV's 5 x 5 distance transform (within 2% of
   Euclidean), so the two fills agree except where two known cells are nearly equally near.
 * **Bad input** raises ``ValueError`` naming the argument, before anything is traced:
-  an invalid config (:meth:`MPPIConfig.validate`, once per distinct config), a map that is
+  an invalid config (:meth:`MPPIConfig.validate`, once per distinct config, in
+  :func:`init_state`, :func:`plan`, :func:`plan_batch` and :class:`Planner`: integer
+  sizes, finite numbers, ranges), one too large to plan (its size budget: the estimated
+  memory :func:`plan_bytes` within :data:`PLAN_MEMORY_LIMIT`, half the machine's, and
+  ``samples * horizon * iterations`` within :data:`MAX_SAMPLE_STEPS`), a map that is
   not square or not the model's ``map_cells``, a state, centre, goal or nominal of the wrong
   shape, a map with no known cell, a non-finite state, centre, goal or nominal. Shapes are
   checked on tracers too (``plan`` inside a user's ``jit`` / ``vmap``); values only on
@@ -82,10 +86,12 @@ host threads). Everything public is here.
 from taljax.costs import (belly_rise, default_running_cost, default_terminal_cost, fill_unknown,  # noqa: F401
                           map_tilt, obstacle_rise)
 from taljax.models.base import initial_state  # noqa: F401
-from taljax.mppi.core import (V4W, MPPIConfig, MPPIState, Observation, PlanInfo, compiler_options,  # noqa: F401
-                              init_state, observation, plan, plan_batch)
+from taljax.mppi.core import (MAX_SAMPLE_STEPS, PLAN_MEMORY_LIMIT, V4W, MPPIConfig, MPPIState,  # noqa: F401
+                              Observation, PlanInfo, check_budget, compiler_options, init_state, observation, plan,
+                              plan_batch, plan_bytes)
 from taljax.mppi.workers import Planner, check_workers  # noqa: F401
 
-__all__ = ["MPPIConfig", "MPPIState", "Observation", "PlanInfo", "Planner", "V4W", "belly_rise", "check_workers",
-           "compiler_options", "default_running_cost", "default_terminal_cost", "fill_unknown", "init_state",
-           "initial_state", "map_tilt", "obstacle_rise", "observation", "plan", "plan_batch"]
+__all__ = ["MAX_SAMPLE_STEPS", "MPPIConfig", "MPPIState", "Observation", "PLAN_MEMORY_LIMIT", "PlanInfo", "Planner",
+           "V4W", "belly_rise", "check_budget", "check_workers", "compiler_options", "default_running_cost",
+           "default_terminal_cost", "fill_unknown", "init_state", "initial_state", "map_tilt", "obstacle_rise",
+           "observation", "plan", "plan_batch", "plan_bytes"]

@@ -19,6 +19,23 @@ from taljax.geometry import matrix_from_euler
 from taljax.terrain import ElevationMap, Terrain
 
 
+# Cells a side of a published map at most. The real robot's map is 360 x 360 (2.88 m at
+# 0.008 m). What bounds it is ElevationMapper.observe's line-of-sight test, which holds
+# [ray_samples, n, n] arrays (three float64 coordinates, two int64 indices, the heights
+# looked up: about 45 B a cell and ray sample): one observation with the default 16 ray
+# samples on a course took 0.1 s and 0.26 GiB peak at 360 a side, 1.1 s and 1.6 GiB at
+# 1024, 5.1 s and 6.1 GiB at 2048 (the 2-core, 23 GiB development machine); 4096 would
+# need about 24 GiB. Beyond it a typo in the resolution (1e-9 m) would ask for terabytes.
+MAX_MAP_CELLS = 2048
+# The same bound on the line-of-sight test for other numbers of ray samples: cells of the
+# map times ray samples, at most what the largest map with the default 16 samples takes.
+MAX_RAY_CELLS = MAX_MAP_CELLS ** 2 * 16
+# Cells of the mapper's world-anchored memory at most (the terrain plus half a map around
+# it, two float32 grids: truth and memory): 2**28 cells is 2 GiB, a 120 x 120 m terrain at
+# the real robot's 0.008 m (15720 cells a side with the margin); the courses here are 10-20 m.
+MAX_MEMORY_CELLS = 2 ** 28
+
+
 @dataclasses.dataclass(frozen=True)
 class MapConfig:
     """Elevation-map geometry and sensor model. Lengths in metres, angles in radians.
@@ -43,8 +60,27 @@ class MapConfig:
         return int(round(self.length / self.resolution))
 
     def validate(self) -> None:
+        """Raise ``ValueError`` (one line) if the geometry or sensor model is out of range:
+        the map at least 4 and at most :data:`MAX_MAP_CELLS` cells a side (and its cells
+        times ``ray_samples`` at most :data:`MAX_RAY_CELLS`), finite positive lengths and
+        rate, non-negative noise and smoothing."""
+        for f in ("length", "resolution", "rate_hz", "noise_std", "smoothing_sigma"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+                raise ValueError(f"map {f} must be a finite number, got {v!r}")
         if not (self.resolution > 0 and self.length >= 4 * self.resolution):
             raise ValueError(f"map length {self.length} m must hold at least 4 cells of {self.resolution} m")
+        if self.length / self.resolution > MAX_MAP_CELLS + 0.5:
+            raise ValueError(f"map length {self.length} m at {self.resolution} m cells is "
+                             f"{self.length / self.resolution:.4g} cells a side, above the limit of {MAX_MAP_CELLS} "
+                             f"(the real robot's map is 360): use larger cells or a shorter map")
+        if isinstance(self.ray_samples, bool) or not isinstance(self.ray_samples, (int, np.integer)) \
+                or self.ray_samples < 1:
+            raise ValueError(f"map ray_samples must be an integer >= 1, got {self.ray_samples!r}")
+        if self.cells ** 2 * self.ray_samples > MAX_RAY_CELLS:
+            raise ValueError(f"map of {self.cells} x {self.cells} cells with {self.ray_samples} ray samples is "
+                             f"{self.cells ** 2 * self.ray_samples:.3g} line-of-sight tests an observation, above the "
+                             f"limit of {MAX_RAY_CELLS:.3g}: fewer ray samples or larger cells")
         if self.rate_hz <= 0:
             raise ValueError("map rate must be positive")
         if self.noise_std < 0 or self.smoothing_sigma < 0:
@@ -68,6 +104,10 @@ class ElevationMapper:
         self._j0 = int(math.floor(y0 / res)) - pad
         nx = int(math.ceil(x1 / res)) + pad - self._i0 + 1
         ny = int(math.ceil(y1 / res)) + pad - self._j0 + 1
+        if nx * ny > MAX_MEMORY_CELLS:
+            raise ValueError(f"the map memory over this terrain ({x1 - x0:g} x {y1 - y0:g} m) at {res} m cells "
+                             f"would be {nx} x {ny} cells, above the limit of {MAX_MEMORY_CELLS} "
+                             f"({_gib(8 * MAX_MEMORY_CELLS)} for truth and memory): use larger map cells")
         ix, jy = (self._i0 + np.arange(nx)) * res, (self._j0 + np.arange(ny)) * res
         self._truth = terrain.height_at(ix[:, None], jy[None, :]).astype(np.float32)
         self._memory = np.full((nx, ny), np.nan, np.float32)
@@ -123,6 +163,10 @@ class ElevationMapper:
         jj = np.clip(np.rint(py / res).astype(np.int64) - self._j0, 0, self._truth.shape[1] - 1)
         blocked = (self._truth[ii, jj] > pz).any(axis=0)
         return in_view & ~blocked
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2 ** 30:.3g} GiB"
 
 
 def _nan_gaussian(h: np.ndarray, sigma: float) -> np.ndarray:
