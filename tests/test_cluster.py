@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 
 import pytest
 
@@ -45,7 +46,12 @@ def cluster():
     if ray is None:
         pytest.fail("TALJAX_REQUIRE_RAY is set but Ray is not installed")
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    ray.init(num_cpus=CPUS, include_dashboard=False, log_to_driver=False)
+    with warnings.catch_warnings():
+        # Ray starts its services (GCS, raylet) with a preexec_fn, which runs Python's fork
+        # hooks in this test process, where JAX warns of a fork; each child execs at once,
+        # running nothing of JAX's. taljax itself only joins a running cluster (no fork).
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        ray.init(num_cpus=CPUS, include_dashboard=False, log_to_driver=False)
     try:
         yield ray.get_runtime_context().gcs_address
     finally:

@@ -84,7 +84,7 @@ def no_node(monkeypatch):
     from taljax.cli import ros1 as cli_ros1
 
     calls = []
-    monkeypatch.setattr(cli_ros1, "_master_missing", lambda: calls.append(1) or "no master here (the test's)")
+    monkeypatch.setattr(cli_ros1, "_master_missing", lambda wait_s: calls.append(wait_s) or "no master here (the test's)")
     monkeypatch.delenv("ROS_NAMESPACE", raising=False)
     return calls
 

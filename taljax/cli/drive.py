@@ -139,10 +139,10 @@ def _navigate(args) -> int:
                                     workers=args.workers)
         except (navigate.NavigationError, checkpoint.CheckpointError, ValueError, ExecutorError) as e:
             return c.fail(str(e))
-        print(f"{'seed':>6} {'outcome':<9}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}"
+        print(f"{'seed':>6} {'outcome':<11}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}"
               f"{'|pitch| mean/max':>18}{'plan Hz':>9}")
         for t in r["trials"]:
-            print(f"{t['seed']:>6} {t['outcome']:<9}{t['time_s']:>8.1f}{t['path_length_m']:>8.2f}"
+            print(f"{t['seed']:>6} {t['outcome']:<11}{t['time_s']:>8.1f}{t['path_length_m']:>8.2f}"
                   f"{t['roll_mean']:>9.3f}/{t['roll_max']:.2f}{t['pitch_mean']:>10.3f}/{t['pitch_max']:.2f}"
                   f"{t['planning_hz']:>9.1f}")
         ts = f", time {r['time_s_mean']:.1f} +- {r['time_s_std']:.1f} s" if r["time_s_mean"] is not None else ""
