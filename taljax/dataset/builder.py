@@ -294,12 +294,15 @@ def _build(all_paths, out, topics, cfg, jobs, skip_bad, kind, overwrite, show_pr
     _check_out(out, all_paths, overwrite)
     existed = os.path.lexists(out)
     parent = os.path.dirname(out)
+    tmp = None
     try:
-        os.makedirs(parent, exist_ok=True)
-        tmp = tempfile.mkdtemp(prefix="." + os.path.basename(out) + ".partial-", dir=parent)
-    except OSError as e:
-        raise DatasetError(_write_error(out, e, existed)) from None
-    try:
+        try:
+            os.makedirs(parent, exist_ok=True)
+            # An interrupt between the folder's making and its name's binding would leave it behind.
+            with _signals_held():
+                tmp = tempfile.mkdtemp(prefix="." + os.path.basename(out) + ".partial-", dir=parent)
+        except OSError as e:
+            raise DatasetError(_write_error(out, e, existed)) from None
         bags, duplicates = _unique_bags(all_paths)
         results, skipped = [], []
         jobs = max(1, min(jobs or os.cpu_count() or 1, len(bags)))
@@ -344,7 +347,9 @@ def _build(all_paths, out, topics, cfg, jobs, skip_bad, kind, overwrite, show_pr
         _move_into_place(tmp, out)
         return manifest
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            with _signals_held():   # the removal is not cut short by a signal meanwhile
+                shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 
