@@ -334,6 +334,13 @@ def make(kind: str, seed: int = 0, **kw) -> Terrain:
     raise TerrainError(f"unknown terrain {kind!r}; choose from {', '.join(KINDS)}")
 
 
+# The robot-centric map the shipped models take: 64 x 64 cells over 2.88 m (0.045 m cells),
+# the real robot's extent at a resolution that fits CPU training (its own maps are 360 x
+# 360 at 0.008 m). The simulator's sensor and a robot's node without a model read it here.
+MAP_LENGTH = 2.88    # m, side
+MAP_CELLS = 64
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class ElevationMap:
     """A robot-centric, gravity-aligned elevation map, in the same layout as :class:`Terrain`.

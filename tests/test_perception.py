@@ -89,3 +89,14 @@ def test_noise_has_the_configured_std_and_smoothing_reduces_it():
 def test_bad_config():
     with pytest.raises(ValueError, match="at least 4 cells"):
         ElevationMapper(T.planar(), MapConfig(length=0.1), np.random.default_rng(0))
+
+
+def test_the_map_geometry_is_written_once_and_is_the_shipped_models():
+    """The simulator's sensor and a model-free node take the map geometry from
+    :mod:`taljax.terrain`; the shipped checkpoints were trained on exactly it."""
+    from taljax import checkpoint
+
+    assert (MapConfig().cells, MapConfig().length) == (T.MAP_CELLS, T.MAP_LENGTH)
+    for name in ("tal_fast", "wmvct", "explicit", "bc"):
+        cfg = checkpoint.load(checkpoint.default_path(name)).config
+        assert cfg.map_cells == T.MAP_CELLS and math.isclose(cfg.map_length, T.MAP_LENGTH), name

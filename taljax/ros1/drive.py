@@ -158,16 +158,15 @@ def build_planner(cfg: DriveConfig):
     arrives, so the first real tick is not a multi-second compile), and the model's map
     cell size (m) and cells a side."""
     from taljax import planners
-    from taljax.sim.perception import MapConfig
-    from taljax.terrain import ElevationMap
+    from taljax.terrain import MAP_CELLS, MAP_LENGTH, ElevationMap
 
     # Without ~plan and ~rollouts to publish, the plan skips the trajectories only they show.
     nav = dataclasses.replace(planners.NAV_MPPI, samples=cfg.samples, horizon=cfg.horizon,
                               trajectories=bool(cfg.publish_plan))
     p = planners.make(cfg.planner, cfg.checkpoint, nav, cfg.workers)
     mc = getattr(getattr(p, "model", None), "config", None)
-    cells = getattr(mc, "map_cells", MapConfig().cells)
-    res = getattr(mc, "map_length", MapConfig().length) / cells
+    cells = getattr(mc, "map_cells", MAP_CELLS)     # a model-free planner: the shipped models' map
+    res = getattr(mc, "map_length", MAP_LENGTH) / cells
     pose = np.zeros(6)
     emap = ElevationMap(np.zeros((cells, cells), np.float32), res, (0.0, 0.0))
     p.reset(np.array([1.0, 0.0]), cfg.seed)

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from taljax.geometry import matrix_from_euler
-from taljax.terrain import ElevationMap, Terrain
+from taljax.terrain import MAP_CELLS, MAP_LENGTH, ElevationMap, Terrain
 
 
 # Cells a side of a published map at most. The real robot's map is 360 x 360 (2.88 m at
@@ -44,8 +44,8 @@ class MapConfig:
     fits CPU training); the real robot's resolution is 0.008 m (360 x 360).
     """
 
-    length: float = 2.88
-    resolution: float = 0.045
+    length: float = MAP_LENGTH
+    resolution: float = MAP_LENGTH / MAP_CELLS        # 0.045 m
     rate_hz: float = 5.0
     noise_std: float = 0.005          # per-observation height noise
     smoothing_sigma: float = 0.0      # Gaussian smoothing of the published map, cells
