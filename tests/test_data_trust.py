@@ -531,3 +531,18 @@ def test_untampered_data_set_loads_as_before(synth):
     t = ds.train.transition_arrays(ds.train.transitions)
     assert np.isfinite(t["pose_next"]).all()
     assert dataclasses.asdict(ds.config)["map_cells"] == 64
+
+
+def test_a_split_far_from_the_fraction_asked_is_warned_of():
+    """One minute of driving is two 30 s blocks: 1:1, not 9:1, and the build says so;
+    enough blocks split as asked say nothing."""
+    from taljax.dataset import DatasetConfig
+    from taljax.dataset.builder import split_warnings
+
+    cfg = DatasetConfig()
+    counts = {"train": {"by_kind": {"rocks": 298, "planar": 2700}}, "test": {"by_kind": {"rocks": 299, "planar": 300}}}
+    warned = split_warnings(counts, ["planar", "rocks"], cfg)
+    assert warned == ["rocks: 298 train / 299 test transitions, not the 90% / 10% asked: the split is by blocks of "
+                      "30 s, and a kind needs about 5 minutes of driving for it"]
+    counts["test"]["by_kind"]["planar"] = 0
+    assert [w.split(":")[0] for w in split_warnings(counts, ["planar", "rocks"], cfg)] == ["planar", "rocks"]

@@ -175,6 +175,8 @@ def _dataset_build(args) -> int:
                           kind=args.kind, overwrite=args.overwrite, show_progress=not args.no_progress)
     except dataset.DatasetError as e:
         return c.fail(str(e))
+    for w in m.get("warnings", []):
+        print(f"taljax: warning: {w}", file=sys.stderr)
     for d in m.get("duplicates", []):
         print(f"taljax: note: {d['path']} is the {d['reason']} as {d['same_as']}; used once", file=sys.stderr)
     if args.json:

@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import errno
 import json
+import math
 import multiprocessing as mp
 import os
 import shutil
@@ -64,6 +65,26 @@ def assign_split(segment: np.ndarray, kind: np.ndarray, tick_map: np.ndarray, cf
     split[leak] = GUARD
     block[split == GUARD] = -1
     return split, block.astype(np.int32)
+
+
+# A kind's test share above this many times the asked fraction: too few blocks of it to
+# split as asked (a minute of driving is two 30 s blocks: one each side, a 1:1 split).
+SPLIT_SHARE_SLACK = 2.0
+
+
+def split_warnings(split_counts: dict, kinds: list[str], cfg: DatasetConfig) -> list[str]:
+    """One line per terrain kind whose transitions split far from ``cfg.test_fraction``
+    (blocks of ``cfg.block_s`` are the split's unit: a short recording has too few)."""
+    out = []
+    for k in kinds:
+        n_train, n_test = split_counts["train"]["by_kind"].get(k, 0), split_counts["test"]["by_kind"].get(k, 0)
+        n = n_train + n_test
+        if n and (n_test == 0 or n_test / n > SPLIT_SHARE_SLACK * cfg.test_fraction):
+            need = math.ceil(1 / cfg.test_fraction) * cfg.block_s / 60
+            out.append(f"{k}: {n_train} train / {n_test} test transitions, not the {1 - cfg.test_fraction:.0%} / "
+                       f"{cfg.test_fraction:.0%} asked: the split is by blocks of {cfg.block_s:g} s, and a kind "
+                       f"needs about {need:g} minutes of driving for it")
+    return out
 
 
 def _stats(x: np.ndarray) -> dict[str, list[float]]:
@@ -481,6 +502,7 @@ def _write(d, T, M, P, tr, kinds, stats, parts, skipped, topics, cfg, duplicates
                 "patch_geometry": {"shape": list(cfg.patch_geometry.shape), "footprint": list(cfg.footprint)},
                 "split": split_counts,
                 "arrays": {name: {"shape": list(a.shape), "dtype": str(a.dtype)} for name, a in arrays.items()}}
+    manifest["warnings"] = split_warnings(split_counts, kinds_list, cfg)
     for name, obj in (("stats.json", stats), ("manifest.json", manifest)):
         with _writing(os.path.join(d, name)), open(os.path.join(d, name), "w") as f:
             json.dump(obj, f, indent=1)
