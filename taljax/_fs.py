@@ -56,6 +56,12 @@ def check_output_file(path: str, overwrite: bool, flag: str, kind: str = "a regu
         if not overwrite:
             raise ValueError(f"{flag} {path} already exists (use --overwrite to replace it)")
         check_replaceable(path, flag, kind, is_kind)
+    check_creatable(path, flag)
+
+
+def check_creatable(path: str, flag: str) -> None:
+    """``path`` (a file or folder, it and its missing parents) can be made: the nearest
+    folder above it that exists is a writable folder. Raises ValueError naming it."""
     d = os.path.dirname(os.path.abspath(path))
     while not os.path.exists(d):
         d = os.path.dirname(d)

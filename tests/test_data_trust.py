@@ -20,7 +20,8 @@ import pytest
 from taljax import _fs, bag, dataset as D
 from taljax.bag import messages
 
-from test_dataset import _tree, _write_synthetic
+from _files import mounted_tmpfs, tree
+from test_dataset import _write_synthetic
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
 import _rosbag_drive as RD  # noqa: E402
@@ -127,13 +128,13 @@ def test_an_output_being_written_is_refused_at_once(synth, tmp_path):
     left byte for byte."""
     out = tmp_path / "ds"
     shutil.copytree(synth / "ds", out)
-    before = _tree(tmp_path)
+    before = tree(tmp_path)
     with _fs.exclusive(str(out), "--out"):
         r = _cli("dataset", "build", synth / "long.mcap", "--out", out, "--overwrite", "--no-progress", "--jobs", "1")
         _refused(r, f"--out {out} is being written by another process (PID {os.getpid()})")
         with pytest.raises(D.DatasetError, match=f"^--out {out} is being written by another process"):
             D.build([str(synth / "long.mcap")], str(out), overwrite=True, show_progress=False, jobs=1)
-    assert _tree(tmp_path) == before and not _strays(tmp_path)
+    assert tree(tmp_path) == before and not _strays(tmp_path)
     (tmp_path / "in").mkdir()
     src = _ros1(tmp_path / "in" / "a.bag")
     conv = tmp_path / "a.mcap"
@@ -174,19 +175,11 @@ def test_two_builds_of_one_out_started_together(small_data, tmp_path):
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 3 MiB tmpfs (``mount`` needs root, as here and in CI; skipped where it is not permitted)."""
+    """A tmpfs of :data:`DISK_BYTES` (``mount`` needs root, as here and in CI; skipped where it is not permitted)."""
     d = tmp_path / "disk"
     d.mkdir()
-    if shutil.which("mount") is None:
-        pytest.skip("no mount command: the full-disk cases need a small tmpfs")
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES}", "tmpfs", str(d)], capture_output=True,
-                       text=True)
-    if r.returncode != 0:
-        pytest.skip(f"mounting a tmpfs is not permitted here ({r.stderr.strip()}): the full-disk cases need one")
-    try:
+    with mounted_tmpfs(d, str(DISK_BYTES)):
         yield d
-    finally:
-        subprocess.run(["umount", "-l", str(d)], capture_output=True)
 
 
 def _fill(d, leave=LEAVE_FREE):
@@ -208,11 +201,11 @@ def test_full_disk_build_keeps_what_was_there(synth, small_disk):
     assert os.listdir(small_disk) == ["filler"]
     os.unlink(small_disk / "filler")
     shutil.copytree(synth / "ds", out)
-    before = _tree(out)
+    before = tree(out)
     _fill(small_disk)
     r = _cli("dataset", "build", synth / "long.mcap", "--out", out, "--overwrite", "--no-progress", "--jobs", "1")
     _refused(r, f"cannot write the data set {out}: No space left on device", "the data set there before is unchanged")
-    assert sorted(os.listdir(small_disk)) == ["ds", "filler"] and _tree(out) == before
+    assert sorted(os.listdir(small_disk)) == ["ds", "filler"] and tree(out) == before
 
 
 def test_full_disk_convert_keeps_what_was_there(tmp_path, small_disk):
@@ -225,12 +218,12 @@ def test_full_disk_convert_keeps_what_was_there(tmp_path, small_disk):
     bag.convert(src, str(out))
     folder = small_disk / "folder"
     bag.convert(src, str(folder))
-    before = {"a.mcap": out.read_bytes(), **_tree(folder)}
+    before = {"a.mcap": out.read_bytes(), **tree(folder)}
     _fill(small_disk)
     for o in (out, folder):     # a file and a ROS 2 bag folder, each kept whole
         with pytest.raises(bag.BagError, match=f"^cannot write {o}: No space left on device; {o} is as it was"):
             bag.convert(src, str(o), overwrite=True)
-    assert {"a.mcap": out.read_bytes(), **_tree(folder)} == before and not _strays(small_disk)
+    assert {"a.mcap": out.read_bytes(), **tree(folder)} == before and not _strays(small_disk)
     assert sorted(os.listdir(small_disk)) == ["a.mcap", "filler", "folder"]
 
 
@@ -260,11 +253,11 @@ def test_write_errors_of_a_build_are_one_line(synth, tmp_path, monkeypatch, code
                                        f"nothing written, no partial data set left")
     assert not out.exists() and not _strays(tmp_path)
     shutil.copytree(synth / "ds", out)
-    before = _tree(out)
+    before = tree(out)
     calls.clear()
     with pytest.raises(D.DatasetError, match=f"{os.strerror(code)} .*; the data set there before is unchanged"):
         D.build([str(synth / "long.mcap")], str(out), overwrite=True, show_progress=False, jobs=1)
-    assert _tree(out) == before and sorted(os.listdir(tmp_path)) == ["ds"]
+    assert tree(out) == before and sorted(os.listdir(tmp_path)) == ["ds"]
 
 
 @pytest.mark.parametrize("code", WRITE_ERRNOS, ids=errno.errorcode.get)
@@ -310,7 +303,7 @@ def test_corrupt_inputs_leave_nothing_behind(tmp_path):
     """Ten truncated copies of a ROS 1 bag and ten with bytes flipped: each conversion fails
     with one line or (a flipped payload byte nobody can detect) succeeds; either way no
     temporary folder, lock or partial output is left."""
-    src = _ros1(tmp_path / "a.bag")
+    _ros1(tmp_path / "a.bag")
     data = (tmp_path / "a.bag").read_bytes()
     d = tmp_path / "corrupt"
     d.mkdir()
@@ -343,7 +336,7 @@ def test_interrupted_conversion_keeps_what_was_there(tmp_path, monkeypatch):
     out, folder = tmp_path / "a.mcap", tmp_path / "folder"
     bag.convert(src, str(out))
     bag.convert(src, str(folder))
-    before = _tree(tmp_path)
+    before = tree(tmp_path)
 
     def write(self, conn, ts, data):
         raise KeyboardInterrupt
@@ -353,7 +346,7 @@ def test_interrupted_conversion_keeps_what_was_there(tmp_path, monkeypatch):
         for o in (out, folder, tmp_path / "new.mcap", tmp_path / "sub" / "new"):
             with pytest.raises(KeyboardInterrupt):
                 bag.convert(src, str(o), overwrite=True)
-    assert _tree(tmp_path) == before and sorted(os.listdir(tmp_path)) == ["a.bag", "a.mcap", "folder"]
+    assert tree(tmp_path) == before and sorted(os.listdir(tmp_path)) == ["a.bag", "a.mcap", "folder"]
     real_replace = os.replace
 
     def replace(a, b):      # the finished bag's rename into place is interrupted; moving the old one is not
@@ -365,7 +358,7 @@ def test_interrupted_conversion_keeps_what_was_there(tmp_path, monkeypatch):
     for o in (out, folder):
         with pytest.raises(KeyboardInterrupt):
             bag.convert(src, str(o), overwrite=True)
-    assert _tree(tmp_path) == before and sorted(os.listdir(tmp_path)) == ["a.bag", "a.mcap", "folder"]
+    assert tree(tmp_path) == before and sorted(os.listdir(tmp_path)) == ["a.bag", "a.mcap", "folder"]
 
 
 # ---------------------------------------------------------------------------------------

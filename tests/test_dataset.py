@@ -15,6 +15,8 @@ from taljax.patches import footprint_points
 from taljax.sim.perception import ElevationMapper, MapConfig
 from taljax.sim.world import VehicleState
 
+from _files import tree
+
 # Circle motion, 10 degree ramp along +x.
 R, V, RAMP = 0.5, 0.3, math.radians(10)
 OMEGA = V / R
@@ -437,17 +439,6 @@ def test_real_robot_like_bag(tmp_path):
 # ---------------------------------------------------------------------------------------
 # Where a data set may be written; bags given twice; interrupts
 
-def _tree(d):
-    """{relative path: bytes} of every file under ``d`` (what must survive, byte for byte)."""
-    out = {}
-    for root, _dirs, files in os.walk(d):
-        for f in files:
-            p = os.path.join(root, f)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, d)] = fh.read()
-    return out
-
-
 def _no_strays(d):
     return not [f for f in os.listdir(d) if ".partial-" in f or ".old-" in f]
 
@@ -457,7 +448,7 @@ def test_out_that_is_or_holds_an_input_is_refused(tmp_path):
     bags.mkdir()
     _write_synthetic(str(bags / "a.mcap"), duration=2.0)
     (tmp_path / "link").symlink_to(bags)
-    before = _tree(tmp_path)
+    before = tree(tmp_path)
     cases = [([bags], bags, "contains the input"),                  # out == the input folder
              ([bags / "a.mcap"], bags / "a.mcap", "is the input"),    # out == the input file
              ([bags], tmp_path, "contains the input"),                # out above the input
@@ -466,7 +457,7 @@ def test_out_that_is_or_holds_an_input_is_refused(tmp_path):
     for inputs, out, what in cases:
         with pytest.raises(D.DatasetError, match=f"^--out {out} {what} .*a.mcap; write the data set elsewhere$"):
             D.build([str(p) for p in inputs], str(out), overwrite=True, show_progress=False, jobs=1)
-    assert _tree(tmp_path) == before and _no_strays(tmp_path) and _no_strays(bags)
+    assert tree(tmp_path) == before and _no_strays(tmp_path) and _no_strays(bags)
 
 
 def test_overwrite_replaces_only_a_data_set(tmp_path):
@@ -475,11 +466,11 @@ def test_overwrite_replaces_only_a_data_set(tmp_path):
     (tmp_path / "home").mkdir()
     (tmp_path / "home" / "precious.txt").write_text("keep me")
     (tmp_path / "file").write_text("keep me too")
-    before = _tree(tmp_path)
+    before = tree(tmp_path)
     for out, what in [("home", "is not a taljax data set"), ("file", "is a file, not a data set")]:
         with pytest.raises(D.DatasetError, match=f"^--out {tmp_path / out} {what}.*replaces only a data set"):
             D.build([str(tmp_path / "a.mcap")], str(tmp_path / out), overwrite=True, show_progress=False, jobs=1)
-    assert _tree(tmp_path) == before and _no_strays(tmp_path)
+    assert tree(tmp_path) == before and _no_strays(tmp_path)
     # A data set is replaced, with nothing of the old one left.
     m1 = D.build([str(tmp_path / "a.mcap")], str(tmp_path / "ds"), show_progress=False, jobs=1)
     m2 = D.build([str(tmp_path / "b.mcap")], str(tmp_path / "ds"), overwrite=True, show_progress=False, jobs=1)
@@ -497,7 +488,7 @@ def test_interrupt_leaves_the_old_data_set_as_it_was(tmp_path, monkeypatch):
     _write_synthetic(str(tmp_path / "a.mcap"), duration=2.0)
     _write_synthetic(str(tmp_path / "b.mcap"), duration=3.0)
     D.build([str(tmp_path / "a.mcap")], str(tmp_path / "ds"), show_progress=False, jobs=1)
-    before = _tree(tmp_path)
+    before = tree(tmp_path)
     real_replace = os.replace
 
     def interrupt(*_a, **_k):
@@ -520,7 +511,7 @@ def test_interrupt_leaves_the_old_data_set_as_it_was(tmp_path, monkeypatch):
             with pytest.raises(KeyboardInterrupt):
                 D.build([str(tmp_path / "b.mcap")], str(tmp_path / "ds"), overwrite=True, show_progress=False,
                         jobs=1)
-        assert _tree(tmp_path) == before, fake[0]
+        assert tree(tmp_path) == before, fake[0]
         assert sorted(os.listdir(tmp_path)) == ["a.mcap", "b.mcap", "ds"]
 
 

@@ -18,6 +18,8 @@ import pytest
 
 from taljax import _fs, checkpoint, cli, navigate, record
 
+from _files import mounted_tmpfs, tree
+
 # A CLI process that is refused before its work imports the stages and ends: well within
 # this on a loaded 2-core machine (a guard against hangs, not a timing).
 HANG_GUARD_S = 120
@@ -30,17 +32,6 @@ def _err(capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err     # one line, no traceback
     return err
-
-
-def _tree(d):
-    """``{relative path: bytes}`` of every file under ``d`` (hidden ones too)."""
-    out = {}
-    for root, _dirs, files in os.walk(d):
-        for f in files:
-            p = os.path.join(root, f)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, d)] = fh.read()
-    return out
 
 
 def _taljax(*args, cwd):
@@ -88,12 +79,12 @@ def test_a_second_writer_is_refused_naming_the_first(tmp_path, argv, flag, capsy
     argv = [a.format(d=tmp_path) for a in argv]
     target = argv[argv.index(flag) + 1] if flag != "output" else argv[-1]
     monkeypatch.setattr(navigate, "run_trials", lambda *a, **k: pytest.fail("the trials ran"))
-    before = _tree(tmp_path)
+    before = tree(tmp_path)
     with _fs.exclusive(target, flag):
         assert cli.main(argv) == 2
         err = _err(capsys)
     assert f"{flag} {target} is being written by another process (PID {os.getpid()})" in err
-    assert _tree(tmp_path) == before
+    assert tree(tmp_path) == before
 
 
 def test_two_recordings_into_one_folder_at_once_leave_every_bag_listed(tmp_path):
@@ -139,7 +130,7 @@ def test_model_export_never_writes_over_its_input_or_another_kinds_file(tmp_path
     shutil.copyfile(checkpoint.default_path("wmvct"), run / "checkpoint.msgpack")
     (tmp_path / "ds").mkdir()
     (tmp_path / "ds" / "manifest.json").write_text('{"format": "taljax-dataset"}')
-    before = _tree(tmp_path)
+    before = tree(tmp_path)
     assert cli.main(["model", "export", str(run), str(run / "checkpoint.msgpack"), "--overwrite"]) == 2
     assert "is the input RUN" in _err(capsys)
     link = tmp_path / "link.msgpack"
@@ -149,7 +140,7 @@ def test_model_export_never_writes_over_its_input_or_another_kinds_file(tmp_path
     link.unlink()
     assert cli.main(["model", "export", str(run), str(tmp_path / "ds" / "manifest.json"), "--overwrite"]) == 2
     assert "is not a taljax checkpoint; --overwrite replaces only a taljax checkpoint" in _err(capsys)
-    assert _tree(tmp_path) == before
+    assert tree(tmp_path) == before
 
 
 def test_overwrite_never_replaces_a_device_or_a_fifo(tmp_path, capsys, monkeypatch):
@@ -197,13 +188,8 @@ def small_fs(tmp_path):
     """A real file system of :data:`SMALL_FS`, mounted for the test (root only)."""
     d = tmp_path / "fs"
     d.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={SMALL_FS}", "tmpfs", str(d)], capture_output=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a small file system here ({r.stderr.decode().strip()[:80]})")
-    try:
+    with mounted_tmpfs(d, SMALL_FS):
         yield d
-    finally:
-        subprocess.run(["umount", "-l", str(d)], check=False)
 
 
 def _fill(d):
@@ -234,14 +220,14 @@ def test_full_disk_keeps_old_outputs_and_says_so(small_fs, capsys):
     old_ck = small_fs / "m.msgpack"
     shutil.copyfile(checkpoint.default_path("bc"), old_ck)
     _fill(small_fs)
-    before = _tree(small_fs)
+    before = tree(small_fs)
     assert cli.main(["model", "export", checkpoint.default_path("wmvct"), str(old_ck), "--overwrite"]) == 1
     assert "No space left on device" in _err(capsys)
     cfg = navigate.TrialConfig(time_limit_s=0.5)
     assert cli.main(["navigate", "--planner", "ol", "--trials", "1", "--time-limit", str(cfg.time_limit_s),
                      "--json", str(old_json), "--overwrite", "--no-progress", "--jobs", "1"]) == 1
     assert "No space left on device" in (e := _err(capsys)) and "no trials written to" in e
-    assert _tree(small_fs) == before
+    assert tree(small_fs) == before
 
 
 def test_full_disk_recording_keeps_the_bags_it_had(small_fs, tmp_path):
@@ -249,12 +235,12 @@ def test_full_disk_recording_keeps_the_bags_it_had(small_fs, tmp_path):
     specs = record.plan("rocks", 0.05, seed=3)
     record.record(specs, str(small_fs / "bags"), jobs=1, show_progress=False)
     _fill(small_fs)
-    before = _tree(small_fs)
+    before = tree(small_fs)
     r = subprocess.run([sys.executable, "-m", "taljax", "simulate", "--minutes", "0.2", "--seed", "4", "--out",
                         "bags", "--no-progress", "--jobs", "1"], cwd=small_fs, capture_output=True, text=True,
                        timeout=HANG_GUARD_S)
     assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert _tree(small_fs) == before
+    assert tree(small_fs) == before
 
 
 def test_bag_counts_that_cannot_be_useful_are_refused_before_work(tmp_path, capsys):

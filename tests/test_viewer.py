@@ -159,7 +159,7 @@ def test_record_path_bad_input_exits_before_the_episode(tmp_path, monkeypatch, c
              (["demo", "--headless", "--record", str(tmp_path / "file" / "x.html")], "is not a folder"),
              (["demo", "--headless", "--record", str(tmp_path / "x.mp4")], "one .html file"),
              (["demo", "--headless", "--record", str(tmp_path / "old.html")], "already exists"),
-             (["navigate", "--planner", "rb", "--record", str(tmp_path / "file" / "sub")], "is not a folder"),
+             (["navigate", "--planner", "rb", "--record", str(tmp_path / "file" / "sub")], "is not a directory"),
              (["navigate", "--planner", "rb", "--record", str(tmp_path / "file")], "is not a folder")]
     for argv, reason in cases:
         assert cli.main(argv) == 2, argv

@@ -114,12 +114,7 @@ def _navigate(args) -> int:
     with contextlib.ExitStack() as held:
         try:  # before the trials: minutes of driving must not be lost to a bad path at the end
             _check_navigate_outputs(args)
-            # One writer an output: a second run onto the same --json or --record waits for none.
-            for flag, path in (("--json", args.json), ("--record", args.record)):
-                if path:
-                    held.enter_context(_fs.exclusive(path, flag))
-            if args.json:
-                _fs.check_output_file(args.json, args.overwrite, "--json", "a JSON file", _fs.is_json_file)
+            _hold_outputs(held, args)
             if args.record:
                 _check_record_dir(args)
                 if not os.path.isdir(args.record):   # made as --out folders are; gone again if left empty
@@ -156,6 +151,19 @@ def _navigate(args) -> int:
         if args.record:
             print(f"replays: {args.trials} HTML file(s) in {os.path.abspath(args.record)} (open any in a browser)")
     return 0
+
+
+def _hold_outputs(held, args) -> None:
+    """One writer an output: the locks of ``--json`` and ``--record`` into ``held`` (an
+    ExitStack; a second run onto either is refused, naming this one), then ``--json``
+    checked under its lock (an existing one is replaced only by --overwrite, only if JSON)."""
+    from taljax import _fs
+
+    for flag, path in (("--json", args.json), ("--record", args.record)):
+        if path:
+            held.enter_context(_fs.exclusive(path, flag))
+    if args.json:
+        _fs.check_output_file(args.json, args.overwrite, "--json", "a JSON file", _fs.is_json_file)
 
 
 def _check_navigate_outputs(args) -> None:
@@ -201,17 +209,12 @@ def _check_record_dir(args) -> None:
     """--record DIR must be a writable folder or one that can be made, and hold none of the
     trials' files (unless --overwrite): checked before the first trial. Raises ValueError
     (ViewerError is one)."""
+    from taljax import _fs
     from taljax.navigate import record_name
     from taljax.viewer.episode import ViewerError, check_record_path
 
     if not os.path.lexists(args.record):
-        up = os.path.dirname(os.path.abspath(args.record))
-        while not os.path.lexists(up):
-            up = os.path.dirname(up)
-        if not os.path.isdir(up):
-            raise ValueError(f"--record {args.record}: {up} is not a folder")
-        if not os.access(up, os.W_OK | os.X_OK):
-            raise ValueError(f"--record {args.record}: cannot create it ({up} is not writable)")
+        _fs.check_creatable(args.record, "--record")
         return
     try:
         check_record_path(args.record, suffix=None)
@@ -234,11 +237,7 @@ def _demo(args) -> int:
             _fs.check_distinct({"--json": args.json, "--record": args.record})
             if args.record:   # its folder must exist: checked before the lock makes folders for itself
                 viewer.check_record_path(args.record, args.overwrite)
-            for flag, path in (("--json", args.json), ("--record", args.record)):
-                if path:
-                    held.enter_context(_fs.exclusive(path, flag))
-            if args.json:
-                _fs.check_output_file(args.json, args.overwrite, "--json", "a JSON file", _fs.is_json_file)
+            _hold_outputs(held, args)
             if args.record:
                 viewer.check_record_path(args.record, args.overwrite)
             rec = viewer.run_demo(port=args.port, seed=args.seed, planner=args.planner, course=args.course,
