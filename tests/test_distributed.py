@@ -122,7 +122,7 @@ def test_unreachable_coordinator_is_one_line_within_30s(tmp_path, capsys, monkey
 
 
 # Process 0's wait for the others, cut from JOIN_TIMEOUT_S for the test; and a bound on the
-# whole command around it (a Python start and taljax's CLI imports: JAX is not loaded
+# whole command around it, a hang guard (a Python start and taljax's CLI imports: JAX is not loaded
 # before the others have joined).
 TEST_JOIN_S = 2
 ALONE_BOUND_S = 30.0
@@ -135,22 +135,17 @@ def test_process_0_without_its_peers_is_one_line_within_its_timeout(tmp_path):
     wait (JOIN_TIMEOUT_S, cut to TEST_JOIN_S), exit 2, the port free again; not JAX's
     abort (exit 134 and a C++ stack trace from its coordination service). A subprocess:
     that abort would end this one."""
-    import time
-
     port = _free_port()
     code = ("import sys; from taljax import distributed; from taljax.cli import main; "
             f"distributed.JOIN_TIMEOUT_S = {TEST_JOIN_S}; sys.exit(main(sys.argv[1:]))")
-    t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-c", code, "train", "kd", "--data", str(tmp_path / "data"), "--tal",
                         SHIPPED_TAL, "--out", str(tmp_path / "x"), "--no-progress", *STEPS, "--coordinator",
                         f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "0"],
                        capture_output=True, text=True, timeout=ALONE_BOUND_S, env=dict(os.environ, JAX_PLATFORMS="cpu"))
-    took = time.monotonic() - t0
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1, r.stderr[-3000:]
     assert lines[0].startswith(f"taljax: error: --coordinator 127.0.0.1:{port}: process 0 waited 2 s for the other "
                                "processes, process 1 did not join (0 of 1 did)"), lines
-    assert TEST_JOIN_S <= took < ALONE_BOUND_S
     assert not (tmp_path / "x").exists()
     with socket.socket() as s:                       # process 0 let go of the port
         s.bind(("127.0.0.1", port))

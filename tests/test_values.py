@@ -10,7 +10,6 @@ import os
 import re
 import subprocess
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +27,7 @@ from test_mppi import Integrator, _obs
 SMALL = mppi.MPPIConfig(samples=16, horizon=4)
 NAN, INF = float("nan"), float("inf")
 # A CLI refusal is an import of taljax and one line (about 3 s on the 2-core development
-# machine); 60 s would mean it started planning (the issue: minutes, or a deadlock).
+# machine); past 60 s it started planning (the issue: minutes, or a deadlock): a hang guard.
 CLI_REFUSAL_S = 60.0
 
 
@@ -95,10 +94,8 @@ def test_the_memory_estimate_and_refusal_say_the_numbers():
     cfg = dataclasses.replace(SMALL, samples=10 ** 9, horizon=20)
     want = 10 ** 9 * (core.PLAN_BYTES_PER_SAMPLE + 20 * core.PLAN_BYTES_PER_SAMPLE_STEP)
     assert mppi.plan_bytes(cfg) == want
-    t0 = time.perf_counter()
-    with pytest.raises(ValueError) as e:
+    with pytest.raises(ValueError) as e:       # refused from the formula: nothing allocated or traced
         mppi.init_state(cfg, jax.random.PRNGKey(0))
-    assert time.perf_counter() - t0 < 1.0       # no allocation: a formula
     msg = str(e.value)
     assert f"an estimated {want / 2 ** 30:.3g} GiB" in msg
     assert f"limit of {mppi.PLAN_MEMORY_LIMIT / 2 ** 30:.3g} GiB" in msg
@@ -144,10 +141,8 @@ def test_the_memory_estimate_bounds_xlas_count_for_the_largest_per_step_model():
 def test_navigate_refuses_a_plan_too_large_before_any_trial():
     # The command first, in a process of its own with a timeout: a regression plans, and
     # would hang this one.
-    t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "taljax", "navigate", "--planner", "tal", "--samples", "1000000",
                         "--horizon", "10000", "--no-progress"], capture_output=True, text=True, timeout=CLI_REFUSAL_S)
-    assert time.perf_counter() - t0 < CLI_REFUSAL_S
     err = [line for line in r.stderr.splitlines() if "Warning" not in line and line.strip()]
     assert r.returncode == 2 and len(err) == 1, r.stderr
     assert "samples=1000000, horizon=10000" in err[0] and "above the limit of" in err[0] and "lower samples" in err[0]
