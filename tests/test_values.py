@@ -19,6 +19,7 @@ import pytest
 from taljax import checkpoint as ckpt
 from taljax import models, mppi, navigate, planners
 from taljax import terrain as T
+from taljax.mppi import config as mconfig
 from taljax.mppi import core
 from taljax.sim.perception import MAX_MAP_CELLS, ElevationMapper, MapConfig
 from test_mppi import Integrator, _obs
@@ -92,7 +93,7 @@ def test_good_configs_still_pass_and_numpy_numbers_count():
 
 def test_the_memory_estimate_and_refusal_say_the_numbers():
     cfg = dataclasses.replace(SMALL, samples=10 ** 9, horizon=20)
-    want = 10 ** 9 * (core.PLAN_BYTES_PER_SAMPLE + 20 * core.PLAN_BYTES_PER_SAMPLE_STEP)
+    want = 10 ** 9 * (mconfig.PLAN_BYTES_PER_SAMPLE + 20 * mconfig.PLAN_BYTES_PER_SAMPLE_STEP)
     assert mppi.plan_bytes(cfg) == want
     with pytest.raises(ValueError) as e:       # refused from the formula: nothing allocated or traced
         mppi.init_state(cfg, jax.random.PRNGKey(0))
@@ -102,13 +103,13 @@ def test_the_memory_estimate_and_refusal_say_the_numbers():
     assert "lower samples or horizon" in msg and "\n" not in msg
     # Each extra iteration holds another [K, H] of controls and rollouts.
     i3 = dataclasses.replace(cfg, iterations=3)
-    assert mppi.plan_bytes(i3) - mppi.plan_bytes(cfg) == 10 ** 9 * 20 * 2 * core.PLAN_BYTES_PER_SAMPLE_STEP_ITERATION
+    assert mppi.plan_bytes(i3) - mppi.plan_bytes(cfg) == 10 ** 9 * 20 * 2 * mconfig.PLAN_BYTES_PER_SAMPLE_STEP_ITERATION
     # N plans' results together (plan_batch): one plan fits, the batch does not.
     one = mppi.MPPIConfig(samples=1000, horizon=20)
     n = mppi.PLAN_MEMORY_LIMIT // (1000 * 20 * 32) + 2
-    core.check_budget(one)
+    mconfig.check_budget(one)
     with pytest.raises(ValueError, match=rf"{n} plans of an estimated .* lower samples, horizon or the batch"):
-        core.check_budget(one, plans=n)
+        mconfig.check_budget(one, plans=n)
 
 
 def test_the_compute_bound_refuses_what_memory_allows_and_realistic_configs_pass():

@@ -86,9 +86,10 @@ host threads). Everything public is here.
 from taljax.costs import (belly_rise, default_running_cost, default_terminal_cost, fill_unknown,  # noqa: F401
                           map_tilt, obstacle_rise)
 from taljax.models.base import initial_state  # noqa: F401
-from taljax.mppi.core import (MAX_SAMPLE_STEPS, PLAN_MEMORY_LIMIT, V4W, MPPIConfig, MPPIState,  # noqa: F401
-                              Observation, PlanInfo, check_budget, compiler_options, init_state, observation, plan,
-                              plan_batch, plan_bytes)
+from taljax.mppi.config import (MAX_SAMPLE_STEPS, PLAN_MEMORY_LIMIT, V4W, MPPIConfig, check_budget,  # noqa: F401
+                                plan_bytes)
+from taljax.mppi.core import (MPPIState, Observation, PlanInfo, compiler_options, init_state,  # noqa: F401
+                              observation, plan, plan_batch)
 from taljax.mppi.workers import Planner, check_workers  # noqa: F401
 
 __all__ = ["MAX_SAMPLE_STEPS", "MPPIConfig", "MPPIState", "Observation", "PLAN_MEMORY_LIMIT", "PlanInfo", "Planner",

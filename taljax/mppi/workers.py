@@ -13,9 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from taljax.models.base import rollout_inputs
-from taljax.mppi.core import (MPPIConfig, MPPIState, Observation, _check_batch, _check_inputs, _finish,
-                              _plan, _plan_batch, _prepare, _program, _sample, _scan_costs, _update,
-                              _validated)
+from taljax.mppi.config import MPPIConfig, _validated
+from taljax.mppi.core import (MPPIState, Observation, _check_batch, _check_inputs, _finish, _plan, _plan_batch,
+                              _prepare, _program, _sample, _scan_costs, _update)
 
 
 def _split(v, parts: int):
