@@ -530,7 +530,7 @@ def test_a_split_far_from_the_fraction_asked_is_warned_of():
     """One minute of driving is two 30 s blocks: 1:1, not 9:1, and the build says so;
     enough blocks split as asked say nothing."""
     from taljax.dataset import DatasetConfig
-    from taljax.dataset.builder import split_warnings
+    from taljax.dataset.split import split_warnings
 
     cfg = DatasetConfig()
     counts = {"train": {"by_kind": {"rocks": 298, "planar": 2700}}, "test": {"by_kind": {"rocks": 299, "planar": 300}}}

@@ -48,8 +48,8 @@ and statistics), :mod:`~taljax.dataset.store` (loading and views).
 """
 
 from taljax.dataset.align import BagPart, process_bag  # noqa: F401
-from taljax.dataset.builder import (_assemble, _ignore_sigint, assign_split, build, expand_inputs,  # noqa: F401
-                                  is_dataset)
+from taljax.dataset.builder import _assemble, _ignore_sigint, build, expand_inputs, is_dataset  # noqa: F401
+from taljax.dataset.split import assign_split, split_warnings  # noqa: F401
 from taljax.dataset.config import (FORMAT_VERSION, GUARD, MAX_ABS_HEIGHT_M, MAX_MAP_RELIEF_M,  # noqa: F401
                                    QUAT_NORM2_TOL, SPLITS, TIME_EPS, TOPIC_PRESETS, DatasetConfig, DatasetError,
                                    load_topics, resample_map)
