@@ -366,6 +366,14 @@ def check_workers(name: str, workers) -> None:
         raise ValueError(f"workers={workers}: {name} is not an MPPI planner (workers share an MPPI plan's rollouts)")
 
 
+def overrides(config: mppi.MPPIConfig) -> dict[str, Any]:
+    """The fields of ``config`` that differ from :data:`NAV_MPPI`, as hashable values: the
+    ``mppi_kw`` that :class:`PlannerFactory` and :func:`taljax.navigate.run_trials` take to
+    build that config (``dataclasses.replace(NAV_MPPI, **overrides(c)) == c``)."""
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+            if getattr(config, f.name) != getattr(NAV_MPPI, f.name)}
+
+
 @dataclasses.dataclass(frozen=True)
 class PlannerFactory:
     """A picklable, hashable recipe for a planner (:func:`make`'s arguments): what a trial

@@ -1,7 +1,7 @@
 """``taljax`` command line: a thin layer over the library (no logic lives only here).
 
 One module per command group (:mod:`.data`: simulate, bag, dataset; :mod:`.models`: train,
-model; :mod:`.drive`: navigate, demo, view; :mod:`.ros1`: ros1 drive, ros1 sim); each adds
+model; :mod:`.drive`: navigate, demo, view; :mod:`.tune`: tune; :mod:`.ros1`: ros1 drive, ros1 sim); each adds
 its parsers, with ``func`` the handler, and says what an interrupt leaves behind.
 
 Exit codes: 0 success, 1 runtime failure, 2 bad input (one line on stderr saying why),
@@ -17,7 +17,7 @@ import sys
 
 from taljax.cli import _common as c
 
-_GROUPS = ("data", "models", "drive", "ros1")
+_GROUPS = ("data", "models", "drive", "tune", "ros1")
 
 
 def _group(name: str):

@@ -39,8 +39,11 @@ def add_parsers(sub) -> None:
     nv.add_argument("--time-limit", type=c.seconds, default=60.0, help="seconds per trial (default: 60)")
     nv.add_argument("--goal-tolerance", type=c.positive, default=0.3, help="success radius, m (default: 0.3)")
     nv.add_argument("--checkpoint", help="model checkpoint for the planner (default: the shipped one)")
-    nv.add_argument("--samples", type=c.number(int, 2, inclusive=True, high=1_000_000), default=400, help="MPPI samples (default: 400)")
-    nv.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=20, help="MPPI steps (default: 20)")
+    _add_mppi_config(nv)
+    nv.add_argument("--samples", type=c.number(int, 2, inclusive=True, high=1_000_000), default=None,
+                    help="MPPI samples (default: the config's, 400)")
+    nv.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=None,
+                    help="MPPI steps (default: the config's, 20)")
     nv.add_argument("--jobs", type=c.jobs, default=None, help="processes (default: all cores)")
     nv.add_argument("--workers", type=c.number(int, 1, inclusive=True, high=256), default=1,
                     help="MPPI planners: host threads sharing each plan's rollouts (default: 1; with --jobs 1, "
@@ -72,6 +75,7 @@ def add_parsers(sub) -> None:
     de.add_argument("--overwrite", action="store_true", help="replace an existing --json or --record file")
     de.add_argument("--workers", type=c.number(int, 1, inclusive=True, high=256), default=1,
                     help="MPPI planners: host threads sharing each plan's rollouts (default: 1)")
+    _add_mppi_config(de)
 
     vw = sub.add_parser("view", help="serve a terrain, or replay a bag with TAL and WMVCT predictions")
     src = vw.add_mutually_exclusive_group(required=True)
@@ -84,6 +88,23 @@ def add_parsers(sub) -> None:
     nv.set_defaults(func=_navigate, compiles_planners=True)
     de.set_defaults(func=_demo, compiles_planners=True)
     vw.set_defaults(func=_view, compiles_planners=True)
+
+
+def _add_mppi_config(p) -> None:
+    p.add_argument("--mppi-config", metavar="FILE", help="MPPI planners: a JSON object of MPPIConfig fields over "
+                   "taljax.planners.NAV_MPPI's (taljax tune's best_config.json)")
+
+
+def mppi_config(args):
+    """``--mppi-config``'s config (NAV_MPPI's where not given or for the fields it leaves
+    out), with ``--samples`` / ``--horizon`` over it where given. ValueError in one line."""
+    import dataclasses
+
+    from taljax import mppi, planners
+
+    cfg = mppi.load_config(args.mppi_config, planners.NAV_MPPI) if args.mppi_config else planners.NAV_MPPI
+    given = {k: getattr(args, k, None) for k in ("samples", "horizon")}
+    return dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None})
 
 
 INTERRUPTED = {
@@ -113,6 +134,9 @@ def _navigate(args) -> int:
         return c.fail(f"--seed {args.seed} with --trials {args.trials} runs past the last seed {c.MAX_SEED}")
     with contextlib.ExitStack() as held:
         try:  # before the trials: minutes of driving must not be lost to a bad path at the end
+            from taljax import planners
+
+            mppi_kw = planners.overrides(mppi_config(args))
             _check_navigate_outputs(args)
             _hold_outputs(held, args)
             if args.record:
@@ -128,7 +152,7 @@ def _navigate(args) -> int:
         try:
             r = navigate.run_trials(args.planner, args.trials, args.seed, cfg, terrain_path=args.terrain,
                                     checkpoint=args.checkpoint,
-                                    mppi_kw={"samples": args.samples, "horizon": args.horizon}, jobs=args.jobs,
+                                    mppi_kw=mppi_kw, jobs=args.jobs,
                                     goal=args.goal, show_progress=not args.no_progress, ray=args.ray,
                                     journal=_journal(args.json) if args.json else None, record_dir=args.record,
                                     workers=args.workers)
@@ -173,7 +197,8 @@ def _check_navigate_outputs(args) -> None:
     from taljax.journal import checkpoint_file
     from taljax.navigate import record_name
 
-    inputs = {"--checkpoint": checkpoint_file(args.checkpoint), "--terrain": args.terrain}
+    inputs = {"--checkpoint": checkpoint_file(args.checkpoint), "--terrain": args.terrain,
+              "--mppi-config": args.mppi_config}
     outputs = {"--json": args.json}
     if args.record:
         names = [record_name(args.planner, s) for s in range(args.seed, args.seed + args.trials)]
@@ -234,7 +259,8 @@ def _demo(args) -> int:
     with contextlib.ExitStack() as held:
         try:
             planners.check_workers(args.planner, args.workers)
-            _fs.check_distinct({"--json": args.json, "--record": args.record})
+            base = mppi_config(args)
+            _fs.check_distinct({"--json": args.json, "--record": args.record}, {"--mppi-config": args.mppi_config})
             if args.record:   # its folder must exist: checked before the lock makes folders for itself
                 viewer.check_record_path(args.record, args.overwrite)
             _hold_outputs(held, args)
@@ -243,7 +269,7 @@ def _demo(args) -> int:
             rec = viewer.run_demo(port=args.port, seed=args.seed, planner=args.planner, course=args.course,
                                   time_limit=args.time_limit, keep_open=args.keep_open, headless=args.headless,
                                   wait_client_s=_demo_wait(args), record=args.record,
-                                  overwrite=args.overwrite, workers=args.workers)
+                                  overwrite=args.overwrite, workers=args.workers, mppi_config=base)
         except (navigate.NavigationError, viewer.ViewerError, ValueError) as e:
             return c.fail(str(e))
         if args.json:

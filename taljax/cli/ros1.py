@@ -36,10 +36,12 @@ def add_parsers(sub) -> None:
     d.add_argument("--rate", type=c.rate, default=None, help="planning rate, Hz (default: ~rate, else 10)")
     d.add_argument("--planner", default="tal", help="planner (default: tal, TAL-MPPI with the shipped checkpoint)")
     d.add_argument("--checkpoint", help="model checkpoint for the planner (default: the shipped one)")
-    d.add_argument("--samples", type=c.number(int, 2, inclusive=True, high=1_000_000), default=400,
-                   help="MPPI samples (default: 400)")
-    d.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=20,
-                   help="MPPI steps (default: 20)")
+    d.add_argument("--mppi-config", metavar="FILE", help="a JSON object of MPPIConfig fields over "
+                   "taljax.planners.NAV_MPPI's (taljax tune's best_config.json)")
+    d.add_argument("--samples", type=c.number(int, 2, inclusive=True, high=1_000_000), default=None,
+                   help="MPPI samples (default: the config's, 400)")
+    d.add_argument("--horizon", type=c.number(int, 1, inclusive=True, high=10_000), default=None,
+                   help="MPPI steps (default: the config's, 20)")
     d.add_argument("--workers", type=c.number(int, 1, inclusive=True, high=256), default=1,
                    help="host threads sharing each MPPI plan's rollouts (default: 1; 2 plans faster on 2 cores)")
     d.add_argument("--goal-tolerance", type=c.positive, default=0.3, help="stop within this of the goal, m (default: 0.3)")
@@ -117,7 +119,7 @@ def _drive(args) -> int:
     from taljax.ros1._node import RosError
 
     cfg = drive.DriveConfig(planner=args.planner, checkpoint=args.checkpoint, samples=args.samples,
-                            horizon=args.horizon, workers=args.workers, rate_hz=args.rate, topics=args.topics,
+                            horizon=args.horizon, mppi_config=args.mppi_config, workers=args.workers, rate_hz=args.rate, topics=args.topics,
                             odometry_topic=args.odom_topic, map_topic=args.map_topic, command_topic=args.cmd_topic,
                             goal_topic=args.goal_topic, goal=tuple(args.goal) if args.goal else None,
                             goal_tolerance=args.goal_tolerance, layer=args.layer, seed=args.seed,

@@ -288,3 +288,72 @@ def _validated(config: MPPIConfig) -> bool:
             raise ValueError(f"config must be an mppi.MPPIConfig, got {type(config).__name__}") from None
         config.validate()
         raise ValueError(f"MPPIConfig must be hashable (a static jit argument): {e}") from None
+
+
+# -- configs as JSON (taljax tune writes them; --mppi-config reads them) --------------------
+
+# Fields a JSON config cannot hold: functions (a custom cost is code, given in Python).
+_CODE_FIELDS = ("running_cost", "terminal_cost")
+MAX_CONFIG_BYTES = 1 << 20     # a config is a few hundred bytes; anything this big is not one
+
+
+def config_dict(config: MPPIConfig) -> dict:
+    """The config's fields as JSON values (pairs as lists), every field but the cost
+    functions, which a file cannot hold: :func:`config_from_dict` reads it back equal."""
+    if any(getattr(config, f) is not None for f in _CODE_FIELDS):
+        raise ValueError("an MPPIConfig with a custom running_cost or terminal_cost cannot be written as JSON "
+                         "(a function is code, not a value)")
+    out = {}
+    for f in dataclasses.fields(config):
+        if f.name in _CODE_FIELDS:
+            continue
+        v = getattr(config, f.name)
+        out[f.name] = list(v) if isinstance(v, tuple) else (v.item() if isinstance(v, np.generic) else v)
+    return out
+
+
+def config_from_dict(values, base: MPPIConfig, source: str = "config") -> MPPIConfig:
+    """``base`` with the fields in ``values`` (a dict of field name to JSON value; any
+    subset), validated. Raises ``ValueError`` (one line, naming ``source``) for what is not
+    a dict, a name that is no field or a cost function, or a value out of range."""
+    if not isinstance(values, dict):
+        raise ValueError(f"{source}: an MPPI config is a JSON object of MPPIConfig fields, got "
+                         f"{type(values).__name__}")
+    names = {f.name for f in dataclasses.fields(MPPIConfig)}
+    for k in values:
+        if k not in names:
+            raise ValueError(f"{source}: {k!r} is no MPPIConfig field (fields: {', '.join(sorted(names - set(_CODE_FIELDS)))})")
+        if k in _CODE_FIELDS:
+            raise ValueError(f"{source}: {k} is a function, which a JSON config cannot hold")
+    # JSON has one number type: an integer field written as 3.0 is still 3, and 3.5 not.
+    fixed = {}
+    for k, v in values.items():
+        if k in ("samples", "horizon", "iterations", "smoothing") and isinstance(v, float) and v.is_integer():
+            v = int(v)
+        fixed[k] = v
+    config = dataclasses.replace(base, **fixed)
+    try:
+        config.validate()
+    except ValueError as e:
+        raise ValueError(f"{source}: {e}") from None
+    return config
+
+
+def load_config(path: str, base: MPPIConfig) -> MPPIConfig:
+    """An MPPI config from a JSON file (``taljax tune``'s ``best_config.json``, or any
+    object of MPPIConfig fields), on top of ``base`` for the fields it leaves out.
+    Raises ``ValueError`` in one line naming the file: unreadable, not JSON, too large,
+    or a field unknown or out of range."""
+    import json
+
+    try:
+        size = os.path.getsize(path)
+        if size > MAX_CONFIG_BYTES:
+            raise ValueError(f"{path}: {size} bytes is no MPPI config (at most {MAX_CONFIG_BYTES})")
+        with open(path, encoding="utf-8") as f:
+            values = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the MPPI config ({e.strerror or e})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a JSON MPPI config ({e})") from None
+    return config_from_dict(values, base, path)

@@ -54,8 +54,9 @@ class DriveConfig:
 
     planner: str = "tal"
     checkpoint: str | None = None
-    samples: int = 400
-    horizon: int = 20
+    samples: int | None = None              # None: the MPPI config's (400)
+    horizon: int | None = None              # None: the MPPI config's (20)
+    mppi_config: str | None = None          # a JSON of MPPIConfig fields over NAV_MPPI (taljax tune's)
     workers: int = 1                        # host threads per MPPI plan (taljax.mppi.Planner)
     rate_hz: float | None = None            # None: ~rate, else 10 Hz
     topics: str = "real"
@@ -71,7 +72,20 @@ class DriveConfig:
     safety: state.SafetyConfig = state.SafetyConfig()
     node_name: str = "taljax_drive"
 
+    def mppi(self):
+        """The MPPI planners' config: ``mppi_config``'s (or NAV_MPPI), ``samples`` and
+        ``horizon`` over it where given. ValueError in one line for a bad file or size."""
+        from taljax import mppi, planners
+
+        base = mppi.load_config(self.mppi_config, planners.NAV_MPPI) if self.mppi_config else planners.NAV_MPPI
+        sizes = {k: v for k, v in (("samples", self.samples), ("horizon", self.horizon)) if v is not None}
+        cfg = dataclasses.replace(base, **sizes)
+        cfg.validate()
+        return cfg
+
     def validate(self) -> None:
+        if self.mppi_config is not None or self.samples is not None or self.horizon is not None:
+            self.mppi()
         if self.topics not in TOPIC_SETS:
             raise ValueError(f"unknown topic set {self.topics!r}; choose from {', '.join(TOPIC_SETS)}")
         if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
@@ -160,9 +174,9 @@ def build_planner(cfg: DriveConfig):
     from taljax import planners
     from taljax.terrain import MAP_CELLS, MAP_LENGTH, ElevationMap
 
+    nav = cfg.mppi()
     # Without ~plan and ~rollouts to publish, the plan skips the trajectories only they show.
-    nav = dataclasses.replace(planners.NAV_MPPI, samples=cfg.samples, horizon=cfg.horizon,
-                              trajectories=bool(cfg.publish_plan))
+    nav = dataclasses.replace(nav, trajectories=bool(cfg.publish_plan))
     p = planners.make(cfg.planner, cfg.checkpoint, nav, cfg.workers)
     mc = getattr(getattr(p, "model", None), "config", None)
     cells = getattr(mc, "map_cells", MAP_CELLS)     # a model-free planner: the shipped models' map

@@ -19,10 +19,10 @@ from taljax.viewer.scene import Viewer
 from taljax.viewer.timeline import Timeline
 
 
-def _default_settings(planner: str, seed: int) -> dict[str, Any]:
+def _default_settings(planner: str, seed: int, base=None) -> dict[str, Any]:
     from taljax import planners
 
-    c = planners.NAV_MPPI
+    c = base or planners.NAV_MPPI
     return {"planner": planner, "preset": "fast", "samples": c.samples, "temperature": c.temperature,
             "noise_sigma": c.noise_sigma, "seed": seed}
 
@@ -31,7 +31,7 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
              time_limit: float = 40.0, keep_open: bool = False, headless: bool = False,
              wait_client_s: float = 0.0, out=print, viewer: Viewer | None = None,
              view_hz: float = 20.0, record: str | None = None, overwrite: bool = False,
-             workers: int = 1) -> dict[str, Any]:
+             workers: int = 1, mppi_config=None) -> dict[str, Any]:
     """One navigation episode with the view live: course ``seed``, ``planner`` (default
     TAL-MPPI with the shipped fast checkpoint). Prints the address, planning frequency
     and outcome; returns the trial record (plus ``view_hz``, ``clients_seen`` and, with
@@ -43,7 +43,9 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
     second of wall time. ``record``: write the episode as one self-contained HTML file
     (checked before the episode starts; an existing one needs ``overwrite``); with
     ``headless`` too, the view is served on a free port nobody has to open. ``workers``:
-    host threads per plan of an MPPI planner (:class:`taljax.mppi.Planner`).
+    host threads per plan of an MPPI planner (:class:`taljax.mppi.Planner`). ``mppi_config``:
+    the MPPI planners' config (default :data:`taljax.planners.NAV_MPPI`); the GUI's MPPI
+    sliders start at its values.
     """
     if record is not None:
         record = check_record_path(record, overwrite)
@@ -58,8 +60,14 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
     if viewer is not None and "planner" in viewer.gui:
         viewer.gui["planner"].value = planner
         viewer.gui["seed"].value = seed
+        if mppi_config is not None:
+            for k, v in (("samples", mppi_config.samples), ("temperature", mppi_config.temperature),
+                         ("noise_throttle", mppi_config.noise_sigma[0]),
+                         ("noise_steering", mppi_config.noise_sigma[1])):
+                viewer.gui[k].value = v
     try:
-        rec, name, settings = _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out, workers)
+        rec, name, settings = _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out, workers,
+                                        mppi_config)
         out(f"demo: {name} on {course} layout {settings['seed']}: {rec['outcome']} after {rec['time_s']:.1f} s, "
             f"path {rec['path_length_m']:.2f} m, planning {rec['planning_hz']:.1f} Hz "
             f"(median {rec['compute_ms_median']:.1f} ms per plan)")
@@ -71,7 +79,7 @@ def run_demo(port: int = 8080, seed: int = 1000, planner: str = "tal", course: s
     return rec
 
 
-def _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out, workers=1):
+def _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out, workers=1, base=None):
     """Episodes until one is not restarted from the GUI; returns its record, planner name
     and settings."""
     import dataclasses
@@ -80,12 +88,13 @@ def _episodes(viewer, planner, seed, course, time_limit, view_hz, record, out, w
     from taljax import terrain as T
 
     controls = viewer is not None and "planner" in viewer.gui
-    settings = viewer.settings() if controls else _default_settings(planner, seed)
+    base = base or planners.NAV_MPPI
+    settings = viewer.settings() if controls else _default_settings(planner, seed, base)
     while True:
         name = settings["planner"]
         if name == "tal" and settings["preset"] == "reference":
             out("viewer: the reference preset is not shipped; using fast")
-        cfg = dataclasses.replace(planners.NAV_MPPI, samples=settings["samples"], temperature=settings["temperature"],
+        cfg = dataclasses.replace(base, samples=settings["samples"], temperature=settings["temperature"],
                                   noise_sigma=settings["noise_sigma"])
         pl = planners.make(name, mppi_config=cfg, workers=workers if planners.REGISTRY[name].mppi else 1)
         ter = T.course(settings["seed"], course)
