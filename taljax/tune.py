@@ -358,7 +358,8 @@ def synthetic_trial(space: tuple[Param, ...], optimum: tuple[tuple[str, float], 
 @dataclasses.dataclass
 class SyntheticObjective:
     """:func:`synthetic_trial` on layouts ``seeds``: a search problem whose answer is
-    known (``optimum``), run over the same executors as navigation (local or Ray)."""
+    known (``optimum``), run over the same executors as navigation (``jobs`` local
+    processes, 1: in this one; or Ray at ``ray``)."""
 
     space: tuple[Param, ...]
     optimum: dict[str, float]
@@ -385,9 +386,13 @@ class SyntheticObjective:
         log = TrialJournal(journal, hashlib.sha256(repr(items).encode()).hexdigest()[:16]) if journal else None
         done = log.load() if log else {}
         todo = [s for s in self.seeds if s not in done]
-        ex = executor.make(self.ray, self.jobs, max(1, len(todo)))
         shared = (tuple(self.space), tuple(sorted(self.optimum.items())), self.width, items)
-        for i, rec in ex.run(synthetic_trial, [(s,) for s in todo], shared=shared):
+        if self.ray is None and self.jobs == 1:     # in this process: no pool to start
+            units = ((i, synthetic_trial(*shared, s)) for i, s in enumerate(todo))
+        else:
+            units = executor.make(self.ray, self.jobs, max(1, len(todo))).run(synthetic_trial, [(s,) for s in todo],
+                                                                               shared=shared)
+        for i, rec in units:
             done[todo[i]] = rec
             if log:
                 log.add(rec)
