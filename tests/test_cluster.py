@@ -227,3 +227,22 @@ def test_ray_not_installed_gives_the_install_command(tmp_path):
     assert p.returncode == 2
     assert p.stderr.strip() == ("taljax: error: --ray needs Ray, which is not installed: pip install "
                                 "'taljax[cluster]' (or: pip install 'ray>=2.9')"), p.stderr
+
+
+@needs_ray
+def test_tune_through_ray_gives_the_local_pools_study(cluster, tmp_path):
+    """taljax tune's evaluations as Ray tasks: the same candidates and scores as on a
+    local pool of as many processes (the sampler sees only finished evaluations)."""
+    from taljax import tune
+
+    space = (tune.Param("goal_weight", 1.0, 40.0, log=True), tune.Param("u_min[0]", 0.2, 0.6))
+    optimum = {"goal_weight": 12.0, "u_min[0]": 0.3}
+
+    def study(where, **kw):
+        obj = tune.SyntheticObjective(space, optimum, range(0, 20), **kw)
+        s = tune.tune(obj, str(tmp_path / where), 8, seed=1, space=space, startup=4, show_progress=False)
+        return [(e["params"], e["score"], e["layouts"]) for e in s["evaluations"]]
+
+    local = study("local", jobs=CPUS)
+    assert study("ray", ray="auto") == local
+    assert len({json.dumps(p, sort_keys=True) for p, _, _ in local}) == 8     # eight distinct candidates
