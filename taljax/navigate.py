@@ -391,6 +391,17 @@ def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, wo
         planners.make(planner, checkpoint)  # fails here, not in a worker, without a checkpoint
 
 
+def _canonical(planner: str, mppi_kw: dict | None) -> dict:
+    """``mppi_kw`` as the fields that differ from NAV_MPPI's (none for a planner that is
+    not MPPI): equal configs, however spelled (``{}`` or ``{"samples": 400}``), are one
+    run's settings, so their journalled trials are interchangeable."""
+    from taljax import planners
+
+    if not planners.REGISTRY[planner].mppi:
+        return {}
+    return planners.overrides(dataclasses.replace(planners.NAV_MPPI, **(mppi_kw or {})))
+
+
 def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
                terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
                jobs: int | None = None, goal=None, show_progress: bool = True, ray: str | None = None,
@@ -412,6 +423,7 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     from taljax import _cache, executor
 
     _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, workers, mppi_kw)
+    mppi_kw = _canonical(planner, mppi_kw)
     log = (TrialJournal(journal, run_key(planner, cfg, terrain_path, checkpoint, mppi_kw, goal, workers))
            if journal else None)
     done = log.load() if log else {}

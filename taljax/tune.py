@@ -485,8 +485,9 @@ def tune(objective: Objective, out: str, budget: int, seed: int = 0, space: Sequ
                    disable=not show_progress)
         while len(done) < budget:
             study.sampler = _sampler(optuna, seed, len(done), startup)
-            if not done and start is not None:
-                study.enqueue_trial(start, user_attrs={"baseline": True}, skip_if_exists=False)
+            waiting = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,))
+            if not done and start is not None and not waiting:
+                study.enqueue_trial(start, user_attrs={"baseline": True})
             trial = study.ask(dists)
             config = apply(base, trial.params, space)
             t0 = time.perf_counter()
@@ -513,12 +514,13 @@ def tune(objective: Objective, out: str, budget: int, seed: int = 0, space: Sequ
 
 
 def _close_stale(optuna, study) -> None:
-    """An evaluation left running by an interrupted process, or queued and never asked,
-    is failed: it is proposed again, the same, by the sampler of its place (:func:`_sampler`)."""
+    """An evaluation left running by an interrupted process is failed: it is proposed
+    again, the same, by the sampler of its place (:func:`_sampler`). (A queued base config
+    that was never asked stays queued: the next ask takes it.)"""
     from optuna.trial import TrialState
 
-    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.WAITING)):
-        study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        study.tell(t.number, state=TrialState.FAIL)
 
 
 def _finished(optuna, study) -> list:
