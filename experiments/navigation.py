@@ -260,6 +260,14 @@ def _check(args) -> tuple[list[float], list[float]] | str:
     return scales, floors
 
 
+def _journal_lines(path: str) -> int:
+    try:
+        with open(path) as f:
+            return sum(1 for ln in f if ln.strip())
+    except FileNotFoundError:
+        return 0
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     from taljax import checkpoint as ckpt
@@ -327,6 +335,10 @@ def main(argv=None) -> int:
     except (N.NavigationError, ckpt.CheckpointError, ExecutorError) as e:
         print(f"navigation: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"navigation: interrupted: {_journal_lines(journal)} finished trials kept in {journal}; the same "
+              "command runs only the rest", file=sys.stderr)
+        return 130
     res["wall_s"] = time.perf_counter() - t0
     os.makedirs(args.out, exist_ok=True)
     if full["table1"]:

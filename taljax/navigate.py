@@ -447,7 +447,7 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
         units = ((i, _trial_job(*shared, s)) for i, s in enumerate(seeds))
     else:
         units = ex.run(_trial_job, [(s,) for s in seeds], shared=shared)
-    with contextlib.closing(units):
+    with contextlib.closing(units), bar:    # the bar closed before an interrupt's line is printed
         for i, rec in units:
             if REPLAY in rec:
                 with atomic_file(os.path.join(record_dir, record_name(planner, seeds[i])), "wb") as f:
@@ -456,7 +456,6 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
             if log:
                 log.add(rec)
             bar.update()
-    bar.close()
     return summarize(planner, cfg, terrain_path, seed, [results[seed + i] for i in range(trials)],
                      time.perf_counter() - t0)
 
