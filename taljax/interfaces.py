@@ -6,6 +6,7 @@ these types without loading another.
   planners call;
 * :class:`Policy`: a learned navigation policy (behaviour cloning), not a dynamics model;
 * :class:`Planner`: what navigation trials and the view drive (:mod:`taljax.planners`);
+* :class:`TrialLog`: what a navigation trial tells a recorder as it drives (a bag writer);
 * the model state ``x [..., 12]``: pose ``[x, y, z, roll, pitch, yaw]`` (world frame,
   metres, radians) then the last increment (:func:`taljax.geometry.heading_delta` form),
   read through the index constants below, never by bare numbers.
@@ -90,3 +91,17 @@ class Planner(Protocol):
     def reset(self, goal, seed: int = 0) -> None: ...
 
     def act(self, obs) -> Any: ...   # obs: taljax.planners.NavObservation -> control [2]: throttle, steering
+
+
+class TrialLog(Protocol):
+    """What :func:`taljax.navigate.run_trial` tells a recorder as it drives, stamped ``t``
+    on the simulator's clock (s): :class:`taljax.bag.BagWriter` is one (a trial's bag,
+    :mod:`taljax.trial_outputs`)."""
+
+    def odometry(self, t: float, state) -> None: ...                   # state: sim.world.VehicleState
+
+    def elevation_map(self, emap) -> None: ...                         # a terrain.ElevationMap, stamped emap.time
+
+    def command(self, t: float, throttle: float, steering: float) -> None: ...
+
+    def event(self, t: float, kind: str, **info) -> None: ...          # info: JSON values

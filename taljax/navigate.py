@@ -39,9 +39,7 @@ import contextlib
 import dataclasses
 import math
 import os
-import shutil
 import statistics
-import tempfile
 import time
 from typing import Any, Callable
 
@@ -49,7 +47,6 @@ import numpy as np
 
 from taljax import geometry
 from taljax import terrain as T
-from taljax._fs import atomic_file
 from taljax.journal import TrialJournal, checkpoint_file, run_key  # noqa: F401 (TrialJournal: this module's API)
 from taljax.interfaces import PITCH, ROLL, X, XY, XYZ, Y
 from taljax.sim.driver import Monitor, MonitorConfig
@@ -60,6 +57,7 @@ from taljax.trial_stats import holm_adjust, paired_comparison, wilson_interval  
 MODES = ("lockstep", "realtime")
 OUTCOMES = ("success", "rollover", "stuck", "timeout", "non_finite")
 TICK = 0.1  # s: the control period
+ODOM_RATE_HZ = 50.0  # odometry a trial's log receives: the rate taljax simulate records (record.BagSpec)
 MAX_TRIALS = 100_000  # one run's trials: their records are held in memory until it ends
 
 
@@ -121,13 +119,19 @@ class StopTrial(Exception):
 
 
 def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig(), goal=None,
-              callback=None, timer: Callable[[], float] = time.perf_counter) -> dict[str, Any]:
+              callback=None, timer: Callable[[], float] = time.perf_counter, log=None) -> dict[str, Any]:
     """Drive one trial; returns its record (outcome, time, path, attitude, planning rate).
 
     ``callback(t, pose, planner, compute_s)``, if given, runs after every plan (the view
     hooks in here); it may raise :class:`StopTrial`. ``timer()`` (seconds) measures each
     plan's compute time, which realtime mode turns into simulated delay; a test passes a
-    clock of its own to make that delay exact.
+    clock of its own to make that delay exact. ``log`` (a
+    :class:`taljax.interfaces.TrialLog`, e.g. a :class:`taljax.bag.BagWriter`) receives
+    what the robot saw and did, stamped on the simulator's clock as ``taljax simulate``
+    stamps (the trial starts once the robot settled, at ``t0`` > 0): the odometry at
+    :data:`ODOM_RATE_HZ`, each elevation map, each command, and the events ``start``,
+    ``goal`` and, last, the outcome's. The trial is the same with or without it (the
+    physics steps the same counts, split at the odometry's instants).
     """
     from taljax.planners import NavObservation
 
@@ -136,25 +140,51 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
     sim, mapper, monitor, pose, emap = _start_trial(planner, ter, seed, cfg, start, goal)
     t0 = sim.time
     map_period = 1.0 / cfg.map.rate_hz
-    clock = {"next_tick": TICK, "next_map": map_period, "emap": emap, "outcome": None, "reason": ""}
+    clock = {"next_tick": TICK, "next_map": map_period, "emap": emap, "outcome": None, "reason": "",
+             "steps": int(round(t0 / sim.timestep))}    # the simulator's steps: the odometry's phase is simulate's
     poses, times, compute, plans = [pose.copy()], [0.0], [], []
     eps = 0.5 * sim.timestep
+    per_odom = max(1, int(round(1.0 / (ODOM_RATE_HZ * sim.timestep))))
+    if log is not None:
+        log.event(t0, "start", pose=_rounded(pose))
+        log.event(t0, "goal", xy=_rounded(goal))
+        log.odometry(t0, sim.state())
+        log.elevation_map(dataclasses.replace(emap, time=t0 + emap.time))
+
+    def step(seconds):
+        """``sim.step_seconds``, the log given the odometry at its instants on the way."""
+        n = max(int(round(seconds / sim.timestep)), 0)
+        while n > 0:
+            k = n if log is None else min(n, per_odom - clock["steps"] % per_odom)
+            sim.step(k)
+            clock["steps"] += k
+            n -= k
+            if log is not None and clock["steps"] % per_odom == 0 and sim.is_finite():
+                log.odometry(sim.time, sim.state())
+
+    def control(u):
+        sim.set_control(*u)
+        if log is not None:
+            log.command(sim.time, float(u[0]), float(u[1]))
 
     def on_tick(t, p):
         """Bookkeeping at a control-tick boundary: map, record, monitor, end conditions."""
-        if t >= clock["next_map"] - eps:
+        fresh = t >= clock["next_map"] - eps
+        if fresh:
             clock["emap"] = mapper.observe(p, t)
             clock["next_map"] += map_period
         poses.append(p.copy())
         times.append(t)
         clock["outcome"], clock["reason"] = judge(sim, monitor, t, p, goal, cfg)
+        if fresh and log is not None and clock["outcome"] is None:   # the maps the planner was given
+            log.elevation_map(dataclasses.replace(clock["emap"], time=t0 + clock["emap"].time))
 
     def advance(seconds):
         """Run the simulation ``seconds`` on, handling every tick boundary crossed."""
         end = sim.time - t0 + seconds
         while clock["outcome"] is None and sim.time - t0 < end - eps:
             now = sim.time - t0
-            sim.step_seconds(min(end, clock["next_tick"]) - now)
+            step(min(end, clock["next_tick"]) - now)
             now = sim.time - t0
             if now >= clock["next_tick"] - eps:
                 on_tick(now, sim.state().pose)
@@ -177,22 +207,28 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
                 clock["outcome"], clock["reason"] = "stopped", "stopped by the caller"
                 break
         if cfg.mode == "lockstep":
-            sim.set_control(*u)
+            control(u)
             advance(TICK)
             continue
         # Realtime: the old command acts while the planner computes.
         delay = dt_plan * cfg.compute_scale
         advance(delay)
-        sim.set_control(*u)
+        control(u)
         # A planner faster than the control rate waits for the next tick.
         wait = clock["next_tick"] - (sim.time - t0)
         if delay < TICK and wait > eps:
             advance(wait)
+    if log is not None:
+        log.event(sim.time, clock["outcome"], reason=clock["reason"], pose=_rounded(np.nan_to_num(poses[-1])))
     rec = trial_record(seed, clock["outcome"], clock["reason"], times, poses, start, goal,
                        **_compute_rates(compute, cfg))
     if cfg.record_plans:
         rec["plans_xyz"] = [p.round(4).tolist() for p in plans]
     return rec
+
+
+def _rounded(v) -> list[float]:
+    return [round(float(x), 6) for x in v]
 
 
 def _compute_rates(compute: list[float], cfg: TrialConfig) -> dict[str, Any]:
@@ -312,19 +348,11 @@ def _unit_worker(threads: int, cache: str | None):
         _cache.enable(cache)
 
 
-REPLAY = "replay_html"   # a remote unit's record: its replay's bytes, for the driver to write
-
-
-def record_name(planner: str, seed: int) -> str:
-    """The file name of a trial's replay under ``--record DIR``."""
-    return f"{planner}_{seed}.html"
-
-
-def _trial_job(name, checkpoint, mppi_kw, workers, terrain, cfg, goal, record, seed):
+def _trial_job(name, checkpoint, mppi_kw, workers, terrain, cfg, goal, outputs, remote, seed):
     """One trial (a unit of :mod:`taljax.executor`); ``checkpoint`` and ``terrain`` are
     paths, or :class:`taljax.executor.FileBlob` s sent to a machine without the driver's
-    disk. ``record``: a folder for the trial's replay, ``True`` to return the replay's
-    bytes in the record (:data:`REPLAY`, a unit on another machine), or None."""
+    disk. ``outputs`` (a :class:`taljax.trial_outputs.TrialOutputs`, or None): the files
+    the trial writes, here or (``remote``) as bytes in its record."""
     from taljax import executor, planners
 
     ck_key = checkpoint.digest if isinstance(checkpoint, executor.FileBlob) else checkpoint
@@ -333,23 +361,16 @@ def _trial_job(name, checkpoint, mppi_kw, workers, terrain, cfg, goal, record, s
         ck = executor.land(checkpoint) if isinstance(checkpoint, executor.FileBlob) else checkpoint
         _WORKER["planner"] = planners.PlannerFactory(name, ck, tuple(sorted(mppi_kw.items())), workers)()
         _WORKER["key"] = key
+    # The inputs by file name in the bags' metadata: the same from a pool process or a Ray worker.
+    names = [None if f is None else f.name if isinstance(f, executor.FileBlob) else os.path.basename(
+        checkpoint_file(f) if f is checkpoint else f) for f in (checkpoint, terrain)]
     if isinstance(terrain, executor.FileBlob):
         terrain = executor.land(terrain)
     ter = T.Terrain.load(terrain) if terrain else T.course(seed, cfg.level)
-    if record is None:
+    if outputs is None:
         return run_trial(_WORKER["planner"], ter, seed, cfg, goal)
-    from taljax.viewer import record_trial   # the view only when a replay is asked for
-
-    if record is not True:
-        return record_trial(_WORKER["planner"], ter, seed, cfg, os.path.join(record, record_name(name, seed)), goal)
-    d = tempfile.mkdtemp(prefix="taljax-replay-")
-    try:
-        path = os.path.join(d, record_name(name, seed))
-        rec = record_trial(_WORKER["planner"], ter, seed, cfg, path, goal)
-        with open(path, "rb") as f:
-            return {**rec, REPLAY: f.read()}
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
+    about = {"mppi": mppi_kw, "workers": workers, "checkpoint": names[0], "terrain": names[1]}
+    return outputs.run(_WORKER["planner"], ter, seed, cfg, goal, name, remote=remote, about=about)
 
 
 def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, workers=1, mppi_kw=None):
@@ -405,7 +426,7 @@ def _canonical(planner: str, mppi_kw: dict | None) -> dict:
 def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
                terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
                jobs: int | None = None, goal=None, show_progress: bool = True, ray: str | None = None,
-               journal: str | None = None, record_dir: str | None = None, workers: int = 1) -> dict[str, Any]:
+               journal: str | None = None, outputs=None, workers: int = 1) -> dict[str, Any]:
     """``trials`` trials of one planner (layouts ``seed .. seed + trials - 1``) on ``jobs``
     processes, or as tasks on the Ray cluster at ``ray`` (``"auto"`` or ``HOST:PORT``);
     returns ``{"planner", "successes", "trials": [...], ...}``, trials in seed order.
@@ -413,8 +434,8 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     ``journal``: a file that receives every finished trial as it finishes; trials found
     there from an earlier, interrupted run of the same settings (:func:`run_key`) are
     kept, not run again. The caller removes it once the results are safe elsewhere.
-    ``record_dir``: each trial's replay is written there as one HTML file
-    (:func:`record_name`; by this process when the trials run on Ray). ``workers``: host
+    ``outputs`` (a :class:`taljax.trial_outputs.TrialOutputs`): each trial's files (an
+    HTML replay, a bag), written by this process when the trials run on Ray. ``workers``: host
     threads per plan of an MPPI planner (:class:`taljax.mppi.Planner`; realtime trials and
     a robot gain from them, lockstep ones only run faster). Raises
     :class:`taljax.executor.ExecutorError` when Ray is missing or unreachable."""
@@ -438,10 +459,13 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     t0 = time.perf_counter()
     bar = tqdm(total=trials, initial=len(results), unit="trial", desc=f"navigate {planner}",
                disable=not show_progress)
-    shared = (planner, checkpoint, mppi_kw or {}, workers, terrain_path, cfg, goal, record_dir)
+    outputs = outputs if outputs is not None and outputs.kinds() else None
+    if outputs is not None and seeds:
+        outputs.make_folders()
+    shared = (planner, checkpoint, mppi_kw or {}, workers, terrain_path, cfg, goal, outputs, False)
     if ex.remote:   # the files travel with the tasks, to machines without this disk, and back
         shared = (planner, checkpoint and executor.FileBlob.read(checkpoint_file(checkpoint)), mppi_kw or {},
-                  workers, terrain_path and executor.FileBlob.read(terrain_path), cfg, goal, record_dir and True)
+                  workers, terrain_path and executor.FileBlob.read(terrain_path), cfg, goal, outputs, True)
     if not ex.remote and ex.workers == 1:   # in this process, no pool to start
         _init_worker(cores)
         units = ((i, _trial_job(*shared, s)) for i, s in enumerate(seeds))
@@ -449,9 +473,8 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
         units = ex.run(_trial_job, [(s,) for s in seeds], shared=shared)
     with contextlib.closing(units), bar:    # the bar closed before an interrupt's line is printed
         for i, rec in units:
-            if REPLAY in rec:
-                with atomic_file(os.path.join(record_dir, record_name(planner, seeds[i])), "wb") as f:
-                    f.write(rec.pop(REPLAY))
+            if outputs is not None:
+                outputs.land(rec, planner)
             results[seeds[i]] = rec
             if log:
                 log.add(rec)

@@ -123,12 +123,17 @@ def make_terrain(spec: BagSpec) -> terrain_mod.Terrain:
     return terrain_mod.make(spec.terrain, spec.terrain_seed)
 
 
-def record_bag(spec: BagSpec, path: str, progress: Callable[[float], None] | None = None) -> dict:
-    """Drive ``spec.duration_s`` seconds and write the bag to ``path``. Returns run statistics."""
+def record_bag(spec: BagSpec, path: str, progress: Callable[[float], None] | None = None, driver=None) -> dict:
+    """Drive ``spec.duration_s`` seconds and write the bag to ``path``. Returns run statistics.
+
+    ``driver``: who drives, anything with the :class:`taljax.sim.driver.Driver` methods
+    ``start_pose() -> (x, y, yaw)``, ``reset(t)`` and ``act(t, pose, dt) -> (throttle,
+    steering)``; default the spec's data-collection driver."""
     ter = make_terrain(spec)
     sim = Simulator(ter, spec.vehicle, spec.timestep)
     rng = np.random.default_rng(spec.seed)
-    driver = Driver(ter, np.random.default_rng(rng.integers(2**63)), spec.driver)
+    seeded = Driver(ter, np.random.default_rng(rng.integers(2**63)), spec.driver)   # its draw keeps the mapper's seed
+    driver = seeded if driver is None else driver
     mapper = ElevationMapper(ter, spec.map, np.random.default_rng(rng.integers(2**63)))
     monitor = Monitor(spec.monitor)
     dt_ctrl = 1.0 / CONTROL_RATE_HZ

@@ -20,6 +20,7 @@ import threading
 import time
 import warnings
 
+import numpy as np
 import pytest
 
 from taljax import navigate, record
@@ -171,14 +172,25 @@ def _simulated(r) -> list[dict]:
 @needs_ray
 def test_navigate_through_ray_gives_the_local_pools_trials_and_resumes(cluster, tmp_path):
     """Two trials on a terrain file (sent to the workers with the tasks): the same records
+    and trial bags (``navigate --bags``: written here from the bytes the tasks send back)
     as the local pool; an interrupted run's finished trials are kept and not run again."""
+    from taljax.bag import read_bag
+    from taljax.trial_outputs import TrialOutputs, file_name
+
     ter = str(tmp_path / "course.npz")
     T.course(7, "tricky").save(ter)
     args = ("rb", TRIALS, TRIAL_SEED, TRIAL_CFG)
-    local = navigate.run_trials(*args, terrain_path=ter, jobs=CPUS, show_progress=False)
+    local = navigate.run_trials(*args, terrain_path=ter, jobs=CPUS, show_progress=False,
+                                outputs=TrialOutputs(bags=str(tmp_path / "local_bags")))
     journal = str(tmp_path / "trials.jsonl")
-    remote = navigate.run_trials(*args, terrain_path=ter, ray="auto", show_progress=False, journal=journal)
+    remote = navigate.run_trials(*args, terrain_path=ter, ray="auto", show_progress=False, journal=journal,
+                                 outputs=TrialOutputs(bags=str(tmp_path / "ray_bags")))
     assert _simulated(remote) == _simulated(local)
+    for s in range(TRIAL_SEED, TRIAL_SEED + TRIALS):
+        a, b = (read_bag(str(tmp_path / d / file_name("rb", s, "bags"))) for d in ("local_bags", "ray_bags"))
+        for f in ("odom_t", "odom_position", "odom_quat", "cmd_t", "cmd", "map_t", "maps"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+        assert a.events == b.events and a.metadata == b.metadata and len(a.cmd) > 0
     assert [t["seed"] for t in remote["trials"]] == [TRIAL_SEED, TRIAL_SEED + 1]
     with open(journal) as f:
         assert len(f.readlines()) == TRIALS

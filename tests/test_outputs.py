@@ -267,7 +267,7 @@ def test_navigate_record_makes_its_folder_and_removes_it_if_left_empty(tmp_path,
     seen = []
 
     def trials(*a, **k):
-        seen.append(os.path.isdir(k["record_dir"]))
+        seen.append(os.path.isdir(k["outputs"].replays))
         raise navigate.NavigationError("stopped before the first trial")
 
     monkeypatch.setattr(navigate, "run_trials", trials)

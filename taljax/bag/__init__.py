@@ -14,7 +14,7 @@ from taljax.bag.cdr import (decode_grid_map, decode_odometry, decode_string, dec
                             heights_to_grid, message_definition)
 from taljax.bag.common import (ELEVATION_LAYER, GRID_MAP, ODOMETRY, REAL_TOPICS, ROLE_TYPES, ROLES,  # noqa: F401
                                SIM_TOPICS, STAMP_EPOCH_NS, STRING, TWIST, BagError, Topics)
-from taljax.bag.mcap import MCAP_MAGIC, BagWriter  # noqa: F401
+from taljax.bag.mcap import MCAP_MAGIC, BagWriter, is_mcap_file  # noqa: F401
 from taljax.bag.messages import (check_grid_map_definition, decode_cdr, decode_ros1,  # noqa: F401
                                  grid_map_from_message, grid_map_layout, odometry_from_message,
                                  twist_from_message, typestore_for)

@@ -101,6 +101,15 @@ class BagWriter:
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
+def is_mcap_file(path: str | os.PathLike) -> bool:
+    """Whether ``path`` starts as an MCAP file does (what ``navigate --bags`` may overwrite)."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+    except OSError:
+        return False
+
+
 def _open_reader(f, path):
     """An MCAP reader on ``f``, after checking the magic at both ends of the file."""
     head = f.read(len(MCAP_MAGIC))

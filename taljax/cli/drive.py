@@ -53,7 +53,10 @@ def add_parsers(sub) -> None:
                                    "trials are kept beside it as they come, so an interrupted run resumes")
     nv.add_argument("--record", metavar="DIR", help="write each trial's replay into this folder (made if needed), one "
                     "self-contained HTML file a trial (PLANNER_SEED.html; opens in any browser, offline)")
-    nv.add_argument("--overwrite", action="store_true", help="replace an existing --json file or recordings")
+    nv.add_argument("--bags", metavar="DIR", help="write each trial as a ROS 2 bag into this folder (made if needed; "
+                    "PLANNER_SEED.mcap): odometry, maps, commands, terrain and the trial's events, as taljax simulate "
+                    "records them, for taljax dataset build")
+    nv.add_argument("--overwrite", action="store_true", help="replace an existing --json file, replays or bags")
     nv.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     de = sub.add_parser("demo", help="one navigation episode with TAL-MPPI, live in the browser (the whole system)")
@@ -129,6 +132,7 @@ def _navigate(args) -> int:
 
     from taljax import _fs, checkpoint, navigate
     from taljax.executor import ExecutorError
+    from taljax.trial_outputs import TrialOutputs
 
     if args.seed + args.trials - 1 > c.MAX_SEED:
         return c.fail(f"--seed {args.seed} with --trials {args.trials} runs past the last seed {c.MAX_SEED}")
@@ -139,11 +143,13 @@ def _navigate(args) -> int:
             mppi_kw = planners.overrides(mppi_config(args))
             _check_navigate_outputs(args)
             _hold_outputs(held, args)
-            if args.record:
-                _check_record_dir(args)
-                if not os.path.isdir(args.record):   # made as --out folders are; gone again if left empty
-                    made = _missing(args.record)
-                    os.makedirs(args.record)
+            for flag, folder in (("--record", args.record), ("--bags", args.bags)):
+                if not folder:
+                    continue
+                _check_trial_folder(args, flag, folder)
+                if not os.path.isdir(folder):   # made as --out folders are; gone again if left empty
+                    made = _missing(folder)
+                    os.makedirs(folder)
                     held.callback(_remove_if_empty, made)
         except ValueError as e:
             return c.fail(str(e))
@@ -154,8 +160,8 @@ def _navigate(args) -> int:
                                     checkpoint=args.checkpoint,
                                     mppi_kw=mppi_kw, jobs=args.jobs,
                                     goal=args.goal, show_progress=not args.no_progress, ray=args.ray,
-                                    journal=_journal(args.json) if args.json else None, record_dir=args.record,
-                                    workers=args.workers)
+                                    journal=_journal(args.json) if args.json else None,
+                                    outputs=TrialOutputs(replays=args.record, bags=args.bags), workers=args.workers)
         except (navigate.NavigationError, checkpoint.CheckpointError, ValueError, ExecutorError) as e:
             return c.fail(str(e))
         print(f"{'seed':>6} {'outcome':<11}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}"
@@ -174,16 +180,18 @@ def _navigate(args) -> int:
             print(f"trials: {os.path.abspath(args.json)}")
         if args.record:
             print(f"replays: {args.trials} HTML file(s) in {os.path.abspath(args.record)} (open any in a browser)")
+        if args.bags:
+            print(f"bags: {args.trials} trial bag(s) in {os.path.abspath(args.bags)} (taljax dataset build reads them)")
     return 0
 
 
 def _hold_outputs(held, args) -> None:
-    """One writer an output: the locks of ``--json`` and ``--record`` into ``held`` (an
+    """One writer an output: the locks of ``--json``, ``--record`` and ``--bags`` into ``held`` (an
     ExitStack; a second run onto either is refused, naming this one), then ``--json``
     checked under its lock (an existing one is replaced only by --overwrite, only if JSON)."""
     from taljax import _fs
 
-    for flag, path in (("--json", args.json), ("--record", args.record)):
+    for flag, path in (("--json", args.json), ("--record", args.record), ("--bags", getattr(args, "bags", None))):
         if path:
             held.enter_context(_fs.exclusive(path, flag))
     if args.json:
@@ -191,24 +199,26 @@ def _hold_outputs(held, args) -> None:
 
 
 def _check_navigate_outputs(args) -> None:
-    """The outputs (``--json``, every replay ``--record`` would write) are distinct and none
-    is an input (``--checkpoint``, ``--terrain``). Raises ValueError naming both."""
+    """The outputs (``--json``, every replay ``--record`` and bag ``--bags`` would write) are
+    distinct and none is an input (``--checkpoint``, ``--terrain``). Raises ValueError
+    naming both."""
     from taljax import _fs
     from taljax.journal import checkpoint_file
-    from taljax.navigate import record_name
+    from taljax.trial_outputs import file_name
 
     inputs = {"--checkpoint": checkpoint_file(args.checkpoint), "--terrain": args.terrain,
               "--mppi-config": args.mppi_config}
     outputs = {"--json": args.json}
-    if args.record:
-        names = [record_name(args.planner, s) for s in range(args.seed, args.seed + args.trials)]
-        outputs.update({f"--record's {n}": os.path.join(args.record, n) for n in names})
-    if args.json and args.record:
-        replays = {os.path.realpath(p): p for f, p in outputs.items() if f != "--json"}
-        if os.path.realpath(args.json) in replays:
-            raise ValueError(f"--json {args.json} is one of --record's replays "
-                             f"({os.path.basename(replays[os.path.realpath(args.json)])}); give the JSON "
-                             f"another path")
+    for flag, folder, kind, what in (("--record", args.record, "replays", "replays"),
+                                     ("--bags", args.bags, "bags", "bags")):
+        if not folder:
+            continue
+        names = [file_name(args.planner, s, kind) for s in range(args.seed, args.seed + args.trials)]
+        files = {os.path.realpath(os.path.join(folder, n)): n for n in names}
+        if args.json and os.path.realpath(args.json) in files:
+            raise ValueError(f"--json {args.json} is one of {flag}'s {what} "
+                             f"({files[os.path.realpath(args.json)]}); give the JSON another path")
+        outputs.update({f"{flag}'s {n}": os.path.join(folder, n) for n in names})
     for flag, path in outputs.items():
         _fs.check_distinct({flag: path}, inputs)
 
@@ -230,23 +240,36 @@ def _remove_if_empty(folders: list[str]) -> None:
             return     # it holds replays: kept, and so is everything above it
 
 
-def _check_record_dir(args) -> None:
-    """--record DIR must be a writable folder or one that can be made, and hold none of the
-    trials' files (unless --overwrite): checked before the first trial. Raises ValueError
-    (ViewerError is one)."""
-    from taljax import _fs
-    from taljax.navigate import record_name
-    from taljax.viewer.episode import ViewerError, check_record_path
+# What each trial folder holds: the file kind its --overwrite may replace.
+_TRIAL_FILES = {"--record": ("replays", "an HTML replay"), "--bags": ("bags", "an MCAP bag")}
 
-    if not os.path.lexists(args.record):
-        _fs.check_creatable(args.record, "--record")
+
+def _check_trial_folder(args, flag: str, folder: str) -> None:
+    """``--record DIR`` / ``--bags DIR`` must be a writable folder or one that can be made,
+    and hold none of the trials' files (unless --overwrite, and then only files of the
+    kind it writes): checked before the first trial. Raises ValueError."""
+    from taljax import _fs
+    from taljax.trial_outputs import file_name
+
+    if not os.path.lexists(folder):
+        _fs.check_creatable(folder, flag)
         return
-    try:
-        check_record_path(args.record, suffix=None)
-        for seed in range(args.seed, args.seed + args.trials):
-            check_record_path(os.path.join(args.record, record_name(args.planner, seed)), args.overwrite)
-    except ViewerError as e:
-        raise ValueError(str(e)) from None
+    if not os.path.isdir(folder):
+        raise ValueError(f"{flag} {folder} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {folder}: the folder is not writable")
+    kind, what = _TRIAL_FILES[flag]
+    if kind == "bags":
+        from taljax.bag import is_mcap_file as test
+    else:
+        test = _fs.is_html_file
+    for seed in range(args.seed, args.seed + args.trials):
+        p = os.path.join(folder, file_name(args.planner, seed, kind))
+        if os.path.lexists(p):
+            if not args.overwrite:
+                raise ValueError(f"{flag} {folder}: {os.path.basename(p)} already exists (use --overwrite to "
+                                 f"replace it)")
+            _fs.check_replaceable(p, flag, what, test)
 
 
 def _demo(args) -> int:

@@ -365,7 +365,8 @@ def process_bag(path: str, topics: Topics, cfg: DatasetConfig, index: int = 0, k
     src = open_source(path)
     check_topics(path, topics)
     meta = read_metadata(path)
-    kind = kind or meta.get("spec", {}).get("terrain") or "unknown"
+    # A recording's bag names its terrain in its spec, a navigation trial's in its trial.
+    kind = kind or meta.get("spec", {}).get("terrain") or meta.get("trial", {}).get("kind") or "unknown"
     s = read_streams(path, topics, cfg)
     ticks, order = align(s, cfg)
     if not ticks:

@@ -120,16 +120,17 @@ class EpisodeView:
         return rec
 
 
-def record_trial(planner, terrain, seed: int, cfg, path: str, goal=None) -> dict:
+def record_trial(planner, terrain, seed: int, cfg, path: str, goal=None, log=None) -> dict:
     """:func:`taljax.navigate.run_trial` with its replay written to ``path`` (an HTML file),
-    through a viewer nobody needs to watch (a free port on this machine, no controls)."""
+    through a viewer nobody needs to watch (a free port on this machine, no controls);
+    ``log``: run_trial's, passed on."""
     from taljax import navigate
 
     start, goal = navigate.start_and_goal(terrain, goal)
     v = Viewer(port=_free_port(), quiet=True, controls=False)
     try:
         ep = EpisodeView(v, terrain, goal, record=path)
-        rec = navigate.run_trial(planner, terrain, seed, cfg, goal=goal, callback=ep)
+        rec = navigate.run_trial(planner, terrain, seed, cfg, goal=goal, callback=ep, log=log)
         return ep.finish(rec, getattr(planner, "name", "planner"))
     finally:
         v.close()
