@@ -1,0 +1,108 @@
+"""experiments/on_policy.py, the loop in which TAL learns from its own driving, on a small
+scale: a round drives TAL-MPPI on training layouts into bags, builds one data set of the
+original recording and every round's bags, fine-tunes stage 2 from the current checkpoint
+and validates it; an interrupted loop goes on without redoing finished work; bad settings
+are refused in one line before any."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import pathlib
+
+import pytest
+
+from taljax import navigate, train
+from taljax.trial_outputs import file_name
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _loop():
+    spec = importlib.util.spec_from_file_location("on_policy_experiment", ROOT / "experiments" / "on_policy.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _argv(small_data, out, *more):
+    # One 2 s trial a round on the tricky course, one validation layout, two training steps.
+    return ["--bags", str(small_data / "bags"), "--train-seeds", "3000:3009", "--trials", "1", "--val-seeds", "1:1",
+            "--course", "tricky", "--time-limit", "2", "--epochs", "1", "--max-steps", "2", "--jobs", "1",
+            "--out", str(out), "--no-progress", *more]
+
+
+def test_rounds_aggregate_their_bags_and_an_interrupted_loop_redoes_no_finished_work(small_data, tmp_path,
+                                                                                    monkeypatch, capsys):
+    """Two rounds, the second's training interrupted: the rule and the baseline's and first
+    round's figures are in the JSON; the rerun trains and validates round 1 only (its drive
+    is kept), round 1's data set holds the recording and both rounds' bags, and the best
+    checkpoint is chosen by the rule."""
+    mod = _loop()
+    out = tmp_path / "loop"
+    real_train, trials_run, trained = train.train, [], []
+
+    def run_trial(*a, **k):
+        trials_run.append(a[2])
+        return real_run_trial(*a, **k)
+
+    real_run_trial = navigate.run_trial
+    monkeypatch.setattr(navigate, "run_trial", run_trial)
+
+    def interrupted(data, run, **kw):
+        if "round_1" in run:
+            raise KeyboardInterrupt
+        trained.append(run)
+        return real_train(data, run, **kw)
+
+    monkeypatch.setattr(train, "train", interrupted)
+    assert mod.main(_argv(small_data, out, "--rounds", "2")) == 130
+    assert "finished work kept in" in capsys.readouterr().err
+    res = json.loads((out / "on_policy.json").read_text())
+    assert res["rule"] == mod.RULE and res["baseline"]["n_trials"] == 1 and len(res["rounds"]) == 1
+    r0 = res["rounds"][0]
+    assert r0["drive"]["seeds"] == [3000, 3000] and r0["start"] == res["settings"]["checkpoint"]
+    assert r0["data"]["sources"] == len(list((small_data / "bags").glob("*.mcap"))) + 1   # the recording + a trial bag
+    assert r0["train"]["steps"] == 2 and r0["validation"]["n_trials"] == 1
+    assert trials_run == [1, 3000, 1, 3001]        # baseline, round 0's drive and validation, round 1's drive
+    assert (out / "round_1" / "bags" / file_name("tal", 3001, "bags")).is_file()
+
+    trials_run.clear()
+    monkeypatch.setattr(train, "train", lambda data, run, **kw: trained.append(run) or real_train(data, run, **kw))
+    assert mod.main(_argv(small_data, out, "--rounds", "2")) == 0
+    again = json.loads((out / "on_policy.json").read_text())
+    assert again["baseline"] == res["baseline"] and again["rounds"][0] == r0
+    assert trials_run == [1]                        # round 1's validation only: its drive was kept
+    assert [os.path.basename(os.path.dirname(t)) for t in trained] == ["round_0", "round_1"]
+    r1 = again["rounds"][1]
+    assert r1["data"]["sources"] == r0["data"]["sources"] + 1
+    best = max([again["baseline"]] + [r["validation"] for r in again["rounds"]],
+               key=lambda v: (v["successes"], -(v["time_s_mean"] or 0.0)))
+    assert again["best"]["successes"] == best["successes"]
+    assert r1["start"] == (r0["validation"]["checkpoint"] if r0["kept"] else again["baseline"]["checkpoint"])
+    # Other settings onto the same loop: refused, naming them.
+    assert mod.main(_argv(small_data, out, "--rounds", "2", "--lr", "1e-4")) == 2
+    assert "lr differ" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("more, message", [
+    (["--rounds", "0"], "--rounds must be at least 1"),
+    (["--planner", "mppi_kinematic"], "this loop trains TAL-MPPI's model"),
+    (["--train-seeds", "1:20"], "overlap (at 1..1): validate on layouts no round drove"),
+    (["--train-seeds", "1990:2010"], "overlap the declared test seeds 2000:2199"),
+    (["--val-seeds", "1000:1010"], "overlap the declared test seeds 1000:1039"),
+    (["--rounds", "11"], "need 11 training layouts; --train-seeds 3000:3009 holds 10"),
+    (["--train-seeds", "9:3"], "the last seed is before the first"),
+])
+def test_bad_settings_are_refused_in_one_line_before_any_work(small_data, tmp_path, capsys, more, message):
+    out = tmp_path / "loop"
+    argv = _argv(small_data, out)
+    for flag in more[::2]:                    # the later value wins in argparse: drop the default's
+        if flag in argv:
+            i = argv.index(flag)
+            del argv[i:i + 2]
+    assert _loop().main(argv + more) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("on_policy: error: ") and message in err[0], err
+    assert not out.exists()
