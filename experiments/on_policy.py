@@ -27,6 +27,12 @@ bags, the data set and the run written whole, a run interrupted mid-way resumed 
 last checkpoint), and a finished round is never redone. The same command, or one with more
 ``--rounds``, goes on where it stopped; other settings are refused, naming what differs.
 
+The test, once the loop is done (``--test --against TUNING_JSON``): the loop's best
+checkpoint's TAL-MPPI on ``--test-trials`` fresh layouts from ``--test-seed`` (refused
+unless they lie in a declared test range), paired by layout with the ``NAV_MPPI`` runs
+that ``experiments/tuning.py`` made on the same layouts (exact sign test, Holm over the
+comparisons); written to ``--out/test.json`` and ``test.md``.
+
 Refused in one line before any work: a round count below 1, a planner that is not TAL-MPPI,
 training and validation seeds that overlap each other or the declared test seeds
 (``--test-seeds``, default :data:`taljax.tune.TEST_SEEDS`), and more rounds than the
@@ -160,6 +166,7 @@ def run_round(k: int, settings: dict, current: dict, out: str, args) -> dict:
     from taljax import navigate, train
     from taljax.trial_outputs import TrialOutputs
 
+    out = os.path.abspath(out)           # the checkpoints' paths in the JSON hold from any folder
     folder = os.path.join(out, f"round_{k}")
     os.makedirs(folder, exist_ok=True)
     fig = {"round": k, "start": current["checkpoint"]}
@@ -222,6 +229,63 @@ def loop(args) -> dict:
     return res
 
 
+def test(args) -> dict:
+    """The loop's best against the ``NAV_MPPI`` runs of ``args.against`` (a tuning.json)."""
+    from taljax import navigate
+
+    settings = check(args)
+    path = os.path.join(args.out, "on_policy.json")
+    if not os.path.exists(path):
+        raise LoopError(f"--test: no loop in {args.out} (run it first)")
+    res = _load(path, settings)
+    best = res.get("best")
+    if best is None or best["checkpoint"] == res["baseline"]["checkpoint"]:
+        raise LoopError("--test: the loop's best is the starting checkpoint (no round beat it on validation): "
+                        "nothing new to test")
+    seeds = range(args.test_seed, args.test_seed + args.test_trials)
+    if not any(a <= seeds.start and seeds.stop - 1 <= b for a, b in settings["test_seeds"]):
+        raise LoopError(f"--test-seed {args.test_seed} with --test-trials {args.test_trials}: not within a declared "
+                        f"test range ({settings['test_seeds']})")
+    with open(args.against) as f:
+        tuning = json.load(f)
+    others = {k.split("/")[0]: v for k, v in tuning["runs"].items() if k.endswith("/nav_mppi")}
+    for name, r in others.items():
+        if sorted(t["seed"] for t in r["trials"]) != list(seeds) or tuning["course"] != settings["course"]:
+            raise LoopError(f"--against {args.against}: its {name} run is not on {settings['course']} layouts "
+                            f"{seeds.start}..{seeds.stop - 1}")
+    cfg = navigate.TrialConfig(level=settings["course"], time_limit_s=settings["time_limit"])
+    mine = navigate.run_trials(settings["planner"], args.test_trials, args.test_seed, cfg,
+                               checkpoint=best["checkpoint"], jobs=args.jobs, ray=args.ray,
+                               journal=os.path.join(args.out, ".test.trials.jsonl"),
+                               show_progress=not args.no_progress)
+    comps = {name: navigate.paired_comparison(mine, r) for name, r in others.items()}
+    adj = navigate.holm_adjust([c["p_value"] for c in comps.values()])
+    out = {"command": "python " + " ".join(sys.argv), "checkpoint": best["checkpoint"], "course": settings["course"],
+           "seeds": [seeds.start, seeds.stop - 1], "rule": RULE, "against": os.path.abspath(args.against),
+           "on_policy": _trial_figures(mine),
+           "nav_mppi": {n: {k: r[k] for k in ("successes", "n_trials", "time_s_mean")} for n, r in others.items()},
+           "comparisons": {n: {**c, "p_holm": h} for (n, c), h in zip(comps.items(), adj)},
+           "trials": [{k: t[k] for k in ("seed", "outcome", "time_s")} for t in mine["trials"]]}
+    lines = [f"# TAL-MPPI after learning from its own driving: {len(seeds)} fresh {settings['course']} layouts", "",
+             f"Made by `{out['command']}`; the model: `{best['checkpoint']}`.", "",
+             "| planner (NAV_MPPI) | goals | mean time (s) | both | only on-policy | only other | p | p (Holm) |",
+             "|---|---|---|---|---|---|---|---|",
+             f"| TAL-MPPI, on-policy model | {mine['successes']}/{mine['n_trials']} | "
+             f"{mine['time_s_mean'] or float('nan'):.1f} | | | | | |"]
+    for n, c in out["comparisons"].items():
+        r = out["nav_mppi"][n]
+        lines.append(f"| {n} | {r['successes']}/{r['n_trials']} | {r['time_s_mean'] or float('nan'):.1f} | "
+                     f"{c['both']} | {c['only_a']} | {c['only_b']} | {c['p_value']:.3f} | {c['p_holm']:.3f} |")
+    _save(os.path.join(args.out, "test.json"), out)
+    from taljax._fs import atomic_file
+
+    with atomic_file(os.path.join(args.out, "test.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    navigate.TrialJournal(os.path.join(args.out, ".test.trials.jsonl"), "").remove()
+    print("\n".join(lines))
+    return out
+
+
 def _parser():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bags", nargs="+", required=True, help="the original recordings (folders of bags), aggregated "
@@ -243,6 +307,10 @@ def _parser():
     ap.add_argument("--jobs", type=int, default=None)
     ap.add_argument("--ray", metavar="auto|HOST:PORT")
     ap.add_argument("--out", default="runs/on_policy")
+    ap.add_argument("--test", action="store_true", help="no rounds: test the loop's best (see --against)")
+    ap.add_argument("--against", help="--test: the tuning.json whose NAV_MPPI runs to pair with")
+    ap.add_argument("--test-seed", type=int, default=2000)
+    ap.add_argument("--test-trials", type=int, default=200)
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -255,8 +323,11 @@ def main(argv=None) -> int:
     from taljax.navigate import NavigationError
     from taljax.train import TrainError
 
+    if args.test and not args.against:
+        print("on_policy: error: --test needs --against TUNING_JSON", file=sys.stderr)
+        return 2
     try:
-        loop(args)
+        test(args) if args.test else loop(args)
     except (LoopError, NavigationError, DatasetError, TrainError, CheckpointError, ExecutorError) as e:
         print(f"on_policy: error: {e}", file=sys.stderr)
         return 2

@@ -81,6 +81,12 @@ def test_rounds_aggregate_their_bags_and_an_interrupted_loop_redoes_no_finished_
                key=lambda v: (v["successes"], -(v["time_s_mean"] or 0.0)))
     assert again["best"]["successes"] == best["successes"]
     assert r1["start"] == (r0["validation"]["checkpoint"] if r0["kept"] else again["baseline"]["checkpoint"])
+    # No round beat the start on validation (2 s trials reach no goal): nothing to test.
+    assert again["best"]["checkpoint"] == again["baseline"]["checkpoint"]
+    tuning = tmp_path / "tuning.json"
+    tuning.write_text("{}")
+    assert mod.main(_argv(small_data, out, "--test", "--against", str(tuning))) == 2
+    assert "the loop's best is the starting checkpoint" in capsys.readouterr().err
     # Other settings onto the same loop: refused, naming them.
     assert mod.main(_argv(small_data, out, "--rounds", "2", "--lr", "1e-4")) == 2
     assert "lr differ" in capsys.readouterr().err
