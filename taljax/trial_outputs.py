@@ -10,8 +10,8 @@ and the trial's events (``start`` with the pose, ``goal`` with its x, y, then on
 named by the outcome: ``success``, ``stuck``, ``rollover``, ``timeout``, ``non_finite`` or
 ``stopped``, with the reason and the pose at that time), so ``taljax dataset build`` reads
 driving logs exactly as it reads a recording's. Its metadata (``taljax`` record) holds
-``format`` (:data:`FORMAT`), ``trial`` (planner, seed, course, the trial's settings and
-MPPI overrides), ``terrain_params`` and ``topics``.
+``format`` (:data:`FORMAT`), ``trial`` (planner, seed, the data set's terrain ``kind``:
+``LEVEL_trials``, the trial's settings and MPPI overrides), ``terrain_params`` and ``topics``.
 
 Files are written under a hidden name and renamed when complete (a trial that fails or is
 interrupted leaves none). A trial that ran on another machine (Ray) sends its files' bytes
@@ -107,8 +107,10 @@ def _bag_writer(path: str, terrain, seed: int, cfg, name: str, about: dict | Non
 
     meta = {"format": FORMAT, "topics": dataclasses.asdict(SIM_TOPICS), "terrain_params": terrain.params,
             "trial": {"planner": name, "seed": int(seed), "odom_rate_hz": navigate.ODOM_RATE_HZ,
-                      # the data set's terrain kind: the course level, or a terrain file's
-                      "kind": "terrain_file" if (about or {}).get("terrain") else cfg.level,
+                      # The data set's terrain kind: a kind of its own, so that adding trial bags
+                      # to a recording's leaves the recording's split as it was (the split is
+                      # drawn per kind; trials of kind "hard" moved the recorded hard blocks).
+                      "kind": f"{'terrain_file' if (about or {}).get('terrain') else cfg.level}_trials",
                       "config": dataclasses.asdict(cfg), **(about or {})}}
     w = BagWriter(path, SIM_TOPICS, metadata=meta)
 

@@ -78,7 +78,7 @@ def test_the_trial_bag_holds_what_the_robot_saw_and_did(trial):
     assert b.events[1][1]["xy"] == pytest.approx(rec["goal"]) and b.events[2][1]["reason"] == "time limit"
     meta = b.metadata
     assert meta["format"] == FORMAT and meta["trial"]["planner"] == "rb" and meta["trial"]["seed"] == SEED
-    assert meta["trial"]["kind"] == "tricky" and meta["trial"]["config"]["time_limit_s"] == CFG.time_limit_s
+    assert meta["trial"]["kind"] == "tricky_trials" and meta["trial"]["config"]["time_limit_s"] == CFG.time_limit_s
 
 
 def test_the_trial_bag_is_the_data_set_a_recording_of_the_same_drive_gives(trial, tmp_path):
@@ -97,14 +97,21 @@ def test_the_trial_bag_is_the_data_set_a_recording_of_the_same_drive_gives(trial
     np.testing.assert_array_equal(r.cmd, b.cmd)
     np.testing.assert_array_equal(r.odom_position, b.odom_position)   # the same physics, step for step
     data = {"trial": tmp_path / "data_trial", "ref": tmp_path / "data_ref"}
-    for name, src in (("trial", path.parent), ("ref", ref)):
-        D.build([str(src)], str(data[name]), show_progress=False)
+    for name, src in (("trial", path.parent), ("ref", ref)):      # the split is drawn per kind: one for both
+        D.build([str(src)], str(data[name]), kind="tricky", show_progress=False)
     files = sorted(f for f in os.listdir(data["ref"]) if f.endswith(".npy"))
     assert files == sorted(f for f in os.listdir(data["trial"]) if f.endswith(".npy")) and len(files) > 20
     for f in files:
         np.testing.assert_array_equal(np.load(data["trial"] / f), np.load(data["ref"] / f), err_msg=f)
-    kinds = [json.loads((data[n] / "manifest.json").read_text())["kinds"] for n in ("trial", "ref")]
-    assert kinds == [["tricky"], ["tricky"]]
+    # Without --kind, trials are a kind of their own: added to a recording, they leave its
+    # split as it was.
+    both = tmp_path / "data_both"
+    D.build([str(ref), str(path.parent)], str(both), show_progress=False)
+    m = json.loads((both / "manifest.json").read_text())
+    assert m["kinds"] == ["tricky", "tricky_trials"]
+    alone = np.load(data["ref"] / "tick_split.npy")
+    mine = np.load(both / "tick_bag.npy") == [s["path"] for s in m["sources"]].index(str(ref / "replay.mcap"))
+    np.testing.assert_array_equal(np.load(both / "tick_split.npy")[mine], alone)
 
 
 def test_a_trial_is_the_same_with_its_bag_and_with_its_replay(tmp_path):
