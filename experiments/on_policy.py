@@ -20,7 +20,7 @@ Round k (0, 1, ...), in ``--out/round_k/``:
 The current checkpoint is the best so far by validation successes (ties: the shorter mean
 time to the goal), starting with ``--checkpoint`` (validated first, in ``baseline/``).
 That rule is written into ``on_policy.json`` before the first round; every round's figures
-are added to it as the round ends.
+are added to it as the round ends, and ``on_policy.png`` plots them.
 
 Resumable: each stage's work is kept as it finishes (the trials in a journal beside the
 bags, the data set and the run written whole, a run interrupted mid-way resumed from its
@@ -202,6 +202,39 @@ def run_round(k: int, settings: dict, current: dict, out: str, args) -> dict:
     return fig
 
 
+def plot(res: dict, path: str) -> None:
+    """Every round's validation successes (the kept ones filled) and training-drive successes,
+    against the starting checkpoint's validation: ``path`` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from taljax._fs import atomic_file
+
+    rounds = res["rounds"]
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    base = res["baseline"]
+    ax.axhline(base["successes"] / base["n_trials"], color="0.5", ls="--", label="start, validation")
+    k = [r["round"] for r in rounds]
+    val = [r["validation"]["successes"] / r["validation"]["n_trials"] for r in rounds]
+    ax.plot(k, val, "-", color="tab:blue")
+    ax.scatter(k, val, c=["tab:blue" if r["kept"] else "white" for r in rounds], edgecolors="tab:blue", zorder=3,
+               label="validation (filled: kept)")
+    ax.plot(k, [r["drive"]["successes"] / r["drive"]["n_trials"] for r in rounds], "s:", color="tab:orange",
+            label="training drive (new layouts)")
+    ax.set_xlabel("round")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.set_xticks(k)
+    ax.set_title(f"TAL learns from its own driving ({res['settings']['course']})", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_file(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+
+
 def loop(args) -> dict:
     settings = check(args)
     os.makedirs(args.out, exist_ok=True)
@@ -220,6 +253,7 @@ def loop(args) -> dict:
         res["rounds"].append(fig)
         res["best"] = fig["validation"] if fig["kept"] else best
         _save(path, res)
+        plot(res, os.path.join(args.out, "on_policy.png"))
         v = fig["validation"]
         print(f"round {k}: drove {fig['drive']['successes']}/{fig['drive']['n_trials']}, validation "
               f"{v['successes']}/{v['n_trials']} ({'kept' if fig['kept'] else 'not kept'}; best "
