@@ -148,7 +148,9 @@ def test_an_output_being_written_is_refused_at_once(synth, tmp_path):
 def test_two_builds_of_one_out_started_together(small_data, tmp_path):
     """Two real ``taljax dataset build`` processes of different bags into one ``--out``, let go
     at the same moment (their imports done, a start file releases both): exactly one builds,
-    the other is refused as the output is being written; the data set is the winner's, whole."""
+    the other is refused in one line, as the output is being written or, where the winner
+    had finished before the other looked (a small bag on an idle machine), as it exists;
+    the data set is the winner's, whole."""
     bags = sorted(str(p) for p in (small_data / "bags").rglob("*.mcap"))
     assert len(bags) == 2
     out, go = tmp_path / "ds", tmp_path / "go"
@@ -164,7 +166,9 @@ def test_two_builds_of_one_out_started_together(small_data, tmp_path):
     assert sorted(codes) == [0, 2], results
     winner, loser = (0, 1) if codes[0] == 0 else (1, 0)
     err = results[loser][1].strip()
-    assert len(err.splitlines()) == 1 and f"--out {out} is being written by another process" in err, err
+    assert len(err.splitlines()) == 1, err
+    assert (f"--out {out} is being written by another process" in err
+            or f"--out {out} already exists (use --overwrite to replace it)" in err), err
     ds = D.Dataset.load(str(out))
     assert [s["path"] for s in ds.manifest["sources"]] == [bags[winner]]
     assert sorted(os.listdir(tmp_path)) == ["ds", "go"]
