@@ -112,3 +112,30 @@ def test_bad_settings_are_refused_in_one_line_before_any_work(small_data, tmp_pa
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("on_policy: error: ") and message in err[0], err
     assert not out.exists()
+
+
+def test_stalls_finds_the_stall_window_of_a_stuck_trial(tmp_path):
+    """experiments/stalls.py on the bag of a rule-based trial that ends stuck (tricky layout
+    1000, at 11.7 s): its stall starts are the ticks of the last 5 s with 2 s left before
+    the event, along which the robot moved less than the monitor's 5 cm (what stuck means);
+    every model gets a row, and the report's files are written."""
+    from taljax import dataset as D
+    from taljax.trial_outputs import TrialOutputs
+
+    r = navigate.run_trials("rb", 1, 1000, navigate.TrialConfig(time_limit_s=15.0), jobs=1, show_progress=False,
+                            outputs=TrialOutputs(bags=str(tmp_path / "bags")))
+    assert r["trials"][0]["outcome"] == "stuck"
+    D.build([str(tmp_path / "bags")], str(tmp_path / "data"), show_progress=False)
+    spec = importlib.util.spec_from_file_location("stalls_experiment", ROOT / "experiments" / "stalls.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "out"
+    assert mod.main(["--data", str(tmp_path / "data"), "--out", str(out)]) == 0
+    res = json.loads((out / "stalls.json").read_text())
+    assert res["trials"] == {"success": 0, "stuck": 1, "rollover": 0}
+    n_window = round((mod.STALL_S - 0.1 * res["horizon"]) * 10) + 1          # 31 ticks, 0.1 s apart
+    assert 0.8 * n_window <= res["starts"]["stall"] <= n_window and res["starts"]["driving"] == 0
+    for name in mod.MODELS:
+        assert res["models"][name]["stall"]["true_m_mean"] < 0.05            # stuck: < 5 cm in 5 s
+    assert (out / "stalls.png").stat().st_size > 0
+    assert len([ln for ln in (out / "stalls.md").read_text().splitlines() if ln.startswith("| ")]) == 1 + len(mod.MODELS)
