@@ -152,11 +152,14 @@ def _validate(settings, ck: str, folder: str, args) -> dict:
     return {"checkpoint": ck, **_trial_figures(r), "seeds": settings["val_seeds"]}
 
 
+def _rank(v: dict) -> tuple:
+    """A validation's place under the rule: more successes, then less mean time to the goal."""
+    return v["successes"], -(v["time_s_mean"] if v["successes"] else 0.0)
+
+
 def _better(a: dict, b: dict) -> bool:
-    """Validation ``a`` beats ``b``: more successes, or as many in less mean time."""
-    if a["successes"] != b["successes"]:
-        return a["successes"] > b["successes"]
-    return a["successes"] > 0 and a["time_s_mean"] < b["time_s_mean"]
+    """Validation ``a`` beats ``b`` (:func:`_rank`)."""
+    return _rank(a) > _rank(b)
 
 
 def run_round(k: int, settings: dict, current: dict, out: str, args) -> dict:
@@ -247,8 +250,7 @@ def loop(args) -> dict:
         res["baseline"] = _validate(settings, settings["checkpoint"], os.path.join(args.out, "baseline"), args)
         _save(path, res)
     for k in range(len(res["rounds"]), args.rounds):
-        best = max([res["baseline"]] + [r["validation"] for r in res["rounds"]],
-                   key=lambda v: (v["successes"], -(v["time_s_mean"] or 0.0)))
+        best = max([res["baseline"]] + [r["validation"] for r in res["rounds"]], key=_rank)   # ties: the earlier
         fig = run_round(k, settings, best, args.out, args)
         res["rounds"].append(fig)
         res["best"] = fig["validation"] if fig["kept"] else best

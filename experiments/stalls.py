@@ -42,14 +42,14 @@ def _trial_events(ds) -> list[dict]:
     return out
 
 
-def starts(ds, horizon: int, stride: int = 1) -> dict[str, np.ndarray]:
+def starts(ds, events: list[dict], horizon: int, stride: int = 1) -> dict[str, np.ndarray]:
     """``{"stall": ticks, "driving": ticks}``: open-loop starts (the ``all`` view's) in stall
-    windows of stuck trials and in trials that reached the goal."""
+    windows of stuck trials and in trials that reached the goal (``events``: :func:`_trial_events`)."""
     a = ds.arrays
     ok = ds.view("all").sequence_starts(horizon)
     bag, t = np.asarray(a["tick_bag"])[ok], np.asarray(a["tick_time"])[ok]
     stall, driving = [], []
-    for e in _trial_events(ds):
+    for e in events:
         mine = bag == e["index"]
         if e["outcome"] == "stuck":
             stall.append(ok[mine & (t >= e["t"] - STALL_S) & (t + 0.1 * horizon <= e["t"] + 1e-6)])
@@ -80,10 +80,11 @@ def run(args) -> dict:
     spec.loader.exec_module(pa)
     models = pa.load_models(argparse.Namespace(wmvct=None, explicit=None, fast=args.fast, reference=None,
                                                rollout=None))
-    st = starts(ds, args.horizon, args.stride)
+    events = _trial_events(ds)
+    st = starts(ds, events, args.horizon, args.stride)
     res = {"command": "python experiments/stalls.py " + " ".join(sys.argv[1:]), "data": args.data,
            "horizon": args.horizon, "stall_window_s": STALL_S, "sees_below_m": SEES,
-           "trials": {o: sum(e["outcome"] == o for e in _trial_events(ds)) for o in ("success", "stuck", "rollover")},
+           "trials": {o: sum(e["outcome"] == o for e in events) for o in ("success", "stuck", "rollover")},
            "starts": {k: int(len(v)) for k, v in st.items()}, "models": {}}
     raw = {}
     for name in MODELS:

@@ -201,6 +201,21 @@ def check_replaceable(path: str, flag: str, kind: str, is_kind=None) -> None:
         raise ValueError(f"{flag} {path} is not {kind}; --overwrite replaces only {kind}")
 
 
+def read_json(path: str, unreadable: str, malformed: str, error: type[Exception] = ValueError):
+    """The JSON value in file ``path`` (UTF-8). Raises ``error`` in one line:
+    ``"{unreadable} (reason)"`` when the file cannot be read, ``"{malformed} (reason)"``
+    when it holds no JSON."""
+    import json
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except OSError as e:
+        raise error(f"{unreadable} ({e.strerror or e})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise error(f"{malformed} ({e})") from None
+
+
 def is_json_file(path: str) -> bool:
     """Whether ``path`` holds one JSON document (what a ``--json`` output writes)."""
     import json

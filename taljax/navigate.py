@@ -361,15 +361,12 @@ def _trial_job(name, checkpoint, mppi_kw, workers, terrain, cfg, goal, outputs, 
         ck = executor.land(checkpoint) if isinstance(checkpoint, executor.FileBlob) else checkpoint
         _WORKER["planner"] = planners.PlannerFactory(name, ck, tuple(sorted(mppi_kw.items())), workers)()
         _WORKER["key"] = key
-    # The inputs by file name in the bags' metadata: the same from a pool process or a Ray worker.
-    names = [None if f is None else f.name if isinstance(f, executor.FileBlob) else os.path.basename(
-        checkpoint_file(f) if f is checkpoint else f) for f in (checkpoint, terrain)]
+    about = {"mppi": mppi_kw, "workers": workers, "checkpoint": checkpoint, "terrain": terrain}   # for the bags
     if isinstance(terrain, executor.FileBlob):
         terrain = executor.land(terrain)
     ter = T.Terrain.load(terrain) if terrain else T.course(seed, cfg.level)
     if outputs is None:
         return run_trial(_WORKER["planner"], ter, seed, cfg, goal)
-    about = {"mppi": mppi_kw, "workers": workers, "checkpoint": names[0], "terrain": names[1]}
     return outputs.run(_WORKER["planner"], ter, seed, cfg, goal, name, remote=remote, about=about)
 
 

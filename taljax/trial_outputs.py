@@ -27,6 +27,8 @@ import shutil
 import tempfile
 from typing import Any
 
+from taljax.journal import checkpoint_file
+
 FORMAT = "taljax-trial-bag/1"     # a trial bag's metadata "format"
 FILES = "output_files"            # a remote trial's record: {kind: bytes}, for this process to write
 KINDS = {"replays": ".html", "bags": ".mcap"}
@@ -63,7 +65,8 @@ class TrialOutputs:
         """Drive one trial (:func:`taljax.navigate.run_trial`) writing its files; returns
         its record. ``remote``: written to a temporary folder and returned as bytes in the
         record (:data:`FILES`) instead. ``about``: more of the trial's settings for the bag's
-        metadata (the MPPI overrides, the checkpoint)."""
+        metadata (the MPPI overrides, the checkpoint and terrain file: paths or
+        :class:`taljax.executor.FileBlob` s, named by their file names)."""
         from taljax import navigate
 
         tmp = tempfile.mkdtemp(prefix="taljax-trial-") if remote else None
@@ -73,6 +76,7 @@ class TrialOutputs:
                 log = None
                 if "bags" in paths:
                     log = stack.enter_context(_bag_writer(paths["bags"], terrain, seed, cfg, name, about))
+                    log.terrain(0.0, terrain)                   # the ground truth, once, first
                 if "replays" in paths:
                     from taljax.viewer import record_trial   # the view only when a replay is asked for
 
@@ -100,23 +104,26 @@ class TrialOutputs:
                     f.write(files[k])
 
 
+def _file_name(f, path) -> str | None:
+    """An input's file name, from its path (``path(f)``) or a :class:`taljax.executor.FileBlob`."""
+    from taljax import executor
+
+    return f.name if isinstance(f, executor.FileBlob) else f and os.path.basename(path(f))
+
+
 def _bag_writer(path: str, terrain, seed: int, cfg, name: str, about: dict | None):
-    """A :class:`taljax.bag.BagWriter` for one trial, the ground truth written first."""
+    """A :class:`taljax.bag.BagWriter` for one trial (to enter), its metadata set."""
     from taljax import navigate
     from taljax.bag import SIM_TOPICS, BagWriter
 
+    about = dict(about or {})
+    for k in ("checkpoint", "terrain"):      # by file name: the same from a pool process or a Ray worker
+        about[k] = _file_name(about.get(k), checkpoint_file if k == "checkpoint" else str)
     meta = {"format": FORMAT, "topics": dataclasses.asdict(SIM_TOPICS), "terrain_params": terrain.params,
             "trial": {"planner": name, "seed": int(seed), "odom_rate_hz": navigate.ODOM_RATE_HZ,
                       # The data set's terrain kind: a kind of its own, so that adding trial bags
                       # to a recording's leaves the recording's split as it was (the split is
                       # drawn per kind; trials of kind "hard" moved the recorded hard blocks).
-                      "kind": f"{'terrain_file' if (about or {}).get('terrain') else cfg.level}_trials",
-                      "config": dataclasses.asdict(cfg), **(about or {})}}
-    w = BagWriter(path, SIM_TOPICS, metadata=meta)
-
-    @contextlib.contextmanager
-    def opened():
-        with w:
-            w.terrain(0.0, terrain)
-            yield w
-    return opened()
+                      "kind": f"{'terrain_file' if about.get('terrain') else cfg.level}_trials",
+                      "config": dataclasses.asdict(cfg), **about}}
+    return BagWriter(path, SIM_TOPICS, metadata=meta)

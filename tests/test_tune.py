@@ -87,7 +87,7 @@ def test_interrupted_study_resumes_without_repeating_finished_work(tmp_path, mon
             raise KeyboardInterrupt
         return real(*a)
 
-    monkeypatch.setattr(tn, "synthetic_trial", counted)
+    monkeypatch.setattr(tn.objectives, "synthetic_trial", counted)   # where SyntheticObjective finds it
     out = str(tmp_path / "b")
     with pytest.raises(KeyboardInterrupt):
         tn.tune(_objective(), out, budget, seed=3, space=SPACE, startup=startup, show_progress=False)

@@ -344,16 +344,13 @@ def load_config(path: str, base: MPPIConfig) -> MPPIConfig:
     object of MPPIConfig fields), on top of ``base`` for the fields it leaves out.
     Raises ``ValueError`` in one line naming the file: unreadable, not JSON, too large,
     or a field unknown or out of range."""
-    import json
+    from taljax import _fs
 
     try:
         size = os.path.getsize(path)
-        if size > MAX_CONFIG_BYTES:
-            raise ValueError(f"{path}: {size} bytes is no MPPI config (at most {MAX_CONFIG_BYTES})")
-        with open(path, encoding="utf-8") as f:
-            values = json.load(f)
     except OSError as e:
         raise ValueError(f"{path}: cannot read the MPPI config ({e.strerror or e})") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: not a JSON MPPI config ({e})") from None
+    if size > MAX_CONFIG_BYTES:
+        raise ValueError(f"{path}: {size} bytes is no MPPI config (at most {MAX_CONFIG_BYTES})")
+    values = _fs.read_json(path, f"{path}: cannot read the MPPI config", f"{path}: not a JSON MPPI config")
     return config_from_dict(values, base, path)
