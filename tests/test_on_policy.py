@@ -100,12 +100,18 @@ def test_rounds_aggregate_their_bags_and_an_interrupted_loop_redoes_no_finished_
     (["--val-seeds", "1000:1010"], "overlap the declared test seeds 1000:1039"),
     (["--rounds", "11"], "need 11 training layouts; --train-seeds 3000:3009 holds 10"),
     (["--train-seeds", "9:3"], "the last seed is before the first"),
+    (["--trials", "0"], "--trials, --epochs and --max-steps must be at least 1"),
+    (["--lr", "0"], "--lr positive"),
+    (["--bags", "/nonexistent/bags"], "--bags /nonexistent/bags: not a folder of recorded bags"),
+    (["--checkpoint", "/nonexistent/ck.msgpack"], "no checkpoint there"),
+    (["--test"], "--test needs --against TUNING_JSON"),
+    (["--test", "--against", "t.json"], "--test: no loop in"),
 ])
 def test_bad_settings_are_refused_in_one_line_before_any_work(small_data, tmp_path, capsys, more, message):
     out = tmp_path / "loop"
     argv = _argv(small_data, out)
     for flag in more[::2]:                    # the later value wins in argparse: drop the default's
-        if flag in argv:
+        if flag in argv and flag != "--test":
             i = argv.index(flag)
             del argv[i:i + 2]
     assert _loop().main(argv + more) == 2
@@ -139,3 +145,15 @@ def test_stalls_finds_the_stall_window_of_a_stuck_trial(tmp_path):
         assert res["models"][name]["stall"]["true_m_mean"] < 0.05            # stuck: < 5 cm in 5 s
     assert (out / "stalls.png").stat().st_size > 0
     assert len([ln for ln in (out / "stalls.md").read_text().splitlines() if ln.startswith("| ")]) == 1 + len(mod.MODELS)
+
+
+def test_stalls_refuses_a_zero_horizon_and_a_missing_data_set(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("stalls_experiment", ROOT / "experiments" / "stalls.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    for argv, message in ((["--data", str(tmp_path), "--horizon", "0"], "--horizon and --stride must be >= 1"),
+                          (["--data", str(tmp_path / "none")], "not a taljax data set")):
+        assert mod.main(argv + ["--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("stalls: error: ") and message in err[0], err
+    assert not (tmp_path / "out").exists()
