@@ -15,11 +15,12 @@ def checkpoint_file(path: str | None) -> str | None:
     return os.path.join(path, "checkpoint.msgpack") if path and os.path.isdir(path) else path
 
 
-def run_key(planner: str, cfg, terrain_path=None, checkpoint=None, mppi_kw=None, goal=None, workers: int = 1) -> str:
+def run_key(planner: str, cfg, terrain_path=None, checkpoint=None, mppi_kw=None, goal=None, workers: int = 1,
+            teacher=None) -> str:
     """What makes a trial of a given seed what it is (the planner, its model's bytes, the
     terrain file's bytes, the trial settings ``cfg``, a :class:`taljax.navigate.TrialConfig`,
-    the planner's ``workers``, which round differently): trials of equal keys are
-    interchangeable."""
+    the planner's ``workers``, which round differently, and its ``teacher``: None or
+    ``(planner, beta)``): trials of equal keys are interchangeable."""
     def digest(path):
         if not path:
             return None
@@ -31,6 +32,8 @@ def run_key(planner: str, cfg, terrain_path=None, checkpoint=None, mppi_kw=None,
             "checkpoint": digest(checkpoint_file(checkpoint))}
     if workers != 1:    # absent for one: the keys of runs journalled before workers existed hold
         what["workers"] = workers
+    if teacher:         # likewise absent without one
+        what["teacher"] = list(teacher)
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

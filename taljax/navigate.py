@@ -130,8 +130,9 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
     what the robot saw and did, stamped on the simulator's clock as ``taljax simulate``
     stamps (the trial starts once the robot settled, at ``t0`` > 0): the odometry at
     :data:`ODOM_RATE_HZ`, each elevation map, each command, and the events ``start``,
-    ``goal`` and, last, the outcome's. The trial is the same with or without it (the
-    physics steps the same counts, split at the odometry's instants).
+    ``goal``, a ``label`` beside each command where the planner has a teacher
+    (:class:`taljax.planners.Relabel`) and, last, the outcome's. The trial is the same
+    with or without it (the physics steps the same counts, split at the odometry's instants).
     """
     from taljax.planners import NavObservation
 
@@ -166,6 +167,9 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
         sim.set_control(*u)
         if log is not None:
             log.command(sim.time, float(u[0]), float(u[1]))
+            label = getattr(planner, "last_label", None)   # a teacher's command (planners.Relabel)
+            if label is not None:
+                log.event(sim.time, "label", u=_rounded(label))
 
     def on_tick(t, p):
         """Bookkeeping at a control-tick boundary: map, record, monitor, end conditions."""
@@ -348,20 +352,23 @@ def _unit_worker(threads: int, cache: str | None):
         _cache.enable(cache)
 
 
-def _trial_job(name, checkpoint, mppi_kw, workers, terrain, cfg, goal, outputs, remote, seed):
+def _trial_job(name, checkpoint, mppi_kw, workers, teacher, terrain, cfg, goal, outputs, remote, seed):
     """One trial (a unit of :mod:`taljax.executor`); ``checkpoint`` and ``terrain`` are
     paths, or :class:`taljax.executor.FileBlob` s sent to a machine without the driver's
     disk. ``outputs`` (a :class:`taljax.trial_outputs.TrialOutputs`, or None): the files
-    the trial writes, here or (``remote``) as bytes in its record."""
+    the trial writes, here or (``remote``) as bytes in its record. ``teacher``: None, or
+    ``(planner, beta)`` (:class:`taljax.planners.Relabel`)."""
     from taljax import executor, planners
 
     ck_key = checkpoint.digest if isinstance(checkpoint, executor.FileBlob) else checkpoint
-    key = (name, ck_key, tuple(sorted(mppi_kw.items())), workers)
+    key = (name, ck_key, tuple(sorted(mppi_kw.items())), workers, teacher)
     if _WORKER.get("key") != key:
         ck = executor.land(checkpoint) if isinstance(checkpoint, executor.FileBlob) else checkpoint
-        _WORKER["planner"] = planners.PlannerFactory(name, ck, tuple(sorted(mppi_kw.items())), workers)()
+        _WORKER["planner"] = planners.PlannerFactory(name, ck, tuple(sorted(mppi_kw.items())), workers,
+                                                     *(teacher or (None, 0.0)))()
         _WORKER["key"] = key
-    about = {"mppi": mppi_kw, "workers": workers, "checkpoint": checkpoint, "terrain": terrain}   # for the bags
+    about = {"mppi": mppi_kw, "workers": workers, "checkpoint": checkpoint, "terrain": terrain,   # for the bags
+             **({"teacher": teacher[0], "beta": teacher[1]} if teacher else {})}
     if isinstance(terrain, executor.FileBlob):
         terrain = executor.land(terrain)
     ter = T.Terrain.load(terrain) if terrain else T.course(seed, cfg.level)
@@ -370,7 +377,8 @@ def _trial_job(name, checkpoint, mppi_kw, workers, terrain, cfg, goal, outputs, 
     return outputs.run(_WORKER["planner"], ter, seed, cfg, goal, name, remote=remote, about=about)
 
 
-def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, workers=1, mppi_kw=None):
+def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, workers=1, mppi_kw=None,
+                  teacher=None, beta=0.0):
     from taljax import planners
 
     cfg.validate()
@@ -378,6 +386,7 @@ def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, wo
         raise NavigationError(f"unknown planner {planner!r}; choose from {', '.join(planners.PLANNERS)}")
     try:
         planners.check_workers(planner, workers)
+        planners.check_teacher(teacher, beta)
     except ValueError as e:
         raise NavigationError(str(e)) from None
     samples = (mppi_kw or {}).get("samples", planners.NAV_MPPI.samples)
@@ -423,7 +432,8 @@ def _canonical(planner: str, mppi_kw: dict | None) -> dict:
 def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = TrialConfig(),
                terrain_path: str | None = None, checkpoint: str | None = None, mppi_kw: dict | None = None,
                jobs: int | None = None, goal=None, show_progress: bool = True, ray: str | None = None,
-               journal: str | None = None, outputs=None, workers: int = 1) -> dict[str, Any]:
+               journal: str | None = None, outputs=None, workers: int = 1, teacher: str | None = None,
+               beta: float = 0.0) -> dict[str, Any]:
     """``trials`` trials of one planner (layouts ``seed .. seed + trials - 1``) on ``jobs``
     processes, or as tasks on the Ray cluster at ``ray`` (``"auto"`` or ``HOST:PORT``);
     returns ``{"planner", "successes", "trials": [...], ...}``, trials in seed order.
@@ -434,15 +444,18 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     ``outputs`` (a :class:`taljax.trial_outputs.TrialOutputs`): each trial's files (an
     HTML replay, a bag), written by this process when the trials run on Ray. ``workers``: host
     threads per plan of an MPPI planner (:class:`taljax.mppi.Planner`; realtime trials and
-    a robot gain from them, lockstep ones only run faster). Raises
-    :class:`taljax.executor.ExecutorError` when Ray is missing or unreachable."""
+    a robot gain from them, lockstep ones only run faster). ``teacher`` (a shipped planner):
+    asked on every observation, its commands recorded in the bags as labels, and sending
+    its command instead with probability ``beta`` (DAgger: :class:`taljax.planners.Relabel`).
+    Raises :class:`taljax.executor.ExecutorError` when Ray is missing or unreachable."""
     from tqdm import tqdm
 
     from taljax import _cache, executor
 
-    _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, workers, mppi_kw)
+    _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, workers, mppi_kw, teacher, beta)
     mppi_kw = _canonical(planner, mppi_kw)
-    log = (TrialJournal(journal, run_key(planner, cfg, terrain_path, checkpoint, mppi_kw, goal, workers))
+    pair = (teacher, float(beta)) if teacher else None
+    log = (TrialJournal(journal, run_key(planner, cfg, terrain_path, checkpoint, mppi_kw, goal, workers, pair))
            if journal else None)
     done = log.load() if log else {}
     seeds = [seed + i for i in range(trials) if seed + i not in done]
@@ -459,10 +472,10 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     outputs = outputs if outputs is not None and outputs.kinds() else None
     if outputs is not None and seeds:
         outputs.make_folders()
-    shared = (planner, checkpoint, mppi_kw or {}, workers, terrain_path, cfg, goal, outputs, False)
+    shared = (planner, checkpoint, mppi_kw or {}, workers, pair, terrain_path, cfg, goal, outputs, False)
     if ex.remote:   # the files travel with the tasks, to machines without this disk, and back
         shared = (planner, checkpoint and executor.FileBlob.read(checkpoint_file(checkpoint)), mppi_kw or {},
-                  workers, terrain_path and executor.FileBlob.read(terrain_path), cfg, goal, outputs, True)
+                  workers, pair, terrain_path and executor.FileBlob.read(terrain_path), cfg, goal, outputs, True)
     if not ex.remote and ex.workers == 1:   # in this process, no pool to start
         _init_worker(cores)
         units = ((i, _trial_job(*shared, s)) for i, s in enumerate(seeds))

@@ -127,6 +127,38 @@ class BehaviourCloning:
         return np.asarray(u, np.float64)
 
 
+class Relabel:
+    """DAgger's driver: ``actor`` drives and ``teacher`` is asked on the same observation
+    every tick; its command is :attr:`last_label`, which a trial's log records beside the
+    command sent (:func:`taljax.navigate.run_trial`: a ``label`` event), so that the policy
+    learns the teacher's commands on the states it visits itself (Ross et al. 2011).
+    ``beta``: the chance, drawn each tick from the trial's seed, that the teacher's command
+    is sent instead (DAgger's mixture; 0 = the actor always drives)."""
+
+    def __init__(self, actor, teacher, beta: float = 0.0):
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta is a probability, in [0, 1], not {beta:g}")
+        self.actor, self.teacher, self.beta = actor, teacher, float(beta)
+        self.name = f"{actor.name}+{teacher.name}"
+        self.last_label = None
+
+    @property
+    def last_plan(self):
+        """The teacher's last plan: a teacher without a finite sample ends the trial."""
+        return self.teacher.last_plan
+
+    def reset(self, goal, seed: int = 0):
+        self.actor.reset(goal, seed)
+        self.teacher.reset(goal, seed)
+        self.rng = np.random.default_rng([seed, 31])
+        self.last_label = None
+
+    def act(self, obs: NavObservation):
+        self.last_label = np.asarray(self.teacher.act(obs), np.float64)
+        u = np.asarray(self.actor.act(obs), np.float64)
+        return self.last_label if self.rng.random() < self.beta else u
+
+
 @dataclasses.dataclass(frozen=True)
 class ArcConfig:
     """The WMVCT planner's arcs and cost (static)."""
@@ -378,17 +410,38 @@ def overrides(config: mppi.MPPIConfig) -> dict[str, Any]:
 class PlannerFactory:
     """A picklable, hashable recipe for a planner (:func:`make`'s arguments): what a trial
     worker builds its planner from. ``mppi_kw``: ``(field, value)`` pairs replacing
-    :data:`NAV_MPPI`'s (MPPI planners only); ``workers``: host threads per MPPI plan."""
+    :data:`NAV_MPPI`'s (MPPI planners only); ``workers``: host threads per MPPI plan.
+    ``teacher``: the planner is :class:`Relabel` of this one and the shipped ``teacher``
+    (its own defaults: :data:`NAV_MPPI`, one thread)."""
 
     name: str
     checkpoint: str | None = None
     mppi_kw: tuple[tuple[str, Any], ...] = ()
     workers: int = 1
+    teacher: str | None = None        # a shipped planner asked on every observation (:class:`Relabel`)
+    beta: float = 0.0                 # with a teacher: the chance it drives a tick
 
     def __post_init__(self):
-        if self.name not in REGISTRY:
-            raise ValueError(f"unknown planner {self.name!r}; choose from {', '.join(PLANNERS)}")
+        check_teacher(self.teacher, self.beta)
+        for name in (self.name, self.teacher):
+            if name is not None and name not in REGISTRY:
+                raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")
         check_workers(self.name, self.workers)
 
     def __call__(self) -> Planner:
-        return make(self.name, self.checkpoint, dataclasses.replace(NAV_MPPI, **dict(self.mppi_kw)), self.workers)
+        actor = make(self.name, self.checkpoint, dataclasses.replace(NAV_MPPI, **dict(self.mppi_kw)), self.workers)
+        return actor if self.teacher is None else Relabel(actor, make(self.teacher), self.beta)
+
+
+def check_teacher(teacher: str | None, beta: float) -> None:
+    """Raise ``ValueError`` unless ``teacher`` is None or a planner that runs without a
+    checkpoint (:data:`SHIPPED`) and ``beta`` a probability (0 without a teacher)."""
+    if teacher is None:
+        if beta:
+            raise ValueError(f"beta={beta:g} is the chance the teacher drives: it needs a teacher")
+        return
+    if teacher not in SHIPPED:
+        raise ValueError(f"teacher {teacher!r}: choose a planner that runs without a checkpoint "
+                         f"({', '.join(SHIPPED)})")
+    if not 0.0 <= beta <= 1.0:
+        raise ValueError(f"beta is a probability, in [0, 1], not {beta:g}")

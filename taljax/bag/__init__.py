@@ -19,6 +19,6 @@ from taljax.bag.messages import (check_grid_map_definition, decode_cdr, decode_r
                                  grid_map_from_message, grid_map_layout, odometry_from_message,
                                  twist_from_message, typestore_for)
 from taljax.bag.reader import (BagData, bag_info, check_topics, format_info, iter_bag, read_bag,  # noqa: F401
-                               read_metadata)
+                               read_events, read_metadata)
 from taljax.bag.sources import FORMATS, BagSource, find_bags, open_source  # noqa: F401
 from taljax.bag.convert import convert  # noqa: F401  (after the readers it builds on)

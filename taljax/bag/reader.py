@@ -154,6 +154,14 @@ def read_bag(path: str | os.PathLike, topics: Topics = SIM_TOPICS, layer: str = 
         terrain=terrain, events=events, metadata=read_metadata(path))
 
 
+def read_events(path: str | os.PathLike, topics: Topics = SIM_TOPICS) -> list[tuple[float, dict]]:
+    """The bag's events ``[(t, dict)]`` in time order (``t`` as :func:`iter_bag`'s), reading
+    only the events topic (no maps decoded)."""
+    # Every other role on a name no topic has ("" is not a valid ROS topic name).
+    only = dataclasses.replace(topics, **{r: "" for r in ROLES if r != "events"})
+    return [(t, v) for role, t, v in iter_bag(path, only) if role == "events"]
+
+
 def format_info(info: dict[str, Any]) -> str:
     lines = [f"Bag:               {info['path']}",
              f"Files:             {', '.join(os.path.basename(f) for f in info.get('files', [info['path']]))}",

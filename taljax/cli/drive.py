@@ -56,6 +56,12 @@ def add_parsers(sub) -> None:
     nv.add_argument("--bags", metavar="DIR", help="write each trial as a ROS 2 bag into this folder (made if needed; "
                     "PLANNER_SEED.mcap): odometry, maps, commands, terrain and the trial's events, as taljax simulate "
                     "records them, for taljax dataset build")
+    nv.add_argument("--teacher", metavar="PLANNER", default=None,
+                    help="with --bags: ask this shipped planner (e.g. tal) on every observation too and record "
+                         "its command in the bag as a label event beside the one sent (DAgger's data: taljax "
+                         "train bc --demos trials learns the labels)")
+    nv.add_argument("--beta", type=c.number(float, 0.0, inclusive=True, high=1.0), default=0.0,
+                    help="with --teacher: the chance that the teacher's command is sent on a tick (default: 0)")
     nv.add_argument("--overwrite", action="store_true", help="replace an existing --json file, replays or bags")
     nv.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -141,6 +147,9 @@ def _navigate(args) -> int:
             from taljax import planners
 
             mppi_kw = planners.overrides(mppi_config(args))
+            if args.teacher and not args.bags:
+                raise ValueError("--teacher records its labels in the trial bags: give --bags DIR")
+            planners.check_teacher(args.teacher, args.beta)
             _check_navigate_outputs(args)
             _hold_outputs(held, args)
             for flag, folder in (("--record", args.record), ("--bags", args.bags)):
@@ -161,7 +170,8 @@ def _navigate(args) -> int:
                                     mppi_kw=mppi_kw, jobs=args.jobs,
                                     goal=args.goal, show_progress=not args.no_progress, ray=args.ray,
                                     journal=_journal(args.json) if args.json else None,
-                                    outputs=TrialOutputs(replays=args.record, bags=args.bags), workers=args.workers)
+                                    outputs=TrialOutputs(replays=args.record, bags=args.bags), workers=args.workers,
+                                    teacher=args.teacher, beta=args.beta)
         except (navigate.NavigationError, checkpoint.CheckpointError, ValueError, ExecutorError) as e:
             return c.fail(str(e))
         print(f"{'seed':>6} {'outcome':<11}{'time s':>8}{'path m':>8}{'|roll| mean/max':>17}"

@@ -22,7 +22,8 @@ def _add_train(sub) -> None:
     tsub = tr.add_subparsers(dest="train_command", required=True, parser_class=c.Parser)
     for name, hlp in (("wmvct", "the WMVCT baseline: fitted Ackermann gains and ride height, attitude MLP"),
                       ("explicit", "the explicit-patch model: TAL's heads on the real footprint patch"),
-                      ("bc", "the behaviour-cloning navigation policy (hindsight goals)")):
+                      ("bc", "the behaviour-cloning navigation policy (a recording's hindsight goals, or trial "
+                             "bags to their goals)")):
         t = tsub.add_parser(name, help=hlp)
         t.add_argument("--data", required=True, help="data set directory (taljax dataset build)")
         t.add_argument("--out", required=True, help="run directory (checkpoint.msgpack, metrics.json)")
@@ -33,6 +34,16 @@ def _add_train(sub) -> None:
                        help=f"transitions per batch (default: {_B.batch_size})")
         t.add_argument("--seed", type=c.seed, default=_B.seed, help=f"initialisation and batch order seed "
                                                                    f"(default: {_B.seed})")
+        if name == "bc":
+            t.add_argument("--head", choices=tc.BC_HEADS, default=_B.bc_head,
+                           help="mean: regression of the command (MSE, the paper's); bins: a categorical "
+                                "distribution over each command's values, the most likely one driven "
+                                f"(default: {_B.bc_head})")
+            t.add_argument("--demos", choices=tc.BC_DEMOS, default=_B.bc_demos,
+                           help="hindsight: every recorded tick, the pose 3 s later its goal (the paper's); "
+                                "trials: navigation-trial bags (taljax navigate --bags) to their goals, the "
+                                "teacher's labels where the bags carry them, else the trials that reached "
+                                f"the goal (default: {_B.bc_demos})")
         t.add_argument("--overwrite", action="store_true",
                        help="replace a run in --out (kept until the new checkpoint is written)")
         t.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -233,7 +244,8 @@ def _train(args) -> int:
     from taljax import train
 
     if args.train_command in train.BASELINES:
-        cfg = train.BaselineConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed)
+        bc_kw = {"bc_head": args.head, "bc_demos": args.demos} if args.train_command == "bc" else {}
+        cfg = train.BaselineConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed, **bc_kw)
         try:
             r = train.train_baseline(args.train_command, args.data, args.out, cfg, show_progress=not args.no_progress,
                                      overwrite=args.overwrite)

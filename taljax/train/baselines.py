@@ -5,7 +5,8 @@ model and the behaviour-cloning policy.
   map (closed form, :func:`taljax.models.wmvct.fit_ackermann`), then the attitude MLP on
   (patch at the next pose -> its roll and pitch), MSE.
 * Explicit patch: the map branch and heads on TAL's residual targets, Huber, as TAL's stage 2.
-* Behaviour cloning: the recorded command from hindsight-goal features, MSE.
+* Behaviour cloning: the demonstrated command from the policy's features (hindsight goals
+  on a recording, or trial bags to their goals), MSE or, with the bins head, cross-entropy.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def _shape(ds: Dataset) -> tuple[int, int]:
     return tuple(ds.manifest["patch_geometry"]["shape"])
 
 
-def _transitions(model, ds: Dataset) -> dict:
+def _transitions(model, ds: Dataset, cfg: BaselineConfig) -> dict:
     res = ds.config.map_length / ds.config.map_cells
     return B.transition_inputs(ds.train, res, _shape(ds))
 
@@ -51,8 +52,8 @@ def _explicit_fixed(variables: dict, ds: Dataset, inp: dict) -> tuple[dict, dict
     return variables, {}
 
 
-def _bc_eval(model, ds: Dataset):
-    examples = functools.cache(lambda: B.bc_examples(model, ds.test))
+def _bc_eval(model, ds: Dataset, cfg: BaselineConfig):
+    examples = functools.cache(lambda: B.bc_examples(model, ds.test, cfg.bc_demos))
 
     def evaluate(variables):
         ex = examples()
@@ -62,17 +63,17 @@ def _bc_eval(model, ds: Dataset):
     return evaluate
 
 
-def _one_step_eval(model, ds: Dataset):
+def _one_step_eval(model, ds: Dataset, cfg: BaselineConfig):
     return functools.partial(evaluation.one_step_mae, model, view=ds.test, floor=False)
 
 
 @dataclasses.dataclass(frozen=True)
 class BaselineSpec:
-    """How one baseline trains: ``build(ds)`` its model for the data set's geometry,
-    ``inputs(model, ds)`` its train-split inputs, ``fixed(variables, ds, inputs)`` the
+    """How one baseline trains: ``build(ds, cfg)`` its model for the data set's geometry,
+    ``inputs(model, ds, cfg)`` its train-split inputs, ``fixed(variables, ds, inputs)`` the
     closed-form parts fitted before training (-> variables, meta), ``arrays(inputs, norm)``
-    the examples, ``loss`` (:mod:`taljax.train.losses`) and ``evaluate(model, ds)`` the
-    test metrics as a function of the variables."""
+    the examples, ``loss`` (:mod:`taljax.train.losses`) and ``evaluate(model, ds, cfg)`` the
+    test metrics as a function of the variables (``cfg``: the :class:`BaselineConfig`)."""
 
     build: Callable[[Dataset], Any]
     inputs: Callable[[Any, Dataset], dict]
@@ -84,16 +85,16 @@ class BaselineSpec:
 
 SPECS: dict[str, BaselineSpec] = {
     "wmvct": BaselineSpec(
-        lambda ds: wmvct.WMVCT(wmvct.WMVCTConfig(ds.config.map_cells, ds.config.map_length, _shape(ds))),
+        lambda ds, cfg: wmvct.WMVCT(wmvct.WMVCTConfig(ds.config.map_cells, ds.config.map_length, _shape(ds))),
         _transitions, _wmvct_fixed, B.wmvct_arrays, losses.wmvct_loss, _one_step_eval),
     "explicit": BaselineSpec(
-        lambda ds: explicit.ExplicitPatch(explicit.ExplicitConfig(ds.config.map_cells, ds.config.map_length,
+        lambda ds, cfg: explicit.ExplicitPatch(explicit.ExplicitConfig(ds.config.map_cells, ds.config.map_length,
                                                                   _shape(ds))),
         _transitions, _explicit_fixed, B.explicit_arrays, losses.explicit_loss, _one_step_eval),
     "bc": BaselineSpec(
-        lambda ds: bc.BCPolicy(bc.BCConfig(ds.config.map_cells, ds.config.map_length)),
-        lambda model, ds: B.bc_examples(model, ds.train), lambda v, ds, inp: (v, {}), lambda inp, norm: inp,
-        losses.bc_loss, _bc_eval),
+        lambda ds, cfg: bc.BCPolicy(bc.BCConfig(ds.config.map_cells, ds.config.map_length, head=cfg.bc_head)),
+        lambda model, ds, cfg: B.bc_examples(model, ds.train, cfg.bc_demos), lambda v, ds, inp: (v, {}),
+        lambda inp, norm: inp, losses.bc_loss, _bc_eval),
 }
 assert tuple(SPECS) == BASELINES
 
@@ -149,8 +150,8 @@ def _train_baseline(kind, data, out, cfg, show_progress, overwrite, resume, devi
     cfg.validate(mesh.devices.size)
     ds = Dataset.load(data)
     spec = SPECS[kind]
-    model = spec.build(ds)
-    inp = spec.inputs(model, ds)
+    model = spec.build(ds, cfg)
+    inp = spec.inputs(model, ds, cfg)
     provenance = {"data": os.path.abspath(data), "sources": [s["sha256"] for s in ds.manifest["sources"]],
                   "transitions_train": len(ds.train)}
     variables = loop.init_variables(model, jax.random.PRNGKey(cfg.seed))
@@ -164,7 +165,7 @@ def _train_baseline(kind, data, out, cfg, show_progress, overwrite, resume, devi
     fixed = {k: v for k, v in variables.items() if k != "params"}
     task = loop.Task(step=functools.partial(losses.baseline_step, loss=spec.loss), model=model, frozen=fixed,
                      n_items=len(next(iter(arrays.values()))), batch=lambda sel: {k: v[sel] for k, v in arrays.items()},
-                     evaluate=spec.evaluate(model, ds), join=_join)
+                     evaluate=spec.evaluate(model, ds, cfg), join=_join)
     state, step0 = loop.start_state(variables["params"], {}, train_state)
     run = loop.Run(out, cfg, model.config, {**meta, "stage": kind}, provenance, key="test", stage=kind,
                    label=f"train {kind}", resume=resume, overwrite=overwrite)

@@ -22,7 +22,7 @@ import numpy as np
 from taljax import geometry
 from taljax.dataset import Dataset, DatasetView, pad_rows
 from taljax.interfaces import ATTITUDE, PLANAR
-from taljax.train.config import TrainError
+from taljax.train.config import BC_DEMOS, TrainError
 
 
 class PatchBatch(NamedTuple):
@@ -171,13 +171,66 @@ def transition_inputs(view: DatasetView, resolution: float, patch_shape, chunk: 
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def bc_examples(model, view: DatasetView, chunk: int = 2048) -> dict[str, np.ndarray]:
-    """Behaviour-cloning examples with hindsight goals: from every tick with
-    ``goal_ticks`` more in its block, the pose that many ticks later is the goal and the
-    recorded command the target. Returns ``features [N, F]`` and ``control [N, 2]``."""
+def bc_demonstrations(model, view: DatasetView, demos: str = "hindsight", events=None):
+    """Which ticks of ``view`` teach the policy, to which goal, with which command:
+    ``(ticks [N], goals [N, 2] world m, controls [N, 2])``.
+
+    * ``"hindsight"`` (the paper's): every tick with ``goal_ticks`` more in its block, the
+      pose that many ticks later as its goal and the recorded command.
+    * ``"trials"``: ticks of navigation-trial bags (:mod:`taljax.dataset.trials`), to the
+      trial's own goal: with the teacher's command where the bag carries labels (DAgger:
+      every trial, however it ended), else the recorded command of trials that reached
+      their goal (demonstrations that succeeded, as a person's chosen runs would be).
+
+    ``events``: :func:`taljax.dataset.trials.trial_events` of the data set (read if None).
+    Raises :class:`TrainError` (one line) when nothing is left to learn from."""
     a = view.ds.arrays
-    k = model.config.goal_ticks
-    starts = view.sequence_starts(k)
+    if demos == "hindsight":
+        k = model.config.goal_ticks
+        starts = view.sequence_starts(k)
+        if not len(starts):
+            raise TrainError(f"no {k}-tick sequences in the {view.split} split for behaviour cloning")
+        return starts, np.asarray(a["tick_pose"])[starts + k, :2], np.asarray(a["tick_control"])[starts]
+    if demos != "trials":
+        raise TrainError(f"unknown demonstrations {demos!r}; choose from {', '.join(BC_DEMOS)}")
+    from taljax.dataset.trials import trial_events
+
+    events = trial_events(view.ds) if events is None else events
+    trials = [i for i, e in enumerate(events) if e is not None]
+    if not trials:
+        raise TrainError(f"{view.ds.path}: none of its {len(events)} source bags is a navigation trial "
+                         f"(taljax navigate --bags): no goal-directed demonstrations; use --demos hindsight")
+    ticks = np.asarray(a["trans_tick"])[view.transitions]
+    bag, t = np.asarray(a["tick_bag"])[ticks], np.asarray(a["tick_time"])[ticks]
+    keep, goals, controls = [], [], []
+    timeout = view.ds.config.cmd_timeout_s
+    for i in trials:
+        e, mine = events[i], np.nonzero(bag == i)[0]
+        u, has = e.labels_at(t[mine], timeout)
+        if e.label_t.size:
+            sel, target = mine[has], u[has]
+        elif e.outcome == "success":
+            sel, target = mine, np.asarray(a["tick_control"])[ticks[mine]]
+        else:
+            continue
+        keep.append(ticks[sel])
+        goals.append(np.broadcast_to(e.goal, (len(sel), 2)))
+        controls.append(target)
+    n = sum(len(x) for x in keep)
+    if n == 0:
+        ok = sum(events[i].outcome == "success" for i in trials)
+        raise TrainError(f"no demonstrations in the {view.split} split of {view.ds.path}: of its {len(trials)} "
+                         f"trial bags {ok} reached the goal and none carries teacher labels")
+    return (np.concatenate(keep).astype(np.int64), np.concatenate(goals).astype(np.float32),
+            np.concatenate(controls).astype(np.float32))
+
+
+def bc_examples(model, view: DatasetView, demos: str = "hindsight", chunk: int = 2048,
+                events=None) -> dict[str, np.ndarray]:
+    """Behaviour-cloning examples of :func:`bc_demonstrations`: ``features [N, F]`` (the
+    policy's inputs, :meth:`taljax.models.bc.BCPolicy.features`) and ``control [N, 2]``."""
+    a = view.ds.arrays
+    starts, goals, controls = bc_demonstrations(model, view, demos, events)
     pose_all = np.asarray(a["tick_pose"])
     feat = jax.jit(jax.vmap(model.features))
     out = []
@@ -187,12 +240,10 @@ def bc_examples(model, view: DatasetView, chunk: int = 2048) -> dict[str, np.nda
         mi = np.asarray(a["tick_map"][s])
         pose = pose_all[s]
         prev = geometry.heading_delta(view.ds.previous_pose(s), pose)
-        args = [view.ds.maps_at(mi), np.asarray(a["map_center"][mi]), pose, prev, pose_all[s + k, :2]]
+        args = [view.ds.maps_at(mi), np.asarray(a["map_center"][mi]), pose, prev, goals[c:c + chunk]]
         args = [jnp.asarray(pad_rows(np.asarray(x, np.float32), chunk)) for x in args]
         out.append(np.asarray(feat(*args))[:n])
-    if not out:
-        raise TrainError(f"no {k}-tick sequences in the {view.split} split for behaviour cloning")
-    return {"features": np.concatenate(out), "control": np.asarray(a["tick_control"][starts], np.float32)}
+    return {"features": np.concatenate(out), "control": controls.astype(np.float32)}
 
 
 def wmvct_arrays(inp: dict, norm) -> dict[str, np.ndarray]:

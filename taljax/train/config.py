@@ -12,6 +12,8 @@ import dataclasses
 
 STAGES = ("tal", "kd")
 BASELINES = ("wmvct", "explicit", "bc")
+BC_HEADS = ("mean", "bins")              # taljax.models.bc.HEADS (this module imports no JAX)
+BC_DEMOS = ("hindsight", "trials")       # taljax.train.batches.BC_DEMOS
 DOFS = ("x", "y", "z", "roll", "pitch", "yaw")
 # Epochs when none are given: TAL's stage 1 and stage 2, and each baseline.
 DEFAULT_EPOCHS = {"tal": 4, "kd": 60, "wmvct": 30, "explicit": 60, "bc": 30}
@@ -99,8 +101,13 @@ class TrainConfig(_Schedule):
 @dataclasses.dataclass(frozen=True)
 class BaselineConfig(_Schedule):
     """Static training configuration of a baseline (one stage, on transitions or, for the
-    behaviour-cloning policy, on hindsight-goal examples). ``epochs=None``: the model's
-    default, filled in by :meth:`for_model`."""
+    behaviour-cloning policy, on its demonstrations). ``epochs=None``: the model's default,
+    filled in by :meth:`for_model`. ``bc_head`` and ``bc_demos``: the policy's head
+    (:data:`taljax.models.bc.HEADS`) and what it learns from
+    (:func:`taljax.train.batches.bc_demonstrations`); the behaviour-cloning policy only."""
+
+    bc_head: str = "mean"
+    bc_demos: str = "hindsight"
 
     def for_model(self, kind: str) -> BaselineConfig:
         """This config with the default epochs of baseline ``kind`` where none are given."""
@@ -111,6 +118,10 @@ class BaselineConfig(_Schedule):
     def validate(self, n_devices: int = 1) -> None:
         if self.batch_size < 1:
             raise TrainError("epochs and batch size must be >= 1")
+        if self.bc_head not in BC_HEADS:
+            raise TrainError(f"unknown policy head {self.bc_head!r}; choose from {', '.join(BC_HEADS)}")
+        if self.bc_demos not in BC_DEMOS:
+            raise TrainError(f"unknown demonstrations {self.bc_demos!r}; choose from {', '.join(BC_DEMOS)}")
         self._check(self.batch_size, n_devices)
 
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from taljax import optim
 from taljax.interfaces import ANGLES, POSE, PREV, X, XYZ, Y, YAW
-from taljax.models import base, tal
+from taljax.models import base, bc, tal
 from taljax.train.batches import PatchBatch, TransitionBatch
 
 # Multi-step stage 2: pose errors (metres for x, y, z; radians for roll, pitch, yaw) are
@@ -147,8 +147,14 @@ def explicit_loss(model, params, fixed, batch: dict):
 
 
 def bc_loss(model, params, fixed, batch: dict):
-    """Behaviour cloning: MSE of the recorded command from the hindsight-goal features."""
-    return jnp.mean(jnp.square(model.apply({**fixed, "params": params}, batch["features"]) - batch["control"]))
+    """Behaviour cloning of the demonstrated command ``batch["control"] [B, 2]`` from
+    ``batch["features"] [B, F]``: MSE (head ``"mean"``) or the cross-entropy of the two-hot
+    targets (head ``"bins"``, :func:`taljax.models.bc.two_hot`), summed over the two commands."""
+    y = model.outputs({**fixed, "params": params}, batch["features"])
+    if model.config.head == "mean":
+        return jnp.mean(jnp.square(jnp.tanh(y) - batch["control"]))
+    target = bc.two_hot(batch["control"], model.config.bins)
+    return -jnp.mean(jnp.sum(target * jax.nn.log_softmax(y, axis=-1), axis=(-2, -1)))
 
 
 @functools.partial(jax.jit, static_argnames=("model", "cfg", "total_steps", "loss"))

@@ -1,0 +1,182 @@
+"""Why a behaviour-cloning policy stalls: its commands against TAL-MPPI's on the same states.
+
+    python experiments/bc_diagnosis.py --data DATA --recording RECORDING
+        [--checkpoint CK ...] [--out runs/bc_diagnosis]
+
+``DATA``: a data set built from trial bags of the policy driving with TAL-MPPI asked on
+every observation (``taljax navigate --planner bc [--checkpoint CK] --teacher tal --bags
+DIR``), so each tick holds the policy's command (sent) and the teacher's (a label).
+``RECORDING``: the data set the policy learned from (its commands' distribution).
+
+For each ``--checkpoint`` (default: the shipped ``bc``) whose trials ``DATA`` holds (bags
+named ``bc_SEED``; with several checkpoints, ``--data`` once per checkpoint):
+
+* the commands on the policy's own states: mean and quantiles of throttle and steering,
+  the policy's (recomputed from the bag's inputs, equal to those sent) against the
+  teacher's, the mean absolute difference, and the share of ticks where the teacher
+  drives forward (throttle > 0.3) while the policy does not;
+* the throttle distribution of the demonstrations (``RECORDING``'s commands);
+* which inputs the policy uses: the mean absolute change of each command per standard
+  deviation of each feature group (terrain ahead, attitude, last motion, goal), from the
+  gradient on the policy's states.
+
+Writes ``diagnosis.json``, ``diagnosis.md`` and ``diagnosis.png`` (throttle histograms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+GROUPS = {"terrain ahead": None, "roll, pitch": (0, 2), "last motion": (2, 4), "goal": (4, 7)}  # after the terrain
+FORWARD = 0.3        # throttle above this drives forward (the navigation planners' floor is 0.35)
+QUANTILES = (0.1, 0.5, 0.9)
+
+
+def _stats(u: np.ndarray) -> dict:
+    return {"mean": float(u.mean()), **{f"q{int(q * 100)}": float(np.quantile(u, q)) for q in QUANTILES}}
+
+
+def group_use(model, variables, features: np.ndarray) -> dict:
+    """Mean ``|d command / d feature| * std(feature)``, summed within each group:
+    ``{group: [throttle, steering]}`` (command units per standard deviation)."""
+    import jax
+    import jax.numpy as jnp
+
+    jac = jax.jit(jax.vmap(jax.jacobian(lambda f: model.apply(variables, f))))
+    g = np.concatenate([np.asarray(jac(jnp.asarray(features[i:i + 2048]))) for i in range(0, len(features), 2048)])
+    use = np.abs(g).mean(axis=0) * features.std(axis=0)[None, :]      # [2, F]
+    n_look = features.shape[1] - 7
+    out = {}
+    for name, span in GROUPS.items():
+        sl = slice(0, n_look) if span is None else slice(n_look + span[0], n_look + span[1])
+        out[name] = [float(x) for x in use[:, sl].sum(axis=1)]
+    return out
+
+
+def diagnose(data: str, recording: str, checkpoint: str | None) -> dict:
+    import jax.numpy as jnp
+
+    from taljax import checkpoint as ckpt
+    from taljax.dataset import Dataset
+    from taljax.dataset.trials import trial_events
+    from taljax.train import batches as B
+
+    c = ckpt.load(checkpoint or ckpt.default_path("bc"), model="bc")
+    model, variables = c.model, c.variables
+    ds = Dataset.load(data)
+    events = trial_events(ds)
+    if not any(e is not None and e.label_t.size for e in events):
+        raise ValueError(f"{data}: no trial bag in it carries teacher labels (navigate --teacher tal --bags)")
+    view = ds.view("all")
+    ex = B.bc_examples(model, view, "trials", events=events)           # the teacher's labels as targets
+    mine = np.asarray(model.apply(variables, jnp.asarray(ex["features"])))
+    teach = ex["control"]
+    ticks, _, _ = B.bc_demonstrations(model, view, "trials", events)
+    sent = np.asarray(ds.arrays["tick_control"])[ticks]
+    rec = Dataset.load(recording)
+    demo_thr = np.asarray(rec.arrays["tick_control"])[:, 0]
+    outcomes = [e.outcome for e in events if e is not None]
+    return {
+        "checkpoint": os.path.abspath(checkpoint or ckpt.default_path("bc")), "data": os.path.abspath(data),
+        "trials": len(outcomes), "outcomes": {o: outcomes.count(o) for o in sorted(set(outcomes))},
+        "ticks": int(len(teach)),
+        "sent_equals_policy_mae": float(np.abs(sent - mine).mean()),
+        "policy": {"throttle": _stats(mine[:, 0]), "steering": _stats(mine[:, 1])},
+        "teacher": {"throttle": _stats(teach[:, 0]), "steering": _stats(teach[:, 1])},
+        "mae_to_teacher": {"throttle": float(np.abs(mine[:, 0] - teach[:, 0]).mean()),
+                           "steering": float(np.abs(mine[:, 1] - teach[:, 1]).mean())},
+        "teacher_forward_policy_not": float(np.mean((teach[:, 0] > FORWARD) & (mine[:, 0] <= FORWARD))),
+        "demonstrations": {"data": os.path.abspath(recording), "throttle": _stats(demo_thr),
+                           "reverse_share": float(np.mean(demo_thr < 0)),
+                           "forward_share": float(np.mean(demo_thr > FORWARD))},
+        "input_use": group_use(model, variables, ex["features"]),
+        "_hist": {"policy": mine[:, 0].tolist(), "teacher": teach[:, 0].tolist(), "demos": demo_thr.tolist()},
+    }
+
+
+def plot(results: list[dict], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from taljax._fs import atomic_file
+
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.2), squeeze=False)
+    bins = np.linspace(-1, 1, 41)
+    for ax, r in zip(axes[0], results):
+        h = r["_hist"]
+        ax.hist(h["demos"], bins, density=True, alpha=0.4, color="0.5", label="demonstrations (recorded)")
+        ax.hist(h["teacher"], bins, density=True, histtype="step", lw=1.5, color="tab:green",
+                label="TAL-MPPI, same states")
+        ax.hist(h["policy"], bins, density=True, histtype="step", lw=1.5, color="tab:red", label="policy")
+        ax.set_xlabel("throttle")
+        ax.set_title(os.path.basename(r["checkpoint"]), fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_file(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+
+
+def markdown(results: list[dict], command: str) -> str:
+    lines = [f"Made by `{command}`.", "",
+             "| policy | trials (outcomes) | throttle policy / teacher (mean; q10-q90) | steering MAE to teacher | "
+             "teacher forward, policy not | demos' throttle mean (reverse share) | input use, throttle: "
+             + ", ".join(GROUPS) + " |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        p, t = r["policy"]["throttle"], r["teacher"]["throttle"]
+        use = ", ".join(f"{v[0]:.3f}" for v in r["input_use"].values())
+        lines.append(f"| {os.path.basename(r['checkpoint'])} | {r['trials']} ({r['outcomes']}) | "
+                     f"{p['mean']:.2f} ({p['q10']:.2f}-{p['q90']:.2f}) / "
+                     f"{t['mean']:.2f} ({t['q10']:.2f}-{t['q90']:.2f}) "
+                     f"| {r['mae_to_teacher']['steering']:.2f} | {r['teacher_forward_policy_not']:.0%} | "
+                     f"{r['demonstrations']['throttle']['mean']:.2f} ({r['demonstrations']['reverse_share']:.0%}) | "
+                     f"{use} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", nargs="+", required=True, help="data set(s) of the policy's trials with labels, one "
+                                                             "per --checkpoint")
+    ap.add_argument("--recording", required=True, help="the data set the policies learned from")
+    ap.add_argument("--checkpoint", nargs="*", default=None, help="policies (default: the shipped bc)")
+    ap.add_argument("--out", default="runs/bc_diagnosis")
+    args = ap.parse_args(argv)
+    cks = args.checkpoint or [None]
+    if len(cks) != len(args.data):
+        print(f"bc_diagnosis: error: {len(args.data)} --data for {len(cks)} checkpoint(s): give one each",
+              file=sys.stderr)
+        return 2
+    from taljax.dataset import DatasetError
+    from taljax.train import TrainError
+
+    try:
+        results = [diagnose(d, args.recording, ck) for d, ck in zip(args.data, cks)]
+    except (DatasetError, TrainError, ValueError) as e:
+        print(f"bc_diagnosis: error: {e}", file=sys.stderr)
+        return 2
+    from taljax._fs import atomic_file
+
+    os.makedirs(args.out, exist_ok=True)
+    command = "python " + " ".join(sys.argv)
+    plot(results, os.path.join(args.out, "diagnosis.png"))
+    for r in results:
+        r.pop("_hist")
+    with atomic_file(os.path.join(args.out, "diagnosis.json"), "w") as f:
+        json.dump({"command": command, "results": results}, f, indent=1)
+    md = markdown(results, command)
+    with atomic_file(os.path.join(args.out, "diagnosis.md"), "w") as f:
+        f.write(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
