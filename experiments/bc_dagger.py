@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 
@@ -128,11 +129,11 @@ def _figures(r: dict) -> dict:
                               "planning_hz_median", "wall_s")}
 
 
-def _drive(planner, checkpoint, course, n, seed, folder, args, **kw) -> dict:
+def _drive(planner, checkpoint, course, n, seed, folder, args, tag: str = "", **kw) -> dict:
     from taljax import navigate
 
     cfg = navigate.TrialConfig(level=course)
-    tag = f"{course}_{seed}_{n}"
+    tag = f"{tag}{course}_{seed}_{n}"
     return navigate.run_trials(planner, n, seed, cfg, checkpoint=checkpoint, jobs=args.jobs,
                                journal=os.path.join(folder, f".{tag}.trials.jsonl"),
                                show_progress=not args.no_progress, **kw)
@@ -234,7 +235,7 @@ def loop(args) -> dict:
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, "bc_dagger.json")
     res = _load(path, settings)
-    res["command"] = "python " + " ".join(sys.argv)
+    res["command"] = "python " + shlex.join(sys.argv)
     _save(path, res)                                             # the rule, written before any round
     for k in range(len(res["rounds"]), args.rounds):
         current = None
@@ -269,20 +270,30 @@ def table(args) -> dict:
     rows[settings["teacher"]] = (settings["teacher"], None)
     folder = os.path.join(out, "table")
     os.makedirs(folder, exist_ok=True)
-    got = {name: {c: _figures(_drive(p, ck, c, n, s, folder, args)) for c, (s, n) in TABLE.items()}
-           for name, (p, ck) in rows.items()}
-    result = {"command": "python " + " ".join(sys.argv), "rule": RULE, "layouts": TABLE,
-              "rows": {n: {"planner": p, "checkpoint": ck, **got[n]} for n, (p, ck) in rows.items()}}
+    from taljax import navigate
+
+    runs = {name: {c: _drive(p, ck, c, n, s, folder, args, tag=f"row{i}_") for c, (s, n) in TABLE.items()}
+            for i, (name, (p, ck)) in enumerate(rows.items())}
+    got = {name: {c: _figures(r) for c, r in per.items()} for name, per in runs.items()}
+    teacher = runs[settings["teacher"]]
+    result = {"command": "python " + shlex.join(sys.argv), "rule": RULE, "layouts": TABLE,
+              "rows": {n: {"planner": p, "checkpoint": ck, **got[n],
+                           "against_teacher": {c: navigate.paired_comparison(runs[n][c], teacher[c]) for c in TABLE},
+                           "trials": {c: [{k: t[k] for k in ("seed", "outcome", "time_s")} for t in runs[n][c]["trials"]]
+                                      for c in TABLE}}
+                       for n, (p, ck) in rows.items()}}
     _save(os.path.join(out, "table.json"), result)
-    lines = ["| policy | tricky (10) | time (s) | mean roll / pitch | hard (40) | policy rate (Hz) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| policy | tricky (10) | time (s) | mean roll / pitch | hard (40) | hard: only it / only "
+             f"{settings['teacher']} (p) | policy rate (Hz) |", "|---|---|---|---|---|---|---|"]
     import math
 
     for n, r in got.items():
         t = r["tricky"]
+        c = result["rows"][n]["against_teacher"]["hard"]
+        pair = f"{c['only_a']} / {c['only_b']} ({c['p_value']:.2f})" if n != settings["teacher"] else ""
         time_s = f"{t['time_s_mean']:.1f}" if t["time_s_mean"] else "–"
         lines.append(f"| {n} | {t['successes']} | {time_s} | {math.degrees(t['roll_mean']):.1f}° / "
-                     f"{math.degrees(t['pitch_mean']):.1f}° | {r['hard']['successes']} | "
+                     f"{math.degrees(t['pitch_mean']):.1f}° | {r['hard']['successes']} | {pair} | "
                      f"{t['planning_hz_median']:.0f} |")
     from taljax._fs import atomic_file
 

@@ -1,12 +1,13 @@
 """Why a behaviour-cloning policy stalls: its commands against TAL-MPPI's on the same states.
 
-    python experiments/bc_diagnosis.py --data DATA --recording RECORDING
+    python experiments/bc_diagnosis.py --data DATA [DATA ...] --recording RECORDING [RECORDING ...]
         [--checkpoint CK ...] [--out runs/bc_diagnosis]
 
 ``DATA``: a data set built from trial bags of the policy driving with TAL-MPPI asked on
 every observation (``taljax navigate --planner bc [--checkpoint CK] --teacher tal --bags
 DIR``), so each tick holds the policy's command (sent) and the teacher's (a label).
-``RECORDING``: the data set the policy learned from (its commands' distribution).
+``RECORDING``: the data set the policy learned from (its demonstrations' commands), one
+per checkpoint.
 
 For each ``--checkpoint`` (default: the shipped ``bc``) whose trials ``DATA`` holds (bags
 named ``bc_SEED``; with several checkpoints, ``--data`` once per checkpoint):
@@ -15,10 +16,12 @@ named ``bc_SEED``; with several checkpoints, ``--data`` once per checkpoint):
   the policy's (recomputed from the bag's inputs, equal to those sent) against the
   teacher's, the mean absolute difference, and the share of ticks where the teacher
   drives forward (throttle > 0.3) while the policy does not;
-* the throttle distribution of the demonstrations (``RECORDING``'s commands);
-* which inputs the policy uses: the mean absolute change of each command per standard
-  deviation of each feature group (terrain ahead, attitude, last motion, goal), from the
-  gradient on the policy's states.
+* the throttle distribution of the demonstrations: the targets the policy learned from
+  ``RECORDING``'s train split (:func:`taljax.train.batches.bc_demonstrations`, as its
+  checkpoint's ``bc_demos`` says);
+* which inputs the policy uses: the mean absolute change of each command when one
+  feature group (terrain ahead, attitude, last motion, goal) is replaced by its mean over
+  the policy's states.
 
 Writes ``diagnosis.json``, ``diagnosis.md`` and ``diagnosis.png`` (throttle histograms).
 """
@@ -28,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 
 import numpy as np
@@ -42,19 +46,19 @@ def _stats(u: np.ndarray) -> dict:
 
 
 def group_use(model, variables, features: np.ndarray) -> dict:
-    """Mean ``|d command / d feature| * std(feature)``, summed within each group:
-    ``{group: [throttle, steering]}`` (command units per standard deviation)."""
-    import jax
+    """How much each feature group moves the commands: the mean ``|command - command with
+    that group replaced by its mean over these states|`` ``{group: [throttle, steering]}``
+    (an ablation: the bins head's command is piecewise constant, so gradients say nothing)."""
     import jax.numpy as jnp
 
-    jac = jax.jit(jax.vmap(jax.jacobian(lambda f: model.apply(variables, f))))
-    g = np.concatenate([np.asarray(jac(jnp.asarray(features[i:i + 2048]))) for i in range(0, len(features), 2048)])
-    use = np.abs(g).mean(axis=0) * features.std(axis=0)[None, :]      # [2, F]
+    base = np.asarray(model.apply(variables, jnp.asarray(features)))
     n_look = features.shape[1] - 7
     out = {}
     for name, span in GROUPS.items():
         sl = slice(0, n_look) if span is None else slice(n_look + span[0], n_look + span[1])
-        out[name] = [float(x) for x in use[:, sl].sum(axis=1)]
+        f = features.copy()
+        f[:, sl] = features[:, sl].mean(axis=0)
+        out[name] = [float(x) for x in np.abs(np.asarray(model.apply(variables, jnp.asarray(f))) - base).mean(axis=0)]
     return out
 
 
@@ -79,7 +83,8 @@ def diagnose(data: str, recording: str, checkpoint: str | None) -> dict:
     ticks, _, _ = B.bc_demonstrations(model, view, "trials", events)
     sent = np.asarray(ds.arrays["tick_control"])[ticks]
     rec = Dataset.load(recording)
-    demo_thr = np.asarray(rec.arrays["tick_control"])[:, 0]
+    demos = c.meta.get("train_config", {}).get("bc_demos", "hindsight")
+    demo_thr = B.bc_demonstrations(model, rec.train, demos)[2][:, 0]       # the targets it learned
     outcomes = [e.outcome for e in events if e is not None]
     return {
         "checkpoint": os.path.abspath(checkpoint or ckpt.default_path("bc")), "data": os.path.abspath(data),
@@ -91,7 +96,7 @@ def diagnose(data: str, recording: str, checkpoint: str | None) -> dict:
         "mae_to_teacher": {"throttle": float(np.abs(mine[:, 0] - teach[:, 0]).mean()),
                            "steering": float(np.abs(mine[:, 1] - teach[:, 1]).mean())},
         "teacher_forward_policy_not": float(np.mean((teach[:, 0] > FORWARD) & (mine[:, 0] <= FORWARD))),
-        "demonstrations": {"data": os.path.abspath(recording), "throttle": _stats(demo_thr),
+        "demonstrations": {"data": os.path.abspath(recording), "kind": demos, "throttle": _stats(demo_thr),
                            "reverse_share": float(np.mean(demo_thr < 0)),
                            "forward_share": float(np.mean(demo_thr > FORWARD))},
         "input_use": group_use(model, variables, ex["features"]),
@@ -111,12 +116,12 @@ def plot(results: list[dict], path: str) -> None:
     bins = np.linspace(-1, 1, 41)
     for ax, r in zip(axes[0], results):
         h = r["_hist"]
-        ax.hist(h["demos"], bins, density=True, alpha=0.4, color="0.5", label="demonstrations (recorded)")
+        ax.hist(h["demos"], bins, density=True, alpha=0.4, color="0.5", label="demonstrations (its targets)")
         ax.hist(h["teacher"], bins, density=True, histtype="step", lw=1.5, color="tab:green",
                 label="TAL-MPPI, same states")
         ax.hist(h["policy"], bins, density=True, histtype="step", lw=1.5, color="tab:red", label="policy")
         ax.set_xlabel("throttle")
-        ax.set_title(os.path.basename(r["checkpoint"]), fontsize=9)
+        ax.set_title(os.path.relpath(r["checkpoint"]), fontsize=8)
         ax.legend(fontsize=7)
     fig.tight_layout()
     with atomic_file(path, "wb") as f:
@@ -132,7 +137,7 @@ def markdown(results: list[dict], command: str) -> str:
     for r in results:
         p, t = r["policy"]["throttle"], r["teacher"]["throttle"]
         use = ", ".join(f"{v[0]:.3f}" for v in r["input_use"].values())
-        lines.append(f"| {os.path.basename(r['checkpoint'])} | {r['trials']} ({r['outcomes']}) | "
+        lines.append(f"| {os.path.relpath(r['checkpoint'])} | {r['trials']} ({r['outcomes']}) | "
                      f"{p['mean']:.2f} ({p['q10']:.2f}-{p['q90']:.2f}) / "
                      f"{t['mean']:.2f} ({t['q10']:.2f}-{t['q90']:.2f}) "
                      f"| {r['mae_to_teacher']['steering']:.2f} | {r['teacher_forward_policy_not']:.0%} | "
@@ -145,27 +150,28 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", nargs="+", required=True, help="data set(s) of the policy's trials with labels, one "
                                                              "per --checkpoint")
-    ap.add_argument("--recording", required=True, help="the data set the policies learned from")
+    ap.add_argument("--recording", nargs="+", required=True, help="the data set each policy learned from, one per "
+                                                                  "--checkpoint")
     ap.add_argument("--checkpoint", nargs="*", default=None, help="policies (default: the shipped bc)")
     ap.add_argument("--out", default="runs/bc_diagnosis")
     args = ap.parse_args(argv)
     cks = args.checkpoint or [None]
-    if len(cks) != len(args.data):
-        print(f"bc_diagnosis: error: {len(args.data)} --data for {len(cks)} checkpoint(s): give one each",
-              file=sys.stderr)
+    if not len(cks) == len(args.data) == len(args.recording):
+        print(f"bc_diagnosis: error: {len(args.data)} --data and {len(args.recording)} --recording for {len(cks)} "
+              f"checkpoint(s): give one each", file=sys.stderr)
         return 2
     from taljax.dataset import DatasetError
     from taljax.train import TrainError
 
     try:
-        results = [diagnose(d, args.recording, ck) for d, ck in zip(args.data, cks)]
+        results = [diagnose(d, r, ck) for d, r, ck in zip(args.data, args.recording, cks)]
     except (DatasetError, TrainError, ValueError) as e:
         print(f"bc_diagnosis: error: {e}", file=sys.stderr)
         return 2
     from taljax._fs import atomic_file
 
     os.makedirs(args.out, exist_ok=True)
-    command = "python " + " ".join(sys.argv)
+    command = "python " + shlex.join(sys.argv)
     plot(results, os.path.join(args.out, "diagnosis.png"))
     for r in results:
         r.pop("_hist")

@@ -8,7 +8,8 @@ A trial's bag has the topics and message types ``taljax simulate`` writes
 elevation map the planner was given, every command it sent, the ground-truth terrain once,
 and the trial's events (``start`` with the pose, ``goal`` with its x, y, then one event
 named by the outcome: ``success``, ``stuck``, ``rollover``, ``timeout``, ``non_finite`` or
-``stopped``, with the reason and the pose at that time), so ``taljax dataset build`` reads
+``stopped``, with the reason and the pose at that time; with a teacher, a ``label`` beside
+each command: :class:`taljax.planners.Relabel`), so ``taljax dataset build`` reads
 driving logs exactly as it reads a recording's. Its metadata (``taljax`` record) holds
 ``format`` (:data:`FORMAT`), ``trial`` (planner, seed, the data set's terrain ``kind``:
 ``LEVEL_trials``, the trial's settings and MPPI overrides), ``terrain_params`` and ``topics``.

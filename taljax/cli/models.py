@@ -185,11 +185,14 @@ def _baseline_info(ck, as_json: bool) -> int:
     if as_json:
         print(json.dumps(info, indent=1))
         return 0
-    print(f"{ck.kind} model ({ck.config.map_cells} x {ck.config.map_cells} maps), {n:,d} trained parameters")
+    head = f", {ck.config.head} head, demonstrations {ck.meta.get('train_config', {}).get('bc_demos', 'hindsight')}" \
+        if ck.kind == "bc" else ""
+    print(f"{ck.kind} model ({ck.config.map_cells} x {ck.config.map_cells} maps{head}), {n:,d} trained parameters")
     if ck.meta.get("gains"):
         print("  gains:     " + ", ".join(f"{k} {v:.4f}" for k, v in ck.meta["gains"].items()))
     if ck.meta.get("test"):
-        print("  test one-step MAE " + ", ".join(f"{d} {v:.4f}" for d, v in ck.meta["test"]["mae"].items()))
+        what = "command MAE" if ck.kind == "bc" else "one-step MAE"
+        print(f"  test {what} " + ", ".join(f"{d} {v:.4f}" for d, v in ck.meta["test"]["mae"].items()))
     return 0
 
 
@@ -252,8 +255,9 @@ def _train(args) -> int:
         except (train.TrainError, ValueError) as e:
             return c.fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
         print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps)")
+        what = "command MAE" if args.train_command == "bc" else "one-step MAE"
         for d, v in r["test"]["mae"].items():
-            print(f"test one-step MAE {d:<6} {v:.5f}")
+            print(f"test {what} {d:<8} {v:.5f}")
         return 0
 
     stage = args.train_command
