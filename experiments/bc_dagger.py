@@ -46,24 +46,14 @@ import shlex
 import sys
 import time
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _loop import LoopError, load, run, save as _save, seeds  # noqa: E402
+
 RULE = ("chosen = the policy of the round with the most validation successes, summed over the courses (ties: the "
         "lower mean time to the goal over the successes; then the earlier round); Table 1 and the hard set run "
         "once, after the loop, on the chosen policy")
 SETTINGS = ("demos", "teacher", "courses", "train_seeds", "trials", "val_seeds", "beta", "head", "epochs", "seed")
 TABLE = {"tricky": (1000, 10), "hard": (1000, 40)}        # the paper's Table 1 layouts; the hard set
-
-
-class LoopError(ValueError):
-    """Bad loop input, with the reason (one line)."""
-
-
-def _seeds(text: str, flag: str) -> range:
-    from taljax import tune
-
-    try:
-        return tune.parse_seeds(text)
-    except tune.TuneError as e:
-        raise LoopError(f"{flag}: {e}") from None
 
 
 def check(args) -> dict:
@@ -81,7 +71,7 @@ def check(args) -> dict:
     bad = [c for c in courses if c not in TABLE]
     if bad or not courses:
         raise LoopError(f"--courses {args.courses}: choose from {', '.join(TABLE)}")
-    train, val = _seeds(args.train_seeds, "--train-seeds"), _seeds(args.val_seeds, "--val-seeds")
+    train, val = seeds(args.train_seeds, "--train-seeds"), seeds(args.val_seeds, "--val-seeds")
     declared = [range(a, b + 1) for a, b in tune.TEST_SEEDS]
     for name, r in (("--train-seeds", train), ("--val-seeds", val)):
         for t in declared:
@@ -105,23 +95,8 @@ def check(args) -> dict:
             "seed": args.seed}
 
 
-def _save(path: str, res: dict) -> None:
-    from taljax._fs import atomic_file
-
-    with atomic_file(path, "w") as f:
-        json.dump(res, f, indent=1)
-
-
 def _load(path: str, settings: dict) -> dict:
-    if not os.path.exists(path):
-        return {"format": "taljax-bc-dagger/1", "rule": RULE, "settings": settings, "rounds": []}
-    with open(path) as f:
-        res = json.load(f)
-    diff = [k for k in SETTINGS if res.get("settings", {}).get(k) != settings[k]]
-    if diff:
-        raise LoopError(f"{path} is a loop of other settings ({', '.join(diff)} differ): give another --out or the "
-                        f"same settings")
-    return res
+    return load(path, settings, SETTINGS, {"format": "taljax-bc-dagger/1", "rule": RULE, "rounds": []})
 
 
 def _figures(r: dict) -> dict:
@@ -327,21 +302,7 @@ def _parser():
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    from taljax.checkpoint import CheckpointError
-    from taljax.dataset import DatasetError
-    from taljax.navigate import NavigationError
-    from taljax.train import TrainError
-
-    try:
-        table(args) if args.table else loop(args)
-    except (LoopError, NavigationError, DatasetError, TrainError, CheckpointError) as e:
-        print(f"bc_dagger: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"bc_dagger: interrupted: finished work kept in {args.out}; the same command goes on from there",
-              file=sys.stderr)
-        return 130
-    return 0
+    return run("bc_dagger", lambda: table(args) if args.table else loop(args), args.out)
 
 
 if __name__ == "__main__":

@@ -47,25 +47,15 @@ import os
 import sys
 import time
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _loop import LoopError, load, run, save as _save, seeds  # noqa: E402
+
 PLANNERS = ("tal",)          # TAL-MPPI: the planners whose model this loop trains
 RULE = ("current = the best checkpoint so far by validation successes on the --val-seeds layouts (ties: the "
         "lower mean time to the goal over the successes), starting with --checkpoint; each round drives and "
         "fine-tunes from the current one; the test (fresh layouts, declared before) is run separately")
 SETTINGS = ("bags", "checkpoint", "planner", "course", "train_seeds", "trials", "val_seeds", "epochs", "max_steps",
             "lr", "seed", "time_limit", "test_seeds")
-
-
-class LoopError(ValueError):
-    """Bad loop input, with the reason (one line)."""
-
-
-def _seeds(text: str, flag: str) -> range:
-    from taljax import tune
-
-    try:
-        return tune.parse_seeds(text)
-    except tune.TuneError as e:
-        raise LoopError(f"{flag}: {e}") from None
 
 
 def _overlap(a: range, b: range) -> tuple[int, int] | None:
@@ -84,8 +74,8 @@ def check(args) -> dict:
                         f"{', '.join(PLANNERS)}")
     if args.trials < 1 or args.epochs < 1 or (args.max_steps is not None and args.max_steps < 1) or not args.lr > 0:
         raise LoopError("--trials, --epochs and --max-steps must be at least 1 and --lr positive")
-    train, val = _seeds(args.train_seeds, "--train-seeds"), _seeds(args.val_seeds, "--val-seeds")
-    tests = [tuple(_seeds(t, "--test-seeds")[i] for i in (0, -1)) for t in args.test_seeds.split(",")] \
+    train, val = seeds(args.train_seeds, "--train-seeds"), seeds(args.val_seeds, "--val-seeds")
+    tests = [tuple(seeds(t, "--test-seeds")[i] for i in (0, -1)) for t in args.test_seeds.split(",")] \
         if args.test_seeds else list(tune.TEST_SEEDS)
     for name, r in (("--train-seeds", train), ("--val-seeds", val)):
         for a, b in tests:
@@ -119,22 +109,8 @@ def check(args) -> dict:
 
 def _load(path: str, settings: dict) -> dict:
     """The loop's record in ``path`` (a new one if none), refused if made with other settings."""
-    if not os.path.exists(path):
-        return {"format": "taljax-on-policy/1", "rule": RULE, "settings": settings, "baseline": None, "rounds": []}
-    with open(path) as f:
-        res = json.load(f)
-    diff = [k for k in SETTINGS if res.get("settings", {}).get(k) != settings[k]]
-    if diff:
-        raise LoopError(f"{path} is a loop of other settings ({', '.join(diff)} differ): give another --out or the "
-                        f"same settings")
-    return res
-
-
-def _save(path: str, res: dict) -> None:
-    from taljax._fs import atomic_file
-
-    with atomic_file(path, "w") as f:
-        json.dump(res, f, indent=1)
+    return load(path, settings, SETTINGS, {"format": "taljax-on-policy/1", "rule": RULE, "baseline": None,
+                                           "rounds": []})
 
 
 def _trial_figures(r: dict) -> dict:
@@ -353,25 +329,10 @@ def _parser():
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    from taljax.checkpoint import CheckpointError
-    from taljax.dataset import DatasetError
-    from taljax.executor import ExecutorError
-    from taljax.navigate import NavigationError
-    from taljax.train import TrainError
-
     if args.test and not args.against:
         print("on_policy: error: --test needs --against TUNING_JSON", file=sys.stderr)
         return 2
-    try:
-        test(args) if args.test else loop(args)
-    except (LoopError, NavigationError, DatasetError, TrainError, CheckpointError, ExecutorError) as e:
-        print(f"on_policy: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"on_policy: interrupted: finished work kept in {args.out}; the same command goes on from there",
-              file=sys.stderr)
-        return 130
-    return 0
+    return run("on_policy", lambda: test(args) if args.test else loop(args), args.out)
 
 
 if __name__ == "__main__":

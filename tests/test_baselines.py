@@ -21,6 +21,8 @@ from taljax import geometry, models, patches, train
 from taljax.dataset import Dataset
 from taljax.models import wmvct
 
+from _experiments import load
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # float64 synthetic data fitted in float64: only round-off separates fit and truth.
 FIT_TOL = 1e-9
@@ -250,12 +252,7 @@ def test_baseline_training_rejects_an_unknown_kind(small_data, tmp_path):
 
 
 def _accuracy_main():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("prediction_accuracy", ROOT / "experiments" / "prediction_accuracy.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.main
+    return load("prediction_accuracy").main
 
 
 def test_accuracy_experiment_end_to_end(baselines, small_data, tmp_path):

@@ -25,6 +25,8 @@ from taljax.train import config as tc
 from taljax.train import losses
 from taljax.trial_outputs import TrialOutputs
 
+from _experiments import load
+
 # float32 products of bin values and weights that sum to one.
 BIN_TOL = 1e-6
 # The two demonstrated steering modes of the bimodal set, and how close a committed command
@@ -247,17 +249,6 @@ def test_relabel_drives_the_actor_or_the_teacher_and_labels_every_tick():
         planners.Relabel(planners.OpenLoop(), planners.RuleBased(), 1.5)
 
 
-def _dagger():
-    import importlib.util
-    import pathlib
-
-    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "bc_dagger.py"
-    spec = importlib.util.spec_from_file_location("bc_dagger", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.parametrize("extra, msg", [
     (["--rounds", "0"], "--rounds must be at least 1"),
     (["--teacher", "bc"], "choose a shipped MPPI planner"),
@@ -272,13 +263,33 @@ def test_dagger_loop_refuses_bad_settings_in_one_line_before_any_work(tmp_path, 
     demos = tmp_path / "demos"
     demos.mkdir()
     out = tmp_path / "out"
-    rc = _dagger().main(["--demos", str(demos), "--out", str(out), *extra])
+    rc = load("bc_dagger").main(["--demos", str(demos), "--out", str(out), *extra])
     err = capsys.readouterr().err
     assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
 
 
 def test_dagger_loop_refuses_a_missing_demonstrations_folder(tmp_path, capsys):
-    rc = _dagger().main(["--demos", str(tmp_path / "nope"), "--out", str(tmp_path / "out")])
+    rc = load("bc_dagger").main(["--demos", str(tmp_path / "nope"), "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
     assert rc == 2 and "not a folder of trial bags" in err and not (tmp_path / "out").exists()
+
+
+def test_trial_events_refuse_a_source_bag_gone_or_changed(labelled, tmp_path):
+    """The events come from the source bags: one changed since the build (a byte more) or
+    gone is refused in one line, naming the bag."""
+    import shutil
+
+    d, _ = labelled
+    shutil.copytree(d / "bags", tmp_path / "bags")
+    D.build([str(tmp_path / "bags")], str(tmp_path / "data"), cfg=D.DatasetConfig(block_s=2.0), show_progress=False)
+    ds = D.Dataset.load(str(tmp_path / "data"))
+    first = ds.manifest["sources"][0]["path"]
+    with open(first, "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(D.DatasetError, match="not the bag .* was built from") as e:
+        trial_events(ds)
+    assert first in str(e.value) and "\n" not in str(e.value)
+    os.remove(first)
+    with pytest.raises(D.DatasetError, match="is gone"):
+        trial_events(ds)

@@ -13,6 +13,8 @@ import pytest
 from taljax import mppi, navigate, planners
 from taljax import terrain as T
 
+from _experiments import load
+
 # Small MPPI problems: the behaviour under test does not need 400 x 20.
 SMALL = mppi.MPPIConfig(samples=64, horizon=10)
 FLAT = T.planar(size=(6.0, 3.0))
@@ -206,14 +208,7 @@ def test_holm_adjust_matches_the_step_down_procedure():
 
 
 def _experiment():
-    import importlib.util
-    import pathlib
-
-    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "navigation.py"
-    spec = importlib.util.spec_from_file_location("navigation_experiment", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("navigation")
 
 
 def _summary(name, successes):

@@ -6,24 +6,18 @@ are refused in one line before any."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
-import pathlib
 
 import pytest
 
 from taljax import navigate, train
 from taljax.trial_outputs import file_name
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-
+from _experiments import load
 
 def _loop():
-    spec = importlib.util.spec_from_file_location("on_policy_experiment", ROOT / "experiments" / "on_policy.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("on_policy")
 
 
 def _argv(small_data, out, *more):
@@ -132,9 +126,7 @@ def test_stalls_finds_the_stall_window_of_a_stuck_trial(tmp_path):
                             outputs=TrialOutputs(bags=str(tmp_path / "bags")))
     assert r["trials"][0]["outcome"] == "stuck"
     D.build([str(tmp_path / "bags")], str(tmp_path / "data"), show_progress=False)
-    spec = importlib.util.spec_from_file_location("stalls_experiment", ROOT / "experiments" / "stalls.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load("stalls")
     out = tmp_path / "out"
     assert mod.main(["--data", str(tmp_path / "data"), "--out", str(out)]) == 0
     res = json.loads((out / "stalls.json").read_text())
@@ -148,9 +140,7 @@ def test_stalls_finds_the_stall_window_of_a_stuck_trial(tmp_path):
 
 
 def test_stalls_refuses_a_zero_horizon_and_a_missing_data_set(tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("stalls_experiment", ROOT / "experiments" / "stalls.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load("stalls")
     for argv, message in ((["--data", str(tmp_path), "--horizon", "0"], "--horizon and --stride must be >= 1"),
                           (["--data", str(tmp_path / "none")], "not a taljax data set")):
         assert mod.main(argv + ["--out", str(tmp_path / "out")]) == 2

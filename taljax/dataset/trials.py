@@ -13,12 +13,11 @@ checked against the digest the data set recorded for it.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 
 import numpy as np
 
-from taljax.bag import BagError, Topics, read_events
+from taljax.bag import BagError, Topics, open_source, read_events
 from taljax.dataset.config import TIME_EPS, DatasetError
 
 NOT_OUTCOMES = ("start", "goal", "label")     # a trial bag's events that are not how it ended
@@ -45,14 +44,6 @@ class TrialEvents:
         return self.label_u[np.maximum(j, 0)], has
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def trial_events(ds) -> list[TrialEvents | None]:
     """Per source of data set ``ds`` (a :class:`taljax.dataset.Dataset`), in manifest order:
     its :class:`TrialEvents`, or None for a bag with no ``goal`` event (a recording, a
@@ -64,10 +55,10 @@ def trial_events(ds) -> list[TrialEvents | None]:
         path = s["path"]
         if not os.path.exists(path):
             raise DatasetError(f"{path}: a source bag of {ds.path} is gone (its trial events are read from it)")
-        if os.path.isfile(path) and _sha256(path) != s["sha256"]:
-            raise DatasetError(f"{path}: not the bag {ds.path} was built from (its SHA-256 differs); rebuild the "
-                               f"data set")
         try:
+            if open_source(path).sha256() != s["sha256"]:
+                raise DatasetError(f"{path}: not the bag {ds.path} was built from (its SHA-256 differs); rebuild "
+                                   f"the data set")
             events = read_events(path, topics)
         except BagError as e:
             raise DatasetError(str(e)) from None
