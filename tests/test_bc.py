@@ -293,3 +293,34 @@ def test_trial_events_refuse_a_source_bag_gone_or_changed(labelled, tmp_path):
     os.remove(first)
     with pytest.raises(D.DatasetError, match="is gone"):
         trial_events(ds)
+
+
+def test_diagnosis_compares_the_policy_with_the_teacher_on_the_same_states(labelled, tmp_path):
+    """``experiments/bc_diagnosis.py`` on the labelled trials: the teacher's statistics are
+    the labels' (read independently from the events), the policy's are its commands on the
+    same features, and it writes its JSON, table and plot."""
+    import dataclasses
+
+    d, _ = labelled
+    run = tmp_path / "bc"
+    cfg = dataclasses.replace(tc.BaselineConfig(bc_head="bins", bc_demos="trials", batch_size=32), max_steps=3)
+    train.train_baseline("bc", str(d / "data"), str(run), cfg, show_progress=False)
+    out = tmp_path / "diag"
+    mod = load("bc_diagnosis")
+    ck = str(run / "checkpoint.msgpack")
+    assert mod.main(["--data", str(d / "data"), "--recording", str(d / "data"), "--checkpoint", ck,
+                     "--out", str(out)]) == 0
+    res = json.loads((out / "diagnosis.json").read_text())["results"][0]
+    ds = D.Dataset.load(str(d / "data"))
+    ev = trial_events(ds)
+    ticks = np.asarray(ds.arrays["trans_tick"])[ds.view("all").transitions]
+    labels = np.concatenate([e.labels_at(np.asarray(ds.arrays["tick_time"])[ticks][np.asarray(ds.arrays["tick_bag"])
+                                                                                   [ticks] == i], 0.5)[0]
+                             for i, e in enumerate(ev)])
+    assert res["ticks"] == len(labels)
+    assert res["teacher"]["throttle"]["mean"] == pytest.approx(labels[:, 0].mean(), abs=BIN_TOL)
+    assert 0.0 <= res["teacher_forward_policy_not"] <= 1.0 and set(res["input_use"]) == set(mod.GROUPS)
+    assert res["demonstrations"]["kind"] == "trials" and res["outcomes"] == {"timeout": 2}
+    assert (out / "diagnosis.png").stat().st_size > 0 and "| " in (out / "diagnosis.md").read_text()
+    assert mod.main(["--data", str(d / "data"), "--recording", str(d / "data"), "--checkpoint", ck, ck,
+                     "--out", str(out)]) == 2
