@@ -3,8 +3,8 @@ planner's own trials, then (DAgger) on the states the policy itself visits.
 
     python experiments/bc_dagger.py --demos runs/demos/tricky runs/demos/hard
         [--rounds 3] [--trials 40] [--courses tricky,hard] [--train-seeds 6000:6999]
-        [--val-seeds 1:40] [--beta 0.5] [--head bins] [--epochs 30] [--out runs/bc_dagger]
-        [--jobs N] [--no-progress]
+        [--val-seeds 1:40] [--beta 0.5] [--head bins] [--epochs 30] [--batch 256] [--max-steps N]
+        [--time-limit 60] [--out runs/bc_dagger] [--jobs N] [--no-progress]
 
 ``--demos``: folders of trial bags of the teacher driving (``taljax navigate --planner tal
 --bags DIR`` on layouts of the training range), the policy's first data: the trials that
@@ -52,7 +52,8 @@ from _loop import LoopError, load, run, save as _save, seeds  # noqa: E402
 RULE = ("chosen = the policy of the round with the most validation successes, summed over the courses (ties: the "
         "lower mean time to the goal over the successes; then the earlier round); Table 1 and the hard set run "
         "once, after the loop, on the chosen policy")
-SETTINGS = ("demos", "teacher", "courses", "train_seeds", "trials", "val_seeds", "beta", "head", "epochs", "seed")
+SETTINGS = ("demos", "teacher", "courses", "train_seeds", "trials", "val_seeds", "beta", "head", "epochs", "max_steps",
+            "batch", "seed", "time_limit")
 TABLE = {"tricky": (1000, 10), "hard": (1000, 40)}        # the paper's Table 1 layouts; the hard set
 
 
@@ -65,8 +66,10 @@ def check(args) -> dict:
     if args.teacher not in planners.SHIPPED or not planners.REGISTRY[args.teacher].mppi:
         raise LoopError(f"--teacher {args.teacher!r}: choose a shipped MPPI planner "
                         f"({', '.join(n for n in planners.SHIPPED if planners.REGISTRY[n].mppi)})")
-    if args.trials < 1 or args.epochs < 1 or not 0.0 <= args.beta <= 1.0:
-        raise LoopError("--trials and --epochs must be at least 1 and --beta in [0, 1]")
+    if args.trials < 1 or args.epochs < 1 or args.batch < 1 or (args.max_steps is not None and args.max_steps < 1) \
+            or not 0.0 <= args.beta <= 1.0 or not args.time_limit > 0:
+        raise LoopError("--trials, --epochs, --batch and --max-steps must be at least 1, --beta in [0, 1] and "
+                        "--time-limit positive")
     courses = args.courses.split(",")
     bad = [c for c in courses if c not in TABLE]
     if bad or not courses:
@@ -92,7 +95,7 @@ def check(args) -> dict:
     return {"demos": [os.path.abspath(d) for d in args.demos], "teacher": args.teacher, "courses": courses,
             "train_seeds": [train.start, train.stop - 1], "trials": args.trials,
             "val_seeds": [val.start, val.stop - 1], "beta": args.beta, "head": args.head, "epochs": args.epochs,
-            "seed": args.seed}
+            "max_steps": args.max_steps, "batch": args.batch, "seed": args.seed, "time_limit": args.time_limit}
 
 
 def _load(path: str, settings: dict) -> dict:
@@ -107,7 +110,7 @@ def _figures(r: dict) -> dict:
 def _drive(planner, checkpoint, course, n, seed, folder, args, tag: str = "", **kw) -> dict:
     from taljax import navigate
 
-    cfg = navigate.TrialConfig(level=course)
+    cfg = navigate.TrialConfig(level=course, time_limit_s=args.time_limit)
     tag = f"{tag}{course}_{seed}_{n}"
     return navigate.run_trials(planner, n, seed, cfg, checkpoint=checkpoint, jobs=args.jobs,
                                journal=os.path.join(folder, f".{tag}.trials.jsonl"),
@@ -139,8 +142,8 @@ def _train(settings, sources: list[str], folder: str, args) -> dict:
     else:
         manifest = D.build(sources, data, jobs=args.jobs, show_progress=not args.no_progress)
     run = os.path.join(folder, "bc")
-    cfg = train.BaselineConfig(epochs=settings["epochs"], seed=settings["seed"], bc_head=settings["head"],
-                               bc_demos="trials")
+    cfg = train.BaselineConfig(epochs=settings["epochs"], max_steps=settings["max_steps"], seed=settings["seed"],
+                               batch_size=settings["batch"], bc_head=settings["head"], bc_demos="trials")
     if os.path.exists(os.path.join(run, "metrics.json")):
         with open(os.path.join(run, "metrics.json")) as f:
             m = json.load(f)
@@ -290,6 +293,9 @@ def _parser():
     ap.add_argument("--beta", type=float, default=0.5, help="round k sends the teacher's command with chance beta**k")
     ap.add_argument("--head", choices=("mean", "bins"), default="bins")
     ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--batch", type=int, default=256, help="examples per training batch (default 256)")
+    ap.add_argument("--max-steps", type=int, default=None, help="stop each round's training after this many steps")
+    ap.add_argument("--time-limit", type=float, default=60.0, help="seconds a trial (default 60)")
     ap.add_argument("--seed", type=int, default=0, help="training seed")
     ap.add_argument("--jobs", type=int, default=None)
     ap.add_argument("--out", default="runs/bc_dagger")

@@ -324,3 +324,52 @@ def test_diagnosis_compares_the_policy_with_the_teacher_on_the_same_states(label
     assert (out / "diagnosis.png").stat().st_size > 0 and "| " in (out / "diagnosis.md").read_text()
     assert mod.main(["--data", str(d / "data"), "--recording", str(d / "data"), "--checkpoint", ck, ck,
                      "--out", str(out)]) == 2
+
+
+def test_dagger_rounds_aggregate_labels_and_an_interrupted_loop_redoes_no_finished_work(labelled, tmp_path,
+                                                                                       monkeypatch, capsys):
+    """Two rounds from labelled demonstrations, round 1's training interrupted: the rule and
+    round 0 are in the JSON, round 1's drive (the policy with TAL-MPPI asked, beta 0.5) is
+    kept as bags with labels; the rerun trains and validates round 1 only, on the
+    demonstrations plus round 1's bags; other settings are refused."""
+    d, _ = labelled
+    mod = load("bc_dagger")
+    out = tmp_path / "loop"
+    argv = ["--demos", str(d / "bags"), "--courses", "tricky", "--train-seeds", "6000:6009", "--trials", "1",
+            "--val-seeds", "1:1", "--time-limit", "2", "--epochs", "1", "--max-steps", "2", "--batch", "8",
+            "--jobs", "1", "--rounds", "2", "--out", str(out), "--no-progress"]
+    real_train, real_run_trial, trained, trials_run = train.train_baseline, navigate.run_trial, [], []
+    monkeypatch.setattr(navigate, "run_trial", lambda *a, **k: trials_run.append(a[2]) or real_run_trial(*a, **k))
+
+    def interrupted(kind, data, run, *a, **k):
+        if "round_1" in run:
+            raise KeyboardInterrupt
+        trained.append(run)
+        return real_train(kind, data, run, *a, **k)
+
+    monkeypatch.setattr(train, "train_baseline", interrupted)
+    assert mod.main(argv) == 130
+    assert "finished work kept in" in capsys.readouterr().err
+    res = json.loads((out / "bc_dagger.json").read_text())
+    assert res["rule"] == mod.RULE and len(res["rounds"]) == 1 and res["chosen"] == 0
+    r0 = res["rounds"][0]
+    assert r0["train"]["sources"] == 2 and r0["train"]["steps"] == 2 and r0["validation"]["n_trials"] == 1
+    assert trials_run == [1, 6000]                  # round 0's validation, round 1's drive
+    bag = out / "round_1" / "bags" / "tricky" / "bc_6000.mcap"
+    assert bag.is_file()
+    from taljax.bag import read_events
+
+    assert sum(e["event"] == "label" for _, e in read_events(str(bag))) > 0
+
+    trials_run.clear()
+    monkeypatch.setattr(train, "train_baseline",
+                        lambda kind, data, run, *a, **k: trained.append(run) or real_train(kind, data, run, *a, **k))
+    assert mod.main(argv) == 0
+    again = json.loads((out / "bc_dagger.json").read_text())
+    assert again["rounds"][0] == r0 and trials_run == [1]       # round 1's validation only
+    r1 = again["rounds"][1]
+    assert r1["drive"]["beta"] == 0.5 and r1["drive"]["seeds"] == [6000, 6000]
+    assert r1["train"]["sources"] == r0["train"]["sources"] + 1
+    assert [os.path.basename(os.path.dirname(t)) for t in trained] == ["round_0", "round_1"]
+    assert mod.main([*argv, "--beta", "0.3"]) == 2
+    assert "beta differ" in capsys.readouterr().err
