@@ -92,10 +92,28 @@ def check(args) -> dict:
     for d in args.demos:
         if not os.path.isdir(d):
             raise LoopError(f"--demos {d}: not a folder of trial bags")
+    _check_demos(args.demos, [val] + declared)
     return {"demos": [os.path.abspath(d) for d in args.demos], "teacher": args.teacher, "courses": courses,
             "train_seeds": [train.start, train.stop - 1], "trials": args.trials,
             "val_seeds": [val.start, val.stop - 1], "beta": args.beta, "head": args.head, "epochs": args.epochs,
             "max_steps": args.max_steps, "batch": args.batch, "seed": args.seed, "time_limit": args.time_limit}
+
+
+def _check_demos(folders: list[str], kept_out: list[range]) -> None:
+    """Refuse demonstrations driven on a validation or declared test layout (a trial bag's
+    metadata names its seed): a policy that learned there makes those layouts say nothing."""
+    from taljax.bag import BagError, find_bags, read_metadata
+
+    try:
+        bags = find_bags(folders)
+    except BagError as e:
+        raise LoopError(f"--demos: {e}") from None
+    for b in bags:
+        seed = (read_metadata(b).get("trial") or {}).get("seed")
+        for r in kept_out:
+            if seed is not None and seed in r:
+                raise LoopError(f"--demos: {b} was driven on layout {seed}, within {r.start}:{r.stop - 1} (validation "
+                                f"or declared test layouts): demonstrate on training layouts only")
 
 
 def _load(path: str, settings: dict) -> dict:
@@ -244,6 +262,8 @@ def table(args) -> dict:
         name, sep, ck = v.partition("=")
         if not sep or not os.path.exists(ck):
             raise LoopError(f"--variant {v!r}: give NAME=CHECKPOINT of an existing checkpoint")
+        if name in rows or name == settings["teacher"]:
+            raise LoopError(f"--variant {v!r}: the table has a row {name!r} already")
         rows[name] = ("bc", os.path.abspath(ck))
     rows[settings["teacher"]] = (settings["teacher"], None)
     folder = os.path.join(out, "table")

@@ -36,7 +36,7 @@ import sys
 
 import numpy as np
 
-GROUPS = {"terrain ahead": None, "roll, pitch": (0, 2), "last motion": (2, 4), "goal": (4, 7)}  # after the terrain
+GROUPS = {"terrain ahead": None, "attitude": (0, 2), "last motion": (2, 4), "goal": (4, 7)}  # after the terrain
 FORWARD = 0.3        # throttle above this drives forward (the navigation planners' floor is 0.35)
 QUANTILES = (0.1, 0.5, 0.9)
 

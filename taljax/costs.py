@@ -11,6 +11,7 @@ bilinear (:func:`taljax.patches.map_height`) in the map frame.
 * :func:`default_running_cost`, :func:`default_terminal_cost`: the planner's default cost
   (the terms are listed in :mod:`taljax.mppi`'s docstring);
 * :func:`obstacle_rise`, :func:`belly_rise`, :func:`map_tilt`: what the terms probe;
+* :func:`predicted_stall`: the trajectory term on a rollout the model predicts to stall;
 * :func:`fill_unknown`: unknown (non-finite) cells take the nearest known cell's height.
 """
 
@@ -125,6 +126,16 @@ def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):
     if config.belly_weight:   # seven map look-ups a sample and step: none when the term is off
         cost = cost + config.belly_weight * (belly_rise(config, x, obs) > config.belly_clearance)
     return cost
+
+
+def predicted_stall(config: MPPIConfig, x_last, controls, obs: Observation):
+    """1.0 where one sample's rollout pushes forward (mean throttle of ``controls [H, 2]``
+    above 0) and yet its final state ``x_last [12]`` lies less than ``stall_progress`` m
+    (planar) from the start ``obs.state``: the model predicts a stall; else 0.0. A model
+    that cannot predict a stall (kinematic: progress follows the throttle) never pays it;
+    one that can makes the planner prefer the samples it predicts to move."""
+    progress = jnp.linalg.norm(x_last[:2] - obs.state[:2])
+    return jnp.where((jnp.mean(controls[:, 0]) > 0) & (progress < config.stall_progress), 1.0, 0.0)
 
 
 def default_terminal_cost(config: MPPIConfig, x, obs: Observation, d0):

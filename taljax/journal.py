@@ -20,7 +20,8 @@ def run_key(planner: str, cfg, terrain_path=None, checkpoint=None, mppi_kw=None,
     """What makes a trial of a given seed what it is (the planner, its model's bytes, the
     terrain file's bytes, the trial settings ``cfg``, a :class:`taljax.navigate.TrialConfig`,
     the planner's ``workers``, which round differently, and its ``teacher``: None or
-    ``(planner, beta)``): trials of equal keys are interchangeable."""
+    ``(planner, beta, checkpoint path or None)``, the checkpoint's bytes counted): trials of
+    equal keys are interchangeable."""
     def digest(path):
         if not path:
             return None
@@ -33,7 +34,7 @@ def run_key(planner: str, cfg, terrain_path=None, checkpoint=None, mppi_kw=None,
     if workers != 1:    # absent for one: the keys of runs journalled before workers existed hold
         what["workers"] = workers
     if teacher:         # likewise absent without one
-        what["teacher"] = list(teacher)
+        what["teacher"] = [teacher[0], teacher[1], digest(teacher[2])]
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -389,6 +389,11 @@ def _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, wo
         planners.check_teacher(teacher, beta)
     except ValueError as e:
         raise NavigationError(str(e)) from None
+    if teacher and cfg.mode == "realtime":
+        # The teacher's planning would count as the actor's compute (its delay, its rate) and
+        # its label would belong to a state the delay has left behind.
+        raise NavigationError("a teacher labels lockstep trials only: in realtime mode its planning time would "
+                              "delay the actor's commands")
     samples = (mppi_kw or {}).get("samples", planners.NAV_MPPI.samples)
     if planners.REGISTRY[planner].mppi:
         # Before any trial starts (or a worker or Ray task): a config too large to plan
@@ -453,10 +458,16 @@ def run_trials(planner: str, trials: int, seed: int = 0, cfg: TrialConfig = Tria
     from taljax import _cache, executor
 
     _check_inputs(planner, trials, seed, cfg, terrain_path, checkpoint, goal, workers, mppi_kw, teacher, beta)
+    if teacher and (outputs is None or not outputs.bags):
+        raise NavigationError("a teacher's labels are kept in the trial bags: give outputs with a bags folder")
     mppi_kw = _canonical(planner, mppi_kw)
     pair = (teacher, float(beta)) if teacher else None
-    log = (TrialJournal(journal, run_key(planner, cfg, terrain_path, checkpoint, mppi_kw, goal, workers, pair))
-           if journal else None)
+    from taljax.planners import shipped_checkpoint
+
+    # The teacher's model file too: labels of another teacher model are other trials.
+    key = run_key(planner, cfg, terrain_path, checkpoint, mppi_kw, goal, workers,
+                  pair and (*pair, shipped_checkpoint(teacher)))
+    log = TrialJournal(journal, key) if journal else None
     done = log.load() if log else {}
     seeds = [seed + i for i in range(trials) if seed + i not in done]
     results = {s: r for s, r in done.items() if seed <= s < seed + trials}

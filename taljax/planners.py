@@ -340,6 +340,7 @@ class PlannerSpec:
     build: Callable[..., Planner]    # (checkpoint, MPPI config, workers) for an MPPI planner, else (checkpoint, config)
     shipped: bool = True
     mppi: bool = False               # an MPPIPlanner: takes the MPPI config and ``workers``
+    model_file: str | None = None    # its shipped checkpoint's name (checkpoint.default_path), if any
 
 
 def _reference(checkpoint, cfg, workers=1):
@@ -356,19 +357,22 @@ def _kinematic(checkpoint, cfg, workers=1):
 # The planners by name, in the order help texts and the view list them: one place for names.
 REGISTRY: dict[str, PlannerSpec] = {s.name: s for s in (
     PlannerSpec("tal", "MPPI with TAL fast (the shipped checkpoint)",
-                lambda ck, cfg, w: MPPIPlanner("tal", *_load("tal_fast", ck, "tal", "fast"), cfg, w), mppi=True),
+                lambda ck, cfg, w: MPPIPlanner("tal", *_load("tal_fast", ck, "tal", "fast"), cfg, w), mppi=True,
+                model_file="tal_fast"),
     PlannerSpec("tal_reference", "MPPI with TAL reference (needs --checkpoint: not shipped)", _reference,
                 shipped=False, mppi=True),
     PlannerSpec("mppi_kinematic", "MPPI with a kinematic Ackermann model, attitude from the map", _kinematic,
                 mppi=True),
     PlannerSpec("mppi_explicit", "MPPI with TAL's heads on the footprint patch",
                 lambda ck, cfg, w: MPPIPlanner("mppi_explicit", *_load("explicit", ck, "explicit"), cfg, w),
-                mppi=True),
+                mppi=True, model_file="explicit"),
     PlannerSpec("mppi_wmvct", "MPPI with the WMVCT model",
-                lambda ck, cfg, w: MPPIPlanner("mppi_wmvct", *_load("wmvct", ck, "wmvct"), cfg, w), mppi=True),
-    PlannerSpec("wmvct", "WMVCT's arc planner", lambda ck, cfg: WMVCTPlanner(*_load("wmvct", ck, "wmvct"))),
+                lambda ck, cfg, w: MPPIPlanner("mppi_wmvct", *_load("wmvct", ck, "wmvct"), cfg, w), mppi=True,
+                model_file="wmvct"),
+    PlannerSpec("wmvct", "WMVCT's arc planner", lambda ck, cfg: WMVCTPlanner(*_load("wmvct", ck, "wmvct")),
+                model_file="wmvct"),
     PlannerSpec("rb", "rule based: steer to the goal, away from tilt", lambda ck, cfg: RuleBased()),
-    PlannerSpec("bc", "behaviour cloning", lambda ck, cfg: BehaviourCloning(*_load("bc", ck, "bc"))),
+    PlannerSpec("bc", "behaviour cloning", lambda ck, cfg: BehaviourCloning(*_load("bc", ck, "bc")), model_file="bc"),
     PlannerSpec("ol", "open loop: the initial heading, constant throttle", lambda ck, cfg: OpenLoop()),
 )}
 PLANNERS = tuple(REGISTRY)                                        # every name
@@ -431,6 +435,13 @@ class PlannerFactory:
     def __call__(self) -> Planner:
         actor = make(self.name, self.checkpoint, dataclasses.replace(NAV_MPPI, **dict(self.mppi_kw)), self.workers)
         return actor if self.teacher is None else Relabel(actor, make(self.teacher), self.beta)
+
+
+def shipped_checkpoint(name: str) -> str | None:
+    """The path of the checkpoint planner ``name`` loads when given none (None: it has no
+    model file, or none ships)."""
+    spec = REGISTRY[name]
+    return ckpt.default_path(spec.model_file) if spec.model_file and spec.shipped else None
 
 
 def check_teacher(teacher: str | None, beta: float) -> None:

@@ -34,6 +34,7 @@ BIN_TOL = 1e-6
 MODE = 0.7
 COMMIT_TOL = 0.1
 SEED = 1000
+LABEL_SEED = 7000      # the labelled trials' layouts: training layouts, outside every declared test range
 CFG = navigate.TrialConfig(time_limit_s=4.0)        # short, rule-based teacher: seconds a trial
 
 
@@ -139,7 +140,7 @@ def labelled(tmp_path_factory):
     """Open loop driving, the rule-based planner asked beside it and sending its command on
     half the ticks (beta 0.5): two trials' bags and their data set."""
     d = tmp_path_factory.mktemp("dagger")
-    r = navigate.run_trials("ol", 2, SEED, CFG, jobs=1, show_progress=False, teacher="rb", beta=0.5,
+    r = navigate.run_trials("ol", 2, LABEL_SEED, CFG, jobs=1, show_progress=False, teacher="rb", beta=0.5,
                             outputs=TrialOutputs(bags=str(d / "bags")))
     D.build([str(d / "bags")], str(d / "data"), cfg=D.DatasetConfig(block_s=2.0), show_progress=False)
     return d, r
@@ -220,11 +221,33 @@ def test_train_bc_on_trials_and_its_refusals_from_the_command_line(small_data, l
            (["navigate", "--planner", "ol", "--teacher", "rb", "--trials", "1"], "give --bags"),
            (["navigate", "--planner", "ol", "--teacher", "tal_reference", "--bags", str(tmp_path / "b")],
             "runs without a checkpoint"),
-           (["navigate", "--planner", "ol", "--beta", "0.5", "--trials", "1"], "needs a teacher")]
+           (["navigate", "--planner", "ol", "--beta", "0.5", "--trials", "1"], "needs a teacher"),
+           (["navigate", "--planner", "bc", "--teacher", "tal", "--samples", "100", "--bags", str(tmp_path / "b")],
+            "would reach neither bc"),
+           (["navigate", "--planner", "ol", "--teacher", "rb", "--mode", "realtime", "--bags", str(tmp_path / "b")],
+            "labels lockstep trials only")]
     for args, msg in bad:
         p = subprocess.run(run + args, capture_output=True, text=True, env=env)
         assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1, (args, p.stderr)
     assert not (tmp_path / "x").exists() and not (tmp_path / "b").exists()
+
+
+def test_a_teacher_needs_bags_and_its_model_file_is_part_of_the_journal_key(tmp_path):
+    """Labels live only in bags: ``run_trials`` with a teacher and no bags folder is refused;
+    the journal key counts the teacher, its beta and its shipped checkpoint's bytes."""
+    from taljax import checkpoint as ckpt
+    from taljax.journal import run_key
+
+    with pytest.raises(navigate.NavigationError, match="kept in the trial bags"):
+        navigate.run_trials("ol", 1, LABEL_SEED, CFG, jobs=1, show_progress=False, teacher="rb")
+    assert planners.shipped_checkpoint("tal") == ckpt.default_path("tal_fast")
+    assert planners.shipped_checkpoint("rb") is None and planners.shipped_checkpoint("tal_reference") is None
+    other = tmp_path / "other.msgpack"
+    other.write_bytes(b"not the shipped model")
+    keys = {run_key("bc", CFG, teacher=t) for t in (None, ("tal", 0.0, planners.shipped_checkpoint("tal")),
+                                                    ("tal", 0.5, planners.shipped_checkpoint("tal")),
+                                                    ("tal", 0.0, str(other)))}
+    assert len(keys) == 4
 
 
 def test_relabel_drives_the_actor_or_the_teacher_and_labels_every_tick():
@@ -273,6 +296,17 @@ def test_dagger_loop_refuses_a_missing_demonstrations_folder(tmp_path, capsys):
     rc = load("bc_dagger").main(["--demos", str(tmp_path / "nope"), "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
     assert rc == 2 and "not a folder of trial bags" in err and not (tmp_path / "out").exists()
+
+
+def test_dagger_loop_refuses_demonstrations_driven_on_validation_or_test_layouts(labelled, tmp_path, capsys):
+    """The trial bags name their layouts: demonstrations on the validation layouts (or a
+    declared test range, as navigate's default seed 1000 would give) are refused in one line."""
+    d, _ = labelled
+    rc = load("bc_dagger").main(["--demos", str(d / "bags"), "--val-seeds", f"{LABEL_SEED}:{LABEL_SEED + 1}",
+                                 "--train-seeds", "8000:8999", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"was driven on layout {LABEL_SEED}" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
 
 
 def test_trial_events_refuse_a_source_bag_gone_or_changed(labelled, tmp_path):

@@ -313,6 +313,36 @@ def test_map_tilt_is_the_slope_under_the_wheels_and_only_raises_the_tilt_cost():
         float(mppi.default_running_cost(cfg, rolled, u, o, 1.0)), rel=1e-6)
 
 
+def test_the_stall_term_is_paid_once_by_each_sample_predicted_to_stall_under_forward_throttle():
+    """The integrator's progress over the horizon is ``|dt * sum(u)|``: each sample whose
+    mean throttle is forward and whose progress is under ``stall_progress`` pays
+    ``stall_weight`` once more than without the term (NumPy indicator), every other sample
+    the same; under a throttle floor a model that always moves (kinematic) never pays."""
+    from taljax import models, planners
+
+    model = Integrator()
+    cfg = dataclasses.replace(QCFG, samples=256, iterations=1)
+    on = dataclasses.replace(cfg, stall_weight=7.0, stall_progress=0.05)
+    rng = np.random.default_rng(5)
+    controls = np.asarray(rng.uniform(-0.2, 0.2, (256, H, 2)), np.float32)
+    controls[:, :, 0] += rng.choice([-0.15, 0.0, 0.15], (256, 1))
+    obs = _obs((0.3, -0.1))
+    run = jax.jit(lambda c, o: mppi.core._rollout_costs(c, model, {}, model.embed_map({}, o.heights, o.center), o,
+                                                        jnp.asarray(controls), jnp.float32(1.0))[1],
+                  static_argnums=0)
+    extra = np.asarray(run(on, obs)) - np.asarray(run(cfg, obs))
+    progress = np.linalg.norm(DT * controls.sum(axis=1), axis=1)
+    want = 7.0 * ((controls[:, :, 0].mean(axis=1) > 0) & (progress < 0.05))
+    assert 0 < want.astype(bool).sum() < 256
+    np.testing.assert_allclose(extra, want, atol=1e-5)
+    k = models.kinematic()
+    o = mppi.observation(np.zeros((64, 64)), [0.0, 0.0], [0.0] * 6, [2.0, 0.0])
+    st = mppi.init_state(planners.NAV_MPPI, jax.random.PRNGKey(0))
+    plain = mppi.plan(planners.NAV_MPPI, k, k.init(), st, o)[2].costs
+    stall = mppi.plan(dataclasses.replace(planners.NAV_MPPI, stall_weight=100.0), k, k.init(), st, o)[2].costs
+    np.testing.assert_array_equal(np.asarray(plain), np.asarray(stall))
+
+
 def test_bad_config():
     with pytest.raises(ValueError, match="u_min < u_max"):
         mppi.MPPIConfig(u_min=(1.0, -1.0)).validate()

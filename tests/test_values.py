@@ -57,6 +57,8 @@ BAD_CONFIG = {
     "map_margin half": (dict(map_length=1.0, map_margin=0.5), r"MPPIConfig.map_margin must be < map_length / 2"),
     "weight a string": (dict(map_weight="100"), r"MPPIConfig.map_weight must be a finite number, got '100'"),
     "map_tilt 1": (dict(map_tilt=1), r"MPPIConfig.map_tilt must be True or False, got 1"),
+    "stall_weight < 0": (dict(stall_weight=-5.0), r"MPPIConfig.stall_weight must be >= 0 \(a penalty's weight"),
+    "stall_progress < 0": (dict(stall_progress=-0.1), r"MPPIConfig.stall_progress must be >= 0 \(a distance"),
 }
 
 

@@ -149,6 +149,9 @@ def _navigate(args) -> int:
             mppi_kw = planners.overrides(mppi_config(args))
             if args.teacher and not args.bags:
                 raise ValueError("--teacher records its labels in the trial bags: give --bags DIR")
+            if args.teacher and mppi_kw and not planners.REGISTRY[args.planner].mppi:
+                raise ValueError(f"the MPPI settings given would reach neither {args.planner} (no MPPI planner) nor "
+                                 f"the teacher (it plans with NAV_MPPI)")
             planners.check_teacher(args.teacher, args.beta)
             _check_navigate_outputs(args)
             _hold_outputs(held, args)

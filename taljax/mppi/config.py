@@ -50,6 +50,8 @@ class MPPIConfig:
     wheelbase: float = V4W.wheelbase                  # m: the belly probe's wheel contacts (the
     track: float = V4W.track                          # m: robot's, taljax.robot.VehicleParams)
     map_tilt: bool = False                            # tilt terms on max(model, ground under wheels)
+    stall_weight: float = 0.0                         # predicted-stall term (0: off)
+    stall_progress: float = 0.15                      # m: less planar progress over the horizon is a stall
     terminal_weight: float = 5.0
     running_cost: Callable | None = None
     terminal_cost: Callable | None = None
@@ -85,12 +87,14 @@ class MPPIConfig:
           least normaliser: 0 divides by zero at the goal), ``wheelbase``, ``track``
           (the ground tilt's divisors): > 0;
         * the weights (``goal_weight``, ``roll_weight``, ``pitch_weight``, ``map_weight``,
-          ``obstacle_weight``, ``belly_weight``, ``terminal_weight``, ``control_cost``):
+          ``obstacle_weight``, ``belly_weight``, ``stall_weight``, ``terminal_weight``,
+          ``control_cost``):
           >= 0: each term is a penalty, and a negative weight would reward what it
           penalises (driving away from the goal, tilting, leaving the map);
         * the thresholds and probe distances (``tilt_threshold`` rad, ``obstacle_rise``,
-          ``obstacle_ahead``, ``belly_clearance`` m): >= 0: below 0 flat ground counts as
-          tilted, blocked or high-centring, or the probe looks behind the robot;
+          ``obstacle_ahead``, ``belly_clearance``, ``stall_progress`` m): >= 0: below 0
+          flat ground counts as tilted, blocked or high-centring, the probe looks behind
+          the robot, or nothing is a stall;
         * ``map_margin`` in ``[0, map_length / 2)``: at half the map every pose is outside;
         * ``noise_sigma`` >= 0, ``u_min < u_max``, ``pure_noise`` in ``[0, 1)``;
         * the size budget: :func:`plan_bytes` at most :data:`PLAN_MEMORY_LIMIT` and
@@ -169,11 +173,12 @@ _POSITIVE_FIELDS = ("dt", "temperature", "goal_scale", "map_length", "wheelbase"
 _NON_NEGATIVE_FIELDS = {
     **{f: "a penalty's weight; a negative one rewards what it penalises" for f in (
         "goal_weight", "roll_weight", "pitch_weight", "map_weight", "obstacle_weight", "belly_weight",
-        "terminal_weight", "control_cost")},
+        "stall_weight", "terminal_weight", "control_cost")},
     "tilt_threshold": "below 0 level ground counts as tilted",
     "obstacle_rise": "below 0 flat ground counts as blocked",
     "obstacle_ahead": "below 0 the probe looks behind the robot",
     "belly_clearance": "below 0 flat ground counts as high-centring",
+    "stall_progress": "a distance: below 0 nothing counts as a stall",
     "map_margin": "a margin inside the map's edge",
 }
 _FLOAT_FIELDS = _POSITIVE_FIELDS + tuple(_NON_NEGATIVE_FIELDS) + ("pure_noise",)

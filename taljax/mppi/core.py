@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from taljax.costs import _fill_if_unknown, default_running_cost, default_terminal_cost
+from taljax.costs import _fill_if_unknown, default_running_cost, default_terminal_cost, predicted_stall
 from taljax.interfaces import POSE
 from taljax.models.base import (batch_states, batched_rollout, initial_state, rollout_inputs, samples_axis,
                                 samples_first, step_batch)
@@ -115,6 +115,9 @@ def _scan_costs(config, model, aux, inputs, obs, controls, d0):
 
     x_last, (poses, cs) = jax.lax.scan(f, x0, (inputs, jnp.swapaxes(controls, 0, 1)), unroll=config.unroll)
     costs = jnp.sum(cs, axis=0) + jax.vmap(lambda x: term(config, x, obs), in_axes=axis)(x_last)
+    if config.stall_weight:     # a trajectory term (the run's start and end): off, it costs nothing
+        costs = costs + config.stall_weight * jax.vmap(lambda x, u: predicted_stall(config, x, u, obs),
+                                                       in_axes=(axis, 0))(x_last, controls)
     return (samples_first(model, poses) if config.trajectories else None), costs
 
 
