@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import weakref
 from typing import Any, Callable
 
 import jax
@@ -52,8 +53,24 @@ def _explicit_fixed(variables: dict, ds: Dataset, inp: dict) -> tuple[dict, dict
     return variables, {}
 
 
+# A data set's trial events, read (and its source bags hashed) once for its train and test
+# examples.
+_EVENTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _bc_examples(model, view, cfg: BaselineConfig) -> dict:
+    events = None
+    if cfg.bc_demos == "trials":
+        if view.ds not in _EVENTS:
+            from taljax.dataset.trials import trial_events
+
+            _EVENTS[view.ds] = trial_events(view.ds)
+        events = _EVENTS[view.ds]
+    return B.bc_examples(model, view, cfg.bc_demos, events=events)
+
+
 def _bc_eval(model, ds: Dataset, cfg: BaselineConfig):
-    examples = functools.cache(lambda: B.bc_examples(model, ds.test, cfg.bc_demos))
+    examples = functools.cache(lambda: _bc_examples(model, ds.test, cfg))
 
     def evaluate(variables):
         ex = examples()
@@ -93,7 +110,7 @@ SPECS: dict[str, BaselineSpec] = {
         _transitions, _explicit_fixed, B.explicit_arrays, losses.explicit_loss, _one_step_eval),
     "bc": BaselineSpec(
         lambda ds, cfg: bc.BCPolicy(bc.BCConfig(ds.config.map_cells, ds.config.map_length, head=cfg.bc_head)),
-        lambda model, ds, cfg: B.bc_examples(model, ds.train, cfg.bc_demos), lambda v, ds, inp: (v, {}),
+        lambda model, ds, cfg: _bc_examples(model, ds.train, cfg), lambda v, ds, inp: (v, {}),
         lambda inp, norm: inp, losses.bc_loss, _bc_eval),
 }
 assert tuple(SPECS) == BASELINES
