@@ -2,6 +2,7 @@
 and one persistent compilation cache for the test workers and the JAX processes they start."""
 
 import os
+import signal
 
 import pytest
 
@@ -11,6 +12,14 @@ from taljax import record
 # JAX's own settings (read from the environment when a process imports jax): the
 # directory of its persistent compilation cache, and the shortest compile worth a file.
 XLA_CACHE_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+
+
+# A shell runs a background command (``bash .ci/run &`` in a script) with SIGINT ignored, and
+# an ignored signal stays ignored in every process started after it: the tests that send a
+# Ctrl-C (to a command in this process or to a node they started) would wait for nothing.
+# The test processes take the default back; the commands they start then inherit it.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 # The test files that take longest (30-70 s each with two workers), first: each file runs
