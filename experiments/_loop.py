@@ -65,3 +65,27 @@ def run(name: str, work, out: str) -> int:
               file=sys.stderr)
         return 130
     return 0
+
+
+def save_png(fig, path: str) -> None:
+    """A matplotlib figure laid out, written whole to ``path`` (PNG, 110 dpi) and closed."""
+    import matplotlib.pyplot as plt
+
+    from taljax._fs import atomic_file
+
+    fig.tight_layout()
+    with atomic_file(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+
+
+def write_report(folder: str, stem: str, record: dict, markdown: str) -> None:
+    """``folder/STEM.json`` (``record``) and ``folder/STEM.md`` (``markdown``), each written
+    whole, the folder made if needed; the markdown printed."""
+    from taljax._fs import atomic_file
+
+    os.makedirs(folder, exist_ok=True)
+    save(os.path.join(folder, f"{stem}.json"), record)
+    with atomic_file(os.path.join(folder, f"{stem}.md"), "w") as f:
+        f.write(markdown)
+    print(markdown)

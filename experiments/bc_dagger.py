@@ -47,7 +47,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _loop import LoopError, load, run, save as _save, seeds  # noqa: E402
+from _loop import LoopError, load, run, save as _save, save_png, seeds  # noqa: E402
 
 RULE = ("chosen = the policy of the round with the most validation successes, summed over the courses (ties: the "
         "lower mean time to the goal over the successes; then the earlier round); Table 1 and the hard set run "
@@ -202,8 +202,6 @@ def plot(res: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from taljax._fs import atomic_file
-
     rounds = res["rounds"]
     fig, ax = plt.subplots(figsize=(6, 3.2))
     k = [r["round"] for r in rounds]
@@ -219,10 +217,7 @@ def plot(res: dict, path: str) -> None:
     ax.set_xticks(k)
     ax.set_title("Behaviour cloning of TAL-MPPI", fontsize=10)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_file(path, "wb") as f:
-        fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def loop(args) -> dict:

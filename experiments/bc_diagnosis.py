@@ -29,10 +29,12 @@ Writes ``diagnosis.json``, ``diagnosis.md`` and ``diagnosis.png`` (throttle hist
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _loop import save_png, write_report  # noqa: E402
 
 import numpy as np
 
@@ -110,7 +112,6 @@ def plot(results: list[dict], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from taljax._fs import atomic_file
 
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.2), squeeze=False)
     bins = np.linspace(-1, 1, 41)
@@ -124,9 +125,7 @@ def plot(results: list[dict], path: str) -> None:
         ax.set_title(os.path.relpath(r["checkpoint"]), fontsize=8)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_file(path, "wb") as f:
-        fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def markdown(results: list[dict], command: str) -> str:
@@ -168,19 +167,12 @@ def main(argv=None) -> int:
     except (DatasetError, TrainError, ValueError) as e:
         print(f"bc_diagnosis: error: {e}", file=sys.stderr)
         return 2
-    from taljax._fs import atomic_file
-
     os.makedirs(args.out, exist_ok=True)
     command = "python " + shlex.join(sys.argv)
     plot(results, os.path.join(args.out, "diagnosis.png"))
     for r in results:
         r.pop("_hist")
-    with atomic_file(os.path.join(args.out, "diagnosis.json"), "w") as f:
-        json.dump({"command": command, "results": results}, f, indent=1)
-    md = markdown(results, command)
-    with atomic_file(os.path.join(args.out, "diagnosis.md"), "w") as f:
-        f.write(md)
-    print(md)
+    write_report(args.out, "diagnosis", {"command": command, "results": results}, markdown(results, command))
     return 0
 
 

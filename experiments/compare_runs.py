@@ -18,6 +18,9 @@ import os
 import shlex
 import sys
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _loop import write_report  # noqa: E402
+
 
 def _named(text: str, flag: str) -> tuple[str, dict]:
     name, sep, path = text.partition("=")
@@ -79,16 +82,8 @@ def main(argv=None) -> int:
     except (ValueError, NavigationError) as e:
         print(f"compare_runs: error: {e}", file=sys.stderr)
         return 2
-    from taljax._fs import atomic_file
-
     command = "python " + shlex.join(sys.argv)
-    os.makedirs(args.out, exist_ok=True)
-    with atomic_file(os.path.join(args.out, "compare.json"), "w") as f:
-        json.dump({"command": command, **res}, f, indent=1)
-    md = markdown(res, args.title, command)
-    with atomic_file(os.path.join(args.out, "compare.md"), "w") as f:
-        f.write(md)
-    print(md)
+    write_report(args.out, "compare", {"command": command, **res}, markdown(res, args.title, command))
     return 0
 
 

@@ -48,7 +48,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _loop import LoopError, load, run, save as _save, seeds  # noqa: E402
+from _loop import LoopError, load, run, save as _save, save_png, seeds  # noqa: E402
 
 PLANNERS = ("tal",)          # TAL-MPPI: the planners whose model this loop trains
 RULE = ("current = the best checkpoint so far by validation successes on the --val-seeds layouts (ties: the "
@@ -189,8 +189,6 @@ def plot(res: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from taljax._fs import atomic_file
-
     rounds = res["rounds"]
     fig, ax = plt.subplots(figsize=(6, 3.2))
     base = res["baseline"]
@@ -208,10 +206,7 @@ def plot(res: dict, path: str) -> None:
     ax.set_xticks(k)
     ax.set_title(f"TAL learns from its own driving ({res['settings']['course']})", fontsize=10)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_file(path, "wb") as f:
-        fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def loop(args) -> dict:

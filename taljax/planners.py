@@ -136,8 +136,7 @@ class Relabel:
     is sent instead (DAgger's mixture; 0 = the actor always drives)."""
 
     def __init__(self, actor, teacher, beta: float = 0.0):
-        if not 0.0 <= beta <= 1.0:
-            raise ValueError(f"beta is a probability, in [0, 1], not {beta:g}")
+        _check_beta(beta)
         self.actor, self.teacher, self.beta = actor, teacher, float(beta)
         self.name = f"{actor.name}+{teacher.name}"
         self.last_label = None
@@ -437,6 +436,11 @@ class PlannerFactory:
         return actor if self.teacher is None else Relabel(actor, make(self.teacher), self.beta)
 
 
+def _check_beta(beta: float) -> None:
+    if not 0.0 <= beta <= 1.0:
+        raise ValueError(f"beta is a probability, in [0, 1], not {beta:g}")
+
+
 def shipped_checkpoint(name: str) -> str | None:
     """The path of the checkpoint planner ``name`` loads when given none (None: it has no
     model file, or none ships)."""
@@ -454,5 +458,4 @@ def check_teacher(teacher: str | None, beta: float) -> None:
     if teacher not in SHIPPED:
         raise ValueError(f"teacher {teacher!r}: choose a planner that runs without a checkpoint "
                          f"({', '.join(SHIPPED)})")
-    if not 0.0 <= beta <= 1.0:
-        raise ValueError(f"beta is a probability, in [0, 1], not {beta:g}")
+    _check_beta(beta)

@@ -1,11 +1,56 @@
-"""Comparing navigation results: a success rate's interval, two planners on the same
-layouts (the exact sign test), several such comparisons adjusted for their number.
-:mod:`taljax.navigate` re-exports them."""
+"""Navigation trials' records and their statistics: one trial's record, a run's summary,
+a success rate's interval, two planners on the same layouts (the exact sign test), several
+such comparisons adjusted for their number. :mod:`taljax.navigate` re-exports them."""
 
 from __future__ import annotations
 
 import math
 from typing import Any
+
+import numpy as np
+
+from taljax.interfaces import PITCH, ROLL, XY, XYZ
+
+OUTCOMES = ("success", "rollover", "stuck", "timeout", "non_finite")
+
+
+def trial_record(seed: int, outcome: str, reason: str, times, poses, start, goal, *, plans: int,
+                 compute_ms_median: float | None, planning_hz: float | None,
+                 control_hz: float | None) -> dict[str, Any]:
+    """One trial's record (the format of ``taljax navigate --json``'s ``trials``): ``times``
+    [T] s and ``poses`` [T, 6] at the control ticks, start (x, y, yaw), goal (x, y). A rate
+    or time the caller did not measure is None (``taljax ros1 sim`` plans nothing itself)."""
+    def num(v):
+        return None if v is None else float(v)
+
+    P = np.asarray(poses)
+    goal = np.asarray(goal, float)
+    seg = np.linalg.norm(np.diff(P[:, XY], axis=0), axis=1)
+    roll, pitch = np.abs(P[:, ROLL]), np.abs(P[:, PITCH])
+    return {"seed": int(seed), "outcome": outcome, "reason": reason, "time_s": float(times[-1]),
+            "path_length_m": float(seg.sum()), "final_goal_distance_m": float(np.hypot(*(P[-1, XY] - goal))),
+            "roll_mean": float(roll.mean()), "roll_max": float(roll.max()), "pitch_mean": float(pitch.mean()),
+            "pitch_max": float(pitch.max()), "plans": int(plans), "compute_ms_median": num(compute_ms_median),
+            "planning_hz": num(planning_hz), "control_hz": num(control_hz),
+            "start": np.asarray(start, float).tolist(), "goal": goal.tolist(), "path": P[:, XYZ].round(4).tolist()}
+
+
+def summarize(planner: str, cfg, terrain_path, seed: int, results: list[dict], wall_s: float) -> dict:
+    """The result of :func:`taljax.navigate.run_trials` from its trial records (``cfg``: its
+    :class:`taljax.navigate.TrialConfig`)."""
+    ok = [r for r in results if r["outcome"] == "success"]
+    times = [r["time_s"] for r in ok]
+    return {"planner": planner, "mode": cfg.mode, "compute_scale": cfg.compute_scale, "level": cfg.level,
+            "terrain": terrain_path, "seed": seed, "successes": len(ok), "n_trials": len(results),
+            "outcomes": {o: sum(r["outcome"] == o for r in results) for o in OUTCOMES},
+            "time_s_mean": float(np.mean(times)) if times else None,
+            "time_s_std": float(np.std(times)) if times else None,
+            "roll_mean": float(np.mean([r["roll_mean"] for r in results])),
+            "pitch_mean": float(np.mean([r["pitch_mean"] for r in results])),
+            "roll_max": float(np.max([r["roll_max"] for r in results])),
+            "pitch_max": float(np.max([r["pitch_max"] for r in results])),
+            "planning_hz_median": float(np.median([r["planning_hz"] for r in results])),
+            "wall_s": wall_s, "trials": results}
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
