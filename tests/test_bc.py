@@ -281,6 +281,8 @@ def test_relabel_drives_the_actor_or_the_teacher_and_labels_every_tick():
     (["--rounds", "30", "--trials", "40"], "training layouts; --train-seeds 6000:6999 holds 1000"),
     (["--courses", "tricky,muddy"], "--courses tricky,muddy"),
     (["--beta", "2"], "--beta in [0, 1]"),
+    (["--time-limit", "0"], "--time-limit positive"),
+    (["--batch", "0"], "--batch and --max-steps must be at least 1"),
 ])
 def test_dagger_loop_refuses_bad_settings_in_one_line_before_any_work(tmp_path, capsys, extra, msg):
     demos = tmp_path / "demos"
@@ -407,3 +409,27 @@ def test_dagger_rounds_aggregate_labels_and_an_interrupted_loop_redoes_no_finish
     assert [os.path.basename(os.path.dirname(t)) for t in trained] == ["round_0", "round_1"]
     assert mod.main([*argv, "--beta", "0.3"]) == 2
     assert "beta differ" in capsys.readouterr().err
+
+
+def test_dagger_table_refuses_without_a_loop_and_bad_variants_in_one_line(labelled, tmp_path, capsys):
+    """``--table`` needs a finished loop; a ``--variant`` must be NAME=CHECKPOINT of an
+    existing file and name a row the table does not have yet (the teacher's included)."""
+    d, _ = labelled
+    mod = load("bc_dagger")
+    out = tmp_path / "loop"
+    argv = ["--demos", str(d / "bags"), "--courses", "tricky", "--train-seeds", "6000:6999", "--val-seeds", "1:1",
+            "--out", str(out), "--table"]
+    assert mod.main(argv) == 2
+    assert "no loop in" in capsys.readouterr().err
+    out.mkdir()
+    settings = mod.check(mod._parser().parse_args(argv))
+    ck = tmp_path / "ck.msgpack"
+    ck.write_bytes(b"x")
+    mod._save(str(out / "bc_dagger.json"), {**mod._load(str(out / "bc_dagger.json"), settings),
+                                             "rounds": [{"validation": {"checkpoint": str(ck)}}], "chosen": 0})
+    for variant, msg in ((f"x{ck}", "give NAME=CHECKPOINT"), (f"v={tmp_path / 'none'}", "give NAME=CHECKPOINT"),
+                         (f"tal={ck}", "has a row 'tal' already"), (f"bc (chosen)={ck}", "has a row")):
+        assert mod.main([*argv, "--variant", variant]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and len(err.strip().splitlines()) == 1, err
+    assert not (out / "table").exists()
