@@ -12,6 +12,8 @@ bilinear (:func:`taljax.patches.map_height`) in the map frame.
   (the terms are listed in :mod:`taljax.mppi`'s docstring);
 * :func:`obstacle_rise`, :func:`belly_rise`, :func:`map_tilt`: what the terms probe;
 * :func:`predicted_stall`: the trajectory term on a rollout the model predicts to stall;
+* :func:`goal_distance`: the distance the goal terms pay, straight or the guide's
+  cost-to-go (:mod:`taljax.mppi.guide`) where the planner computed one;
 * :func:`fill_unknown`: unknown (non-finite) cells take the nearest known cell's height.
 """
 
@@ -109,8 +111,28 @@ def map_tilt(config: MPPIConfig, x, obs: Observation):
     return jnp.abs(jnp.arctan(jnp.stack([side / config.track, along / config.wheelbase])))
 
 
+def goal_distance(config: MPPIConfig, x, obs: Observation):
+    """Distance (m) from pose ``x`` to the goal that the goal terms pay: the straight line,
+    or where ``obs.guide`` holds a cost-to-go ``[G, G]`` (the planner sets it when
+    ``config.guide_cells > 0``), that field read bilinearly between the coarse cells'
+    centres (:func:`taljax.mppi.guide.cell_centres`) plus the straight distance from the
+    nearest point of their span (beyond it: off the map)."""
+    if getattr(obs, "guide", None) is None:
+        return jnp.linalg.norm(x[:2] - obs.goal)
+    g = obs.guide.shape[0]
+    s = config.map_length / g
+    f = (x[:2] - obs.center + config.map_length / 2) / s - 0.5          # fractional cell index
+    fc = jnp.clip(f, 0.0, g - 1.0)
+    i0 = jnp.clip(jnp.floor(fc).astype(jnp.int32), 0, g - 2)
+    t = fc - i0
+    v = obs.guide
+    val = ((1 - t[0]) * (1 - t[1]) * v[i0[0], i0[1]] + t[0] * (1 - t[1]) * v[i0[0] + 1, i0[1]]
+           + (1 - t[0]) * t[1] * v[i0[0], i0[1] + 1] + t[0] * t[1] * v[i0[0] + 1, i0[1] + 1])
+    return val + s * jnp.linalg.norm(f - fc)
+
+
 def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):
-    d = jnp.linalg.norm(x[:2] - obs.goal)
+    d = goal_distance(config, x, obs)
     roll, pitch = jnp.abs(x[ROLL]), jnp.abs(x[PITCH])
     if config.map_tilt:
         ground = map_tilt(config, x, obs)
@@ -139,4 +161,4 @@ def predicted_stall(config: MPPIConfig, x_last, controls, obs: Observation):
 
 
 def default_terminal_cost(config: MPPIConfig, x, obs: Observation, d0):
-    return config.terminal_weight * jnp.square(jnp.linalg.norm(x[:2] - obs.goal) / d0)
+    return config.terminal_weight * jnp.square(goal_distance(config, x, obs) / d0)

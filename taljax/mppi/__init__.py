@@ -68,7 +68,10 @@ chassis middle rises more than ``belly_clearance`` above the ground under the wh
 (:func:`belly_rise`: a rock the robot would sit on, which no model here predicts: its
 data hold few such stalls). With ``map_tilt`` (off by default) the tilt terms count the
 larger of the model's |roll|, |pitch| and the ground's under the wheels (:func:`map_tilt`);
-terminal ``terminal_weight * (d_H / d0)^2``; and ``stall_weight`` (0 by default) once a
+terminal ``terminal_weight * (d_H / d0)^2``, where with ``guide_cells`` (0 by default) ``d``
+is the guide's cost-to-go over the map instead of the straight line (:mod:`taljax.mppi.guide`:
+probes of the model from a coarse grid of cells decide where the robot can drive;
+:func:`goal_distance`); and ``stall_weight`` (0 by default) once a
 sample whose model predicts less than ``stall_progress`` m of planar progress over the
 horizon under a forward mean throttle (:func:`predicted_stall`: a stall only a model that
 sees stalls predicts). User costs replace these:
@@ -82,12 +85,12 @@ If several devices are visible, the samples are sharded across them (``K`` must 
 rollouts of blocks of the samples from that many host threads at once (several cores).
 
 Modules: :mod:`taljax.mppi.core` (:func:`plan`, :func:`plan_batch`: one program each, and
-their stages), :mod:`taljax.mppi.workers` (:class:`Planner`: those stages as programs on
+their stages), :mod:`taljax.mppi.guide` (the cost-to-go), :mod:`taljax.mppi.workers` (:class:`Planner`: those stages as programs on
 host threads). Everything public is here.
 """
 
 from taljax.costs import (belly_rise, default_running_cost, default_terminal_cost, fill_unknown,  # noqa: F401
-                          map_tilt, obstacle_rise, predicted_stall)
+                          goal_distance, map_tilt, obstacle_rise, predicted_stall)
 from taljax.models.base import initial_state  # noqa: F401
 from taljax.mppi.config import (MAX_SAMPLE_STEPS, PLAN_MEMORY_LIMIT, V4W, MPPIConfig, check_budget,  # noqa: F401
                                 config_dict, config_from_dict, load_config, plan_bytes)
@@ -97,6 +100,6 @@ from taljax.mppi.workers import Planner, check_workers  # noqa: F401
 
 __all__ = ["MAX_SAMPLE_STEPS", "MPPIConfig", "MPPIState", "Observation", "PLAN_MEMORY_LIMIT", "PlanInfo", "Planner",
            "V4W", "belly_rise", "check_budget", "check_workers", "compiler_options", "config_dict", "config_from_dict",
-           "default_running_cost", "default_terminal_cost", "fill_unknown", "init_state", "initial_state",
+           "default_running_cost", "default_terminal_cost", "fill_unknown", "goal_distance", "init_state", "initial_state",
            "load_config", "map_tilt", "obstacle_rise", "observation", "plan", "plan_batch", "plan_bytes",
            "predicted_stall"]

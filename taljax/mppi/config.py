@@ -52,6 +52,15 @@ class MPPIConfig:
     map_tilt: bool = False                            # tilt terms on max(model, ground under wheels)
     stall_weight: float = 0.0                         # predicted-stall term (0: off)
     stall_progress: float = 0.15                      # m: less planar progress over the horizon is a stall
+    # The model's cost-to-go over the map in place of the straight-line goal distance
+    # (taljax.mppi.guide): a coarse grid of guide_cells x guide_cells (0: off), probes of
+    # guide_steps at guide_throttle, edges guide_scale of terrain cost longer per length,
+    # a stalled probe's edge at most 1 / guide_min_ratio as long.
+    guide_cells: int = 0
+    guide_steps: int = 5
+    guide_throttle: float = 0.6
+    guide_scale: float = 10.0
+    guide_min_ratio: float = 0.1
     terminal_weight: float = 5.0
     running_cost: Callable | None = None
     terminal_cost: Callable | None = None
@@ -96,11 +105,16 @@ class MPPIConfig:
           flat ground counts as tilted, blocked or high-centring, the probe looks behind
           the robot, or nothing is a stall;
         * ``map_margin`` in ``[0, map_length / 2)``: at half the map every pose is outside;
+        * the guide (:mod:`taljax.mppi.guide`): ``guide_cells`` 0 (off) or >= 2,
+          ``guide_steps`` >= 1, ``guide_throttle`` in ``(0, u_max[0]]`` (with the guide on),
+          ``guide_scale`` > 0,
+          ``guide_min_ratio`` in ``(0, 1]``;
         * ``noise_sigma`` >= 0, ``u_min < u_max``, ``pure_noise`` in ``[0, 1)``;
         * the size budget: :func:`plan_bytes` at most :data:`PLAN_MEMORY_LIMIT` and
-          ``samples * horizon * iterations`` at most :data:`MAX_SAMPLE_STEPS`.
+          ``samples * horizon * iterations`` (plus the guide's probe steps) at most
+          :data:`MAX_SAMPLE_STEPS`.
         """
-        for f in ("samples", "horizon", "iterations", "smoothing"):
+        for f in _INT_FIELDS:
             if not _is_int(getattr(self, f)):
                 raise ValueError(f"MPPIConfig.{f} must be an integer, got {getattr(self, f)!r}")
         if not (isinstance(self.unroll, (bool, np.bool_)) or (_is_int(self.unroll) and self.unroll >= 1)):
@@ -133,6 +147,17 @@ class MPPIConfig:
         if any(not lo < hi for lo, hi in zip(self.u_min, self.u_max)):
             raise ValueError(f"MPPIConfig control bounds must have u_min < u_max, got u_min={self.u_min}, "
                              f"u_max={self.u_max}")
+        if self.guide_cells == 1 or self.guide_cells < 0:
+            raise ValueError(f"MPPIConfig.guide_cells must be 0 (off) or >= 2 (a grid with a border and an inside), "
+                             f"got {self.guide_cells}")
+        if self.guide_steps < 1:
+            raise ValueError(f"MPPIConfig.guide_steps must be >= 1 (a probe's steps), got {self.guide_steps}")
+        if self.guide_cells and not 0 < self.guide_throttle <= self.u_max[0]:
+            raise ValueError(f"MPPIConfig.guide_throttle must be in (0, u_max throttle {self.u_max[0]:g}] (the "
+                             f"probes drive forward), got {self.guide_throttle}")
+        if not 0 < self.guide_min_ratio <= 1:
+            raise ValueError(f"MPPIConfig.guide_min_ratio must be in (0, 1] (a stalled edge is at most 1 / it as "
+                             f"long), got {self.guide_min_ratio}")
         if self.smoothing < 1 or self.smoothing % 2 == 0:
             raise ValueError(f"MPPIConfig.smoothing must be an odd width >= 1, got {self.smoothing}")
         if self.tail not in ("repeat", "zero"):
@@ -168,8 +193,9 @@ def _is_real(x) -> bool:
     return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
 
 
+_INT_FIELDS = ("samples", "horizon", "iterations", "smoothing", "guide_cells", "guide_steps")
 # MPPIConfig's real-valued fields (besides the three pairs), by the range validate() asks.
-_POSITIVE_FIELDS = ("dt", "temperature", "goal_scale", "map_length", "wheelbase", "track")
+_POSITIVE_FIELDS = ("dt", "temperature", "goal_scale", "map_length", "wheelbase", "track", "guide_scale")
 _NON_NEGATIVE_FIELDS = {
     **{f: "a penalty's weight; a negative one rewards what it penalises" for f in (
         "goal_weight", "roll_weight", "pitch_weight", "map_weight", "obstacle_weight", "belly_weight",
@@ -181,7 +207,7 @@ _NON_NEGATIVE_FIELDS = {
     "stall_progress": "a distance: below 0 nothing counts as a stall",
     "map_margin": "a margin inside the map's edge",
 }
-_FLOAT_FIELDS = _POSITIVE_FIELDS + tuple(_NON_NEGATIVE_FIELDS) + ("pure_noise",)
+_FLOAT_FIELDS = _POSITIVE_FIELDS + tuple(_NON_NEGATIVE_FIELDS) + ("pure_noise", "guide_throttle", "guide_min_ratio")
 
 
 # The size budget, checked before anything is traced (MPPIConfig.validate). One plan's
@@ -246,7 +272,15 @@ def plan_bytes(config: MPPIConfig) -> int:
     iterations (the figures' derivation is beside them)."""
     k, h, i = int(config.samples), int(config.horizon), int(config.iterations)
     per_step = PLAN_BYTES_PER_SAMPLE_STEP + (i - 1) * PLAN_BYTES_PER_SAMPLE_STEP_ITERATION
-    return k * (PLAN_BYTES_PER_SAMPLE + h * per_step)
+    # The guide's probes (guide_probes) are samples of guide_steps steps, held once.
+    probes = guide_probes(config)
+    return k * (PLAN_BYTES_PER_SAMPLE + h * per_step) + probes * (PLAN_BYTES_PER_SAMPLE
+                                                                 + int(config.guide_steps) * PLAN_BYTES_PER_SAMPLE_STEP)
+
+
+def guide_probes(config: MPPIConfig) -> int:
+    """The guide's probes a plan (:mod:`taljax.mppi.guide`): ``guide_cells^2 * 8``, 0 when off."""
+    return int(config.guide_cells) ** 2 * 8
 
 
 def _gib(n: float) -> str:
@@ -262,16 +296,19 @@ def check_budget(config: MPPIConfig, plans: int = 1) -> None:
     need = plan_bytes(config) + max(plans - 1, 0) * k * h * 8 * 4    # the others' rollouts and controls
     if need > PLAN_MEMORY_LIMIT:
         what = f"{plans} plans of " if plans > 1 else ""
-        what_to = ["samples", "horizon"] + (["iterations"] if i > 1 else []) + (["the batch"] if plans > 1 else [])
+        what_to = (["samples", "horizon"] + (["iterations"] if i > 1 else []) + (["the batch"] if plans > 1 else [])
+                   + (["guide_cells"] if config.guide_cells else []))
         lower = ", ".join(what_to[:-1]) + " or " + what_to[-1]
         raise ValueError(f"MPPIConfig samples={k}, horizon={h}, iterations={i}: {what}an estimated {_gib(need)} of "
                          f"memory, above the limit of {_gib(PLAN_MEMORY_LIMIT)} (half of this machine's): lower "
                          f"{lower}")
-    steps = k * h * i
+    probe_steps = guide_probes(config) * int(config.guide_steps)
+    steps = k * h * i + probe_steps
     if steps > MAX_SAMPLE_STEPS:
-        raise ValueError(f"MPPIConfig samples x horizon x iterations = {k} x {h} x {i} = {steps:.3g} model steps a "
-                         f"plan, above the limit of {MAX_SAMPLE_STEPS:.3g} (about a minute a plan on 2 CPU cores): "
-                         f"lower samples, horizon or iterations")
+        guide = f" + the guide's {probe_steps:.3g}" if probe_steps else ""
+        raise ValueError(f"MPPIConfig samples x horizon x iterations = {k} x {h} x {i}{guide} = {steps:.3g} model "
+                         f"steps a plan, above the limit of {MAX_SAMPLE_STEPS:.3g} (about a minute a plan on 2 CPU "
+                         f"cores): lower samples, horizon or iterations" + (", or guide_cells" if probe_steps else ""))
 
 
 @functools.lru_cache(maxsize=64)
@@ -333,7 +370,7 @@ def config_from_dict(values, base: MPPIConfig, source: str = "config") -> MPPICo
     # JSON has one number type: an integer field written as 3.0 is still 3, and 3.5 not.
     fixed = {}
     for k, v in values.items():
-        if k in ("samples", "horizon", "iterations", "smoothing") and isinstance(v, float) and v.is_integer():
+        if k in _INT_FIELDS and isinstance(v, float) and v.is_integer():
             v = int(v)
         fixed[k] = v
     config = dataclasses.replace(base, **fixed)

@@ -15,10 +15,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from taljax.costs import _fill_if_unknown, default_running_cost, default_terminal_cost, predicted_stall
+from taljax.costs import _fill_if_unknown, default_running_cost, default_terminal_cost, goal_distance, predicted_stall
 from taljax.interfaces import POSE
 from taljax.models.base import (batch_states, batched_rollout, initial_state, rollout_inputs, samples_axis,
                                 samples_first, step_batch)
+from taljax.mppi import guide
 from taljax.mppi.config import MPPIConfig, _validated, check_budget
 
 
@@ -36,6 +37,9 @@ class Observation(NamedTuple):
     center: jax.Array    # [2] world x, y of the map centre (m)
     state: jax.Array     # [12] model state: pose [6] and last increment [6]
     goal: jax.Array      # [2] world x, y of the goal (m)
+    # [G, G] the guide's cost-to-go (m; taljax.mppi.guide), which the planner sets inside the
+    # plan when config.guide_cells > 0 (a value passed in is replaced); None: straight line.
+    guide: jax.Array | None = None
 
 
 class PlanInfo(NamedTuple):
@@ -260,12 +264,18 @@ def _plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Obse
 
 
 def _prepare(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
-    """Once per plan: the map filled and embedded, the goal normaliser ``d0``, the clipped
-    warm start. Returns ``(obs, ctx, d0, nominal [H, 2])``."""
-    obs = obs._replace(heights=_fill_if_unknown(jnp.asarray(obs.heights, jnp.float32)))
+    """Once per plan: the map filled and embedded, the guide's cost-to-go where
+    ``config.guide_cells`` (``obs.guide``), the goal normaliser ``d0``, the clipped warm
+    start. Returns ``(obs, ctx, d0, nominal [H, 2])``."""
+    obs = obs._replace(heights=_fill_if_unknown(jnp.asarray(obs.heights, jnp.float32)), guide=None)
     lo, hi = _bounds(config)
     ctx = model.embed_map(variables, obs.heights, obs.center)
-    d0 = jnp.maximum(jnp.linalg.norm(obs.state[:2] - obs.goal), config.goal_scale)
+    if config.guide_cells:
+        terrain = guide.terrain_config(config)
+        field = guide.guide(config, model, variables, ctx, obs,
+                            lambda x: default_running_cost(terrain, x, None, obs, 1.0))
+        obs = obs._replace(guide=field)
+    d0 = jnp.maximum(goal_distance(config, obs.state, obs), config.goal_scale)
     return obs, ctx, d0, jnp.clip(state.nominal.astype(jnp.float32), lo, hi)
 
 
