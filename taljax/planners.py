@@ -324,6 +324,11 @@ def _load(name: str, path: str | None, kind: str, preset: str | None = None):
 # None is clearly better than the config as it stands (19), so it stays. Across 15 such
 # runs (both models) a layout was reached by 0-14 of them, 3 by none, none by all: here
 # one layout's outcome is close to a coin flip, and only many layouts rank planners.
+# The guide (guide_cells: the goal terms pay a cost-to-go from the model's own probes,
+# taljax.mppi.guide), pre-registered (experiments/results/guide): with goal and terminal
+# weights 20, TAL-MPPI 67 of 100 hard validation layouts (41-140) against 52, then 95 of
+# 200 fresh hard layouts (4000-4199) against the shipped 80, kinematic 81, explicit patch
+# 83 (Holm p 0.16-0.22), Table 1 8 of 10: it stays off.
 NAV_MPPI = mppi.MPPIConfig(u_min=(0.4, -1.0), belly_weight=20.0, belly_clearance=0.045,
                            roll_weight=40.0, pitch_weight=20.0, tilt_threshold=0.05, map_tilt=True,
                            smoothing=5)

@@ -321,3 +321,27 @@ def test_ctrl_c_while_pool_workers_start_prints_no_worker_traceback(tmp_path):
         if not ok or left:
             failed.append(what + (f" (children left running: {left})" if left else ""))
     assert not failed, "\n\n".join(failed)
+
+
+def test_an_interrupt_while_the_handlers_module_loads_ends_in_one_line(monkeypatch, capsys):
+    """A signal before the handlers are installed (the interpreter's default SIGINT handler
+    raising KeyboardInterrupt inside ``main``'s first import: seen 0.2 s after start on a
+    loaded machine) ends the command as one after: exit 130 and the one-line message."""
+    import builtins
+
+    from taljax import cli
+
+    real = builtins.__import__
+    raised = []
+
+    def interrupting(name, globals=None, locals=None, fromlist=(), level=0):
+        if name == "taljax" and "_interrupt" in (fromlist or ()) and not raised:
+            raised.append(name)
+            raise KeyboardInterrupt
+        return real(name, globals, locals, fromlist, level)
+
+    monkeypatch.setattr(builtins, "__import__", interrupting)
+    assert cli.main(["model", "info", "nothing.msgpack"]) == 130
+    assert raised
+    err = capsys.readouterr().err.strip()
+    assert err == "taljax: interrupted (SIGINT); nothing written"

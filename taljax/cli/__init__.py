@@ -78,20 +78,28 @@ def _write_failed(command: str | None, args, e: OSError) -> int:
 
 
 def main(argv=None) -> int:
-    from taljax import _interrupt
-
+    try:
+        from taljax import _interrupt
+    except KeyboardInterrupt:
+        # The interpreter's own SIGINT handler, still in place while the handlers' module
+        # loads (a signal 0.2 s after start on a loaded machine): the same end as later.
+        return _interrupted(_command(argv), None)
     # First of all, before argparse imports the stages and any of them starts JAX / XLA:
     # from here on SIGINT and SIGTERM end the command with exit 130, whenever they come.
     with _interrupt.handling():
         return _main(argv)
 
 
+def _command(argv) -> str | None:
+    """The command's name, for the message of an interrupt that comes before parsing ends."""
+    return next((a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")), None)
+
+
 def _main(argv) -> int:
     from taljax import _interrupt
 
     args = None
-    # The command's name, for the message of an interrupt that comes before parsing ends.
-    command = next((a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")), None)
+    command = _command(argv)
     try:
         args = build_parser().parse_args(argv)
         code = _run(args)
