@@ -116,19 +116,14 @@ def goal_distance(config: MPPIConfig, x, obs: Observation):
     or where ``obs.guide`` holds a cost-to-go ``[G, G]`` (the planner sets it when
     ``config.guide_cells > 0``), that field read bilinearly between the coarse cells'
     centres (:func:`taljax.mppi.guide.cell_centres`) plus the straight distance from the
-    nearest point of their span (beyond it: off the map)."""
-    if getattr(obs, "guide", None) is None:
+    nearest point of their span (beyond it: off the map). The cells are a map of
+    resolution ``map_length / G`` (:func:`taljax.patches.map_height`'s geometry)."""
+    if obs.guide is None:
         return jnp.linalg.norm(x[:2] - obs.goal)
     g = obs.guide.shape[0]
     s = config.map_length / g
-    f = (x[:2] - obs.center + config.map_length / 2) / s - 0.5          # fractional cell index
-    fc = jnp.clip(f, 0.0, g - 1.0)
-    i0 = jnp.clip(jnp.floor(fc).astype(jnp.int32), 0, g - 2)
-    t = fc - i0
-    v = obs.guide
-    val = ((1 - t[0]) * (1 - t[1]) * v[i0[0], i0[1]] + t[0] * (1 - t[1]) * v[i0[0] + 1, i0[1]]
-           + (1 - t[0]) * t[1] * v[i0[0], i0[1] + 1] + t[0] * t[1] * v[i0[0] + 1, i0[1] + 1])
-    return val + s * jnp.linalg.norm(f - fc)
+    f = (x[:2] - obs.center) / s + (g - 1) / 2                           # fractional cell index
+    return map_height(obs.guide, s, x[:2] - obs.center) + s * jnp.linalg.norm(f - jnp.clip(f, 0.0, g - 1.0))
 
 
 def default_running_cost(config: MPPIConfig, x, u, obs: Observation, d0):

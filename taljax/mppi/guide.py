@@ -39,7 +39,7 @@ import numpy as np
 
 from taljax.interfaces import STATE_DIM, XY, YAW
 from taljax.models.base import rollout_inputs, samples_axis, step_batch
-from taljax.models.wmvct import WMVCT, WMVCTConfig
+from taljax.models import kinematic
 
 HEADINGS = 8   # yaw k pi / 4: the directions of a cell's 8 neighbours
 # Neighbour offsets (di, dj) of heading k, the first index along +x: E, NE, N, NW, W, SW, S, SE.
@@ -54,15 +54,11 @@ def cell_centres(config, center) -> jax.Array:
     return jnp.stack(jnp.meshgrid(center[0] + off, center[1] + off, indexing="ij"), axis=-1)
 
 
-def _kinematic(config, n_cells: int) -> WMVCT:
-    return WMVCT(WMVCTConfig(n_cells, config.map_length, attitude="plane"))
-
-
 def probe_starts(config, heights, center) -> jax.Array:
     """Model states ``[G * G * 8, 12]`` at the cells' centres, heading ``k pi / 4`` (cells
     row-major, headings fastest): the kinematic model's state after two steps at
     ``guide_throttle`` that end there (map height, plane attitude, its increment)."""
-    kin = _kinematic(config, heights.shape[0])
+    kin = kinematic(heights.shape[0], config.map_length)
     kv = kin.init()
     kctx = kin.embed_map(kv, heights, center)
     ds = kv["gains"]["v_fwd"] * config.guide_throttle * config.dt
