@@ -63,7 +63,7 @@ def main(argv=None):
     rows = {"local pool": local, "Ray": on_ray}
     print(f"\n{n} trials ({args.planners}; {args.trials} tricky + {args.trials} hard layouts each), "
           f"{args.cpus} CPUs, {os.cpu_count()} cores on this machine")
-    print(f"| back end | wall (s) | trials / min |\n|---|---|---|")
+    print("| back end | wall (s) | trials / min |\n|---|---|---|")
     for name, wall in rows.items():
         print(f"| {name} | {wall:.1f} | {60 * n / wall:.1f} |")
     per_trial = (on_ray - local) / n

@@ -2,15 +2,16 @@
 
 For each model (TAL fast, explicit patch, kinematic) with ``taljax.planners.NAV_MPPI``
 (400 samples x 20 steps) and the guide off and at each ``--cells``: the median wall time of
-a plan after compilation (``block_until_ready``), in rotating blocks so that every
+a plan after compilation, and, with the guide, of the field alone (:func:`taljax.mppi.guide_field`)
+and of a plan given it (navigation computes the field once a map and plans twice on it) (``block_until_ready``), in rotating blocks so that every
 variant sees the same phases of a noisy machine (the median over blocks of each block's
 median), and the compile time (the first call) on its own. The map: what the robot sees
 40% of the way across hard layout ``--seed`` (:func:`taljax.terrain.course`).
 
     python benchmarks/guide_cost.py [--cells 8,12,16] [--calls 20] [--blocks 5] [--json FILE]
 
-Prints a table; writes ``{"rows": [{"model", "guide_cells", "plan_ms", "hz",
-"compile_s", "probes"}], "cpu"}`` to ``--json`` (default ``benchmarks/out/guide_cost.json``;
+Prints a table; writes ``{"rows": [{"model", "guide_cells", "what" (plan, field, plan given
+the field), "plan_ms" (the call's), "hz", "compile_s", "probes"}], "cpu"}`` to ``--json`` (default ``benchmarks/out/guide_cost.json``;
 the committed one: ``--json benchmarks/results/guide_cost.json``).
 """
 
@@ -73,31 +74,43 @@ def main(argv=None) -> int:
 
     obs = _observation(args.seed)
     variants = []
+
+    def add(name, g, what, cfg, call):
+        t0 = time.perf_counter()
+        jax.block_until_ready(call())
+        variants.append({"model": name, "guide_cells": g, "what": what, "cfg": cfg, "call": call,
+                         "compile_s": time.perf_counter() - t0, "blocks": []})
+
     for name in MODELS:
         p = planners.make(name)
         for g in [0] + cells:
             cfg = dataclasses.replace(planners.NAV_MPPI, guide_cells=g)
             state = mppi.init_state(cfg, jax.random.PRNGKey(0))
-            t0 = time.perf_counter()
-            jax.block_until_ready(mppi.plan(cfg, p.model, p.variables, state, obs))
-            variants.append({"model": name, "guide_cells": g, "cfg": cfg, "planner": p, "state": state,
-                             "compile_s": time.perf_counter() - t0, "blocks": []})
+            add(name, g, "plan", cfg, lambda c=cfg, s=state, p=p: mppi.plan(c, p.model, p.variables, s, obs))
+            if g:
+                # Navigation computes the field once a map (5 Hz) and plans twice on it
+                # (taljax.planners.MPPIPlanner): the field alone, and a plan given it.
+                add(name, g, "field", cfg, lambda c=cfg, p=p: mppi.guide_field(c, p.model, p.variables, obs))
+                field = mppi.guide_field(cfg, p.model, p.variables, obs)
+                add(name, g, "plan given the field", cfg,
+                    lambda c=cfg, s=state, p=p, f=field: mppi.plan(c, p.model, p.variables, s, obs._replace(guide=f)))
     for _ in range(args.blocks):
         for v in variants:
             times = []
             for _ in range(args.calls):
                 t0 = time.perf_counter()
-                jax.block_until_ready(mppi.plan(v["cfg"], v["planner"].model, v["planner"].variables, v["state"], obs))
+                jax.block_until_ready(v["call"]())
                 times.append(time.perf_counter() - t0)
             v["blocks"].append(statistics.median(times))
     rows = []
-    print(f"{'model':16} {'guide':>5} {'plan ms':>8} {'Hz':>6} {'compile s':>9}")
+    print(f"{'model':16} {'guide':>5} {'what':22} {'ms':>7} {'Hz':>6} {'compile s':>9}")
     for v in variants:
         ms = statistics.median(v["blocks"]) * 1e3
-        rows.append({"model": v["model"], "guide_cells": v["guide_cells"], "plan_ms": ms, "hz": 1e3 / ms,
-                     "compile_s": v["compile_s"], "probes": mppi.config.guide_probes(v["cfg"]),
+        rows.append({"model": v["model"], "guide_cells": v["guide_cells"], "what": v["what"], "plan_ms": ms,
+                     "hz": 1e3 / ms, "compile_s": v["compile_s"], "probes": mppi.config.guide_probes(v["cfg"]),
                      "block_ms": [b * 1e3 for b in v["blocks"]]})
-        print(f"{v['model']:16} {v['guide_cells'] or 'off':>5} {ms:8.1f} {1e3 / ms:6.1f} {v['compile_s']:9.2f}")
+        print(f"{v['model']:16} {v['guide_cells'] or 'off':>5} {v['what']:22} {ms:7.1f} {1e3 / ms:6.1f} "
+              f"{v['compile_s']:9.2f}")
     write_json(args.json, {"command": "python benchmarks/guide_cost.py " + " ".join(argv or sys.argv[1:]),
                            "samples": planners.NAV_MPPI.samples, "horizon": planners.NAV_MPPI.horizon,
                            "calls": args.calls, "blocks": args.blocks, "seed": args.seed, "rows": rows,

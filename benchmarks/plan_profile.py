@@ -218,7 +218,6 @@ def main(argv=None) -> int:
                                                                   (ca, cb), key2)))
 
     # Per layer, carried through h steps at [k, ...].
-    p = v["params"]
     x64 = jnp.asarray(rng.normal(size=(k, 64)), jnp.float32)
     x128 = jnp.asarray(rng.normal(size=(k, 128)), jnp.float32)
     q4 = jnp.asarray(rng.normal(size=(k, 4)), jnp.float32)

@@ -245,7 +245,9 @@ class WMVCTPlanner:
 
 class MPPIPlanner:
     """MPPI with a model (:class:`taljax.mppi.Planner`: ``workers`` host threads share each
-    plan's rollouts; 1, the default, is :func:`taljax.mppi.plan` bitwise)."""
+    plan's rollouts; 1, the default, is :func:`taljax.mppi.plan` bitwise). With the guide
+    on (``guide_cells``) it computes the guide's field once a map (:meth:`_guide`), not
+    once a plan."""
 
     def __init__(self, name: str, model, variables, config: mppi.MPPIConfig = mppi.MPPIConfig(), workers: int = 1):
         config.validate()
@@ -258,10 +260,21 @@ class MPPIPlanner:
         self.goal = np.asarray(goal, float)
         self.state = mppi.init_state(self.config, jax.random.PRNGKey(seed))
         self.last_plan = None
+        self._field = (None, None)
+
+    def _guide(self, obs: NavObservation, o):
+        """The guide's field for this map and goal: computed on a new map (or goal), else
+        the last one (:func:`taljax.mppi.guide_field`: the same map gives the same field)."""
+        key = (id(obs.emap), obs.emap.time, tuple(obs.emap.center), tuple(np.asarray(obs.goal, float)))
+        if self._field[0] != key:
+            self._field = (key, mppi.guide_field(self.config, self.model, self.variables, o))
+        return self._field[1]
 
     def act(self, obs: NavObservation):
         h = filled_map(obs.emap, obs.pose)
         o = mppi.observation(h, obs.emap.center, obs.pose, obs.goal, obs.prev_delta)
+        if self.config.guide_cells:
+            o = o._replace(guide=self._guide(obs, o))
         u, self.state, info = self.planner(self.state, o)
         self.last_plan = info
         return np.asarray(u, np.float64)

@@ -234,7 +234,7 @@ def test_replay_reads_a_sqlite3_bag_folder(tmp_path):
     folder = RD.write_ros2(str(tmp_path / "sq"), SHORT, "sqlite3", topics=SIM)
     ros1 = RD.write_ros1(str(tmp_path / "drive.bag"), SHORT, topics=SIM)
     assert bag.bag_info(folder)["format"] == "ros2-sqlite3"
-    (d, part), (d1, part1) = read_replay(folder), read_replay(ros1)
+    (d, part), (_, part1) = read_replay(folder), read_replay(ros1)
     assert d.maps.shape == (15, 72, 72) and len(part.ticks["pose"]) > 20
     assert all(np.array_equal(part.ticks[k], part1.ticks[k]) for k in part.ticks)
 

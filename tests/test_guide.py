@@ -16,6 +16,7 @@ from taljax.interfaces import POSE, XY, YAW
 from taljax.models.base import advance
 from taljax.mppi import guide
 from taljax.patches import map_height
+from taljax.terrain import ElevationMap
 
 MAP_LENGTH = 2.88
 N = 64                       # map cells, as the shipped models'
@@ -258,8 +259,9 @@ def test_guide_fields_from_json_and_the_budget():
     assert "\n" not in str(e.value)
 
 
-def test_a_passed_in_field_is_replaced_and_workers_plan_the_same():
-    """The planner computes the field itself: a value passed in changes nothing. The
+def test_a_field_passed_in_is_used_and_workers_plan_the_same():
+    """``mppi.guide_field`` gives the field the plan computes itself: passed in, the same
+    plan (to the round-off of two programs); another field is used (other costs); one of the wrong shape, or one without guide_cells, is refused. The
     multi-threaded planner (the guide in its first program) gives plan's plan to the
     round-off of its blocks (as test_mppi's BATCH_TOL)."""
     k = models.kinematic()
@@ -269,12 +271,48 @@ def test_a_passed_in_field_is_replaced_and_workers_plan_the_same():
     obs = mppi.observation(rng.normal(0, 0.04, (N, N)), [0.0, 0.0], [0.0, 0.1, 0.0, 0.0, 0.0, 0.2], [1.5, 0.4])
     st = mppi.init_state(cfg, jax.random.PRNGKey(1))
     u0, _, info0 = mppi.plan(cfg, k, v, st, obs)
-    _, _, info1 = mppi.plan(cfg, k, v, st, obs._replace(guide=jnp.full((8, 8), 99.0)))
-    np.testing.assert_array_equal(np.asarray(info0.costs), np.asarray(info1.costs))
+    field = mppi.guide_field(cfg, k, v, obs)
+    assert field.shape == (8, 8)
+    u1, _, info1 = mppi.plan(cfg, k, v, st, obs._replace(guide=field))
+    np.testing.assert_allclose(np.asarray(info1.costs), np.asarray(info0.costs), rtol=1e-5)
+    tilted = field + jnp.linspace(0.0, 1.0, 8)[None, :]         # a metre more towards +y
+    _, _, info_t = mppi.plan(cfg, k, v, st, obs._replace(guide=tilted))
+    assert np.abs(np.asarray(info_t.costs) - np.asarray(info0.costs)).max() > 1.0
+    with pytest.raises(ValueError, match=r"obs.guide must be \[8, 8\]"):
+        mppi.plan(cfg, k, v, st, obs._replace(guide=jnp.zeros((4, 4))))
+    off = dataclasses.replace(cfg, guide_cells=0)
+    with pytest.raises(ValueError, match="guide_cells is 0"):
+        mppi.plan(off, k, v, mppi.init_state(off, jax.random.PRNGKey(1)), obs._replace(guide=field))
+    with pytest.raises(ValueError, match="guide_field needs MPPIConfig.guide_cells > 0"):
+        mppi.guide_field(off, k, v, obs)
     with mppi.Planner(cfg, k, v, workers=2) as p:
         u2, _, info2 = p(st, obs)
     np.testing.assert_allclose(np.asarray(info2.costs), np.asarray(info0.costs), rtol=1e-5)
     assert np.abs(np.asarray(u2) - np.asarray(u0)).max() < 1e-4
+
+
+def test_navigation_computes_the_field_once_a_map(monkeypatch):
+    """MPPIPlanner with the guide: one field per map (the same map object and time), a
+    new one when the map changes; its commands those of plans that compute the field
+    themselves (to the round-off of two programs)."""
+    k = models.kinematic()
+    cfg = _cfg(8, samples=64, horizon=8)
+    p = planners.MPPIPlanner("k", k, k.init(), cfg)
+    calls = []
+    real = mppi.guide_field
+    monkeypatch.setattr(mppi, "guide_field", lambda *a: calls.append(1) or real(*a))
+    rng = np.random.default_rng(5)
+    maps = [ElevationMap(rng.normal(0, 0.03, (N, N)).astype(np.float32), RES, (0.0, 0.0), time=t) for t in (0.0, 0.2)]
+    goal = np.array([1.5, 0.4])
+    p.reset(goal, seed=2)
+    state = mppi.init_state(cfg, jax.random.PRNGKey(2))
+    for i, emap in enumerate([maps[0], maps[0], maps[1], maps[1]]):
+        pose = np.array([0.05 * i, 0.0, 0.0, 0.0, 0.0, 0.0])
+        u = p.act(planners.NavObservation(0.1 * i, pose, np.zeros(6), emap, goal))
+        o = mppi.observation(planners.filled_map(emap, pose), emap.center, pose, goal, np.zeros(6))
+        want, state, _ = mppi.plan(cfg, k, p.variables, state, o)
+        np.testing.assert_allclose(u, np.asarray(want), atol=1e-4)
+    assert len(calls) == 2
 
 
 def test_the_field_figure_and_the_cost_benchmark_refuse_bad_input_in_one_line(capsys, tmp_path):

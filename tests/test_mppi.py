@@ -530,7 +530,7 @@ def test_the_plan_compiles_with_the_models_own_xla_options():
         SMALL_TAL, model, v, state, obs).compile()
     if "ynn" in plain.as_text():                 # where this jaxlib uses YNNPACK at all
         assert "ynn" not in tuned.as_text()
-    (u0, s0, i0), (u1, s1, i1) = plain(v, state, obs), tuned(v, state, obs)
+    (u0, _, i0), (u1, _, i1) = plain(v, state, obs), tuned(v, state, obs)
     np.testing.assert_allclose(np.asarray(i1.costs), np.asarray(i0.costs), rtol=BATCHED_COST_RTOL)
     assert np.abs(np.asarray(u1) - np.asarray(u0)).max() < BATCH_TOL
 

@@ -274,7 +274,13 @@ def _core_env(core):
     return _env(**{k: core.env[k] for k in ("ROS_MASTER_URI", "ROS_HOME", "ROS_IP")})
 
 
-def _stop(p, sig=signal.SIGINT, timeout=60):
+# Guards against a hang only: after the signal a node publishes its zero command, writes
+# its stats and leaves rospy, seconds on an idle machine (22 s for the whole closed-loop
+# test alone); CI's loaded 2 cores once took over 60 s for it.
+STOP_GUARD_S = 180
+
+
+def _stop(p, sig=signal.SIGINT, timeout=STOP_GUARD_S):
     if p.poll() is None:
         p.send_signal(sig)
     out, _ = p.communicate(timeout=timeout)
@@ -366,7 +372,7 @@ def test_bad_input_gives_zero_commands_with_reasons_and_recovers(tmp_path, core)
                               str(phase_s)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         robot_out, _ = robot.communicate(timeout=240)
-        drive_out, _ = drive.communicate(timeout=60)
+        drive_out, _ = drive.communicate(timeout=STOP_GUARD_S)
     finally:
         for p in (robot, drive):
             if p.poll() is None:

@@ -26,6 +26,7 @@ REAL_TOPICS = Topics(odometry="/dlio/odom_node/odom", elevation_map="/elevation_
                      command="/cmd_vel")
 ELEVATION_LAYER = "elevation"
 STAMP_EPOCH_NS = 1_700_000_000 * 10**9   # sim time 0 in bag stamps: fixed, so bags are reproducible
+MCAP_MAGIC = b"\x89MCAP0\r\n"           # an MCAP file's first (and last) bytes
 
 
 class BagError(ValueError):

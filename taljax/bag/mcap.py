@@ -11,8 +11,8 @@ from mcap.writer import CompressionType, Writer
 
 from taljax.bag.cdr import (decode_grid_map, decode_odometry, decode_string, decode_twist, encode_grid_map,
                             encode_odometry, encode_string, encode_twist, message_definition)
-from taljax.bag.common import (ELEVATION_LAYER, GRID_MAP, ODOMETRY, ROLES, SIM_TOPICS, STAMP_EPOCH_NS, STRING,
-                               TWIST, BagError, Topics)
+from taljax.bag.common import (ELEVATION_LAYER, GRID_MAP, MCAP_MAGIC, ODOMETRY, ROLES, SIM_TOPICS, STAMP_EPOCH_NS,
+                               STRING, TWIST, BagError, Topics)
 from taljax.bag.messages import check_grid_map_definition, decode_cdr, grid_map_from_message
 from taljax.terrain import ElevationMap
 
@@ -96,9 +96,6 @@ class BagWriter:
             if os.path.exists(self.tmp_path):
                 os.unlink(self.tmp_path)
         return False
-
-
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def is_mcap_file(path: str | os.PathLike) -> bool:

@@ -14,13 +14,12 @@ import hashlib
 import os
 import sqlite3
 
-from taljax.bag.common import BagError
+from taljax.bag.common import MCAP_MAGIC, BagError
 
 FORMATS = ("mcap", "ros1", "ros2-sqlite3", "ros2-mcap")
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 METADATA = "metadata.yaml"
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
 _STORAGE = {"sqlite3": "ros2-sqlite3", "mcap": "ros2-mcap"}
 

@@ -94,12 +94,12 @@ from taljax.costs import (belly_rise, default_running_cost, default_terminal_cos
 from taljax.models.base import initial_state  # noqa: F401
 from taljax.mppi.config import (MAX_SAMPLE_STEPS, PLAN_MEMORY_LIMIT, V4W, MPPIConfig, check_budget,  # noqa: F401
                                 config_dict, config_from_dict, load_config, plan_bytes)
-from taljax.mppi.core import (MPPIState, Observation, PlanInfo, compiler_options, init_state,  # noqa: F401
-                              observation, plan, plan_batch)
+from taljax.mppi.core import (MPPIState, Observation, PlanInfo, compiler_options, guide_field,  # noqa: F401
+                              init_state, observation, plan, plan_batch)
 from taljax.mppi.workers import Planner, check_workers  # noqa: F401
 
 __all__ = ["MAX_SAMPLE_STEPS", "MPPIConfig", "MPPIState", "Observation", "PLAN_MEMORY_LIMIT", "PlanInfo", "Planner",
            "V4W", "belly_rise", "check_budget", "check_workers", "compiler_options", "config_dict", "config_from_dict",
-           "default_running_cost", "default_terminal_cost", "fill_unknown", "goal_distance", "init_state", "initial_state",
-           "load_config", "map_tilt", "obstacle_rise", "observation", "plan", "plan_batch", "plan_bytes",
+           "default_running_cost", "default_terminal_cost", "fill_unknown", "goal_distance", "guide_field", "init_state",
+           "initial_state", "load_config", "map_tilt", "obstacle_rise", "observation", "plan", "plan_batch", "plan_bytes",
            "predicted_stall"]

@@ -37,8 +37,9 @@ class Observation(NamedTuple):
     center: jax.Array    # [2] world x, y of the map centre (m)
     state: jax.Array     # [12] model state: pose [6] and last increment [6]
     goal: jax.Array      # [2] world x, y of the goal (m)
-    # [G, G] the guide's cost-to-go (m; taljax.mppi.guide), which the planner sets inside the
-    # plan when config.guide_cells > 0 (a value passed in is replaced); None: straight line.
+    # [G, G] the guide's cost-to-go (m; taljax.mppi.guide) when config.guide_cells > 0: None,
+    # and the plan computes it; a caller planning again on the same map passes the one
+    # mppi.guide_field made. With guide_cells 0 it must be None (the straight line).
     guide: jax.Array | None = None
 
 
@@ -202,6 +203,14 @@ def _check_inputs(config: MPPIConfig, model, state: MPPIState, obs: Observation,
             ("state.nominal", state.nominal, (config.horizon, 2), "config.horizon x (throttle, steering)")):
         if _shape(x) != lead + want:
             raise ValueError(f"{name} must be {list(lead + want)} ({what}), got {_shape(x)}")
+    if obs.guide is not None:
+        g = config.guide_cells
+        if not g:
+            raise ValueError("obs.guide is given but MPPIConfig.guide_cells is 0: the goal terms would read a "
+                             "field the config says is off (pass None, or set guide_cells)")
+        if _shape(obs.guide) != lead + (g, g):
+            raise ValueError(f"obs.guide must be {shown}{g}, {g}] (guide_cells; mppi.guide_field makes it), got "
+                             f"{_shape(obs.guide)}")
     if not isinstance(obs.heights, jax.core.Tracer):
         known = np.isfinite(np.asarray(obs.heights)).any(axis=(-2, -1))
         if not known.all():
@@ -265,18 +274,39 @@ def _plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Obse
 
 def _prepare(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
     """Once per plan: the map filled and embedded, the guide's cost-to-go where
-    ``config.guide_cells`` (``obs.guide``), the goal normaliser ``d0``, the clipped warm
+    ``config.guide_cells`` and none is passed in (``obs.guide``), the goal normaliser ``d0``, the clipped warm
     start. Returns ``(obs, ctx, d0, nominal [H, 2])``."""
-    obs = obs._replace(heights=_fill_if_unknown(jnp.asarray(obs.heights, jnp.float32)), guide=None)
+    obs = obs._replace(heights=_fill_if_unknown(jnp.asarray(obs.heights, jnp.float32)))
     lo, hi = _bounds(config)
     ctx = model.embed_map(variables, obs.heights, obs.center)
-    if config.guide_cells:
-        terrain = guide.terrain_config(config)
-        field = guide.guide(config, model, variables, ctx, obs,
-                            lambda x: default_running_cost(terrain, x, None, obs, 1.0))
-        obs = obs._replace(guide=field)
+    if config.guide_cells and obs.guide is None:
+        obs = obs._replace(guide=_guide(config, model, variables, ctx, obs))
     d0 = jnp.maximum(goal_distance(config, obs.state, obs), config.goal_scale)
     return obs, ctx, d0, jnp.clip(state.nominal.astype(jnp.float32), lo, hi)
+
+
+def _guide(config: MPPIConfig, model, variables, ctx, obs: Observation):
+    terrain = guide.terrain_config(config)
+    return guide.guide(config, model, variables, ctx, obs, lambda x: default_running_cost(terrain, x, None, obs, 1.0))
+
+
+def guide_field(config: MPPIConfig, model, variables: Any, obs: Observation) -> jax.Array:
+    """The guide's cost-to-go ``[G, G]`` (m; :mod:`taljax.mppi.guide`) on ``obs``'s map
+    to its goal, what :func:`plan` computes itself where ``obs.guide`` is None. It depends
+    on the map, its centre and the goal only (the probes start on the cells, not at the
+    robot), so a caller that plans several times on one map (navigation: maps at 5 Hz,
+    plans at 10) computes it once and passes it in as ``obs.guide``. Checked as
+    :func:`plan`; ``ValueError`` where ``config.guide_cells`` is 0."""
+    if not config.guide_cells:
+        raise ValueError("guide_field needs MPPIConfig.guide_cells > 0 (the guide is off)")
+    _check_inputs(config, model, init_state(config, jax.random.PRNGKey(0)), obs._replace(guide=None))
+    return _guide_field(config, model, variables, obs._replace(guide=None))
+
+
+@_program(("config", "model"))
+def _guide_field(config: MPPIConfig, model, variables: Any, obs: Observation):
+    obs = obs._replace(heights=_fill_if_unknown(jnp.asarray(obs.heights, jnp.float32)))
+    return _guide(config, model, variables, model.embed_map(variables, obs.heights, obs.center), obs)
 
 
 def _bounds(config: MPPIConfig):
