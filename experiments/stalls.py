@@ -7,7 +7,10 @@ predicts for the commands the planner sent there.
 each trial's outcome and its time). A trial ends ``stuck`` after the robot moved less than
 the monitor's 5 cm in 5 s, so the robot was stalled over the last 5 s before that event:
 every open-loop start there with ``--horizon`` steps left before the event is a *stall
-start*; every start of a trial that reached its goal is a *driving start*. For each start
+start*; every start in the horizon before that window (the robot still moving, its
+rollout ending in the stall) is an *approach start*; every start of a trial that reached
+its goal is a *driving start*. A model given a stall start sees the robot standing (its
+last increment about 0); only at approach starts must it see the stall in the terrain. For each start
 and model: the planar progress over the horizon, true (the recording) and predicted (the
 model from the true state, the recorded commands, the map at the start), in metres.
 
@@ -43,20 +46,22 @@ def _trial_events(ds) -> list[dict]:
 
 
 def starts(ds, events: list[dict], horizon: int, stride: int = 1) -> dict[str, np.ndarray]:
-    """``{"stall": ticks, "driving": ticks}``: open-loop starts (the ``all`` view's) in stall
-    windows of stuck trials and in trials that reached the goal (``events``: :func:`_trial_events`)."""
+    """``{"stall": ticks, "approach": ticks, "driving": ticks}``: open-loop starts (the ``all``
+    view's) in stall windows of stuck trials, in the horizon before them, and in trials that
+    reached the goal (``events``: :func:`_trial_events`)."""
     a = ds.arrays
     ok = ds.view("all").sequence_starts(horizon)
     bag, t = np.asarray(a["tick_bag"])[ok], np.asarray(a["tick_time"])[ok]
-    stall, driving = [], []
+    stall, approach, driving = [], [], []
     for e in events:
         mine = bag == e["index"]
         if e["outcome"] == "stuck":
             stall.append(ok[mine & (t >= e["t"] - STALL_S) & (t + 0.1 * horizon <= e["t"] + 1e-6)])
+            approach.append(ok[mine & (t >= e["t"] - STALL_S - 0.1 * horizon) & (t < e["t"] - STALL_S - 1e-6)])
         elif e["outcome"] == "success":
             driving.append(ok[mine][::stride])
     cat = lambda x: np.concatenate(x).astype(np.int64) if x else np.zeros(0, np.int64)   # noqa: E731
-    return {"stall": cat(stall), "driving": cat(driving)}
+    return {"stall": cat(stall), "approach": cat(approach), "driving": cat(driving)}
 
 
 def progress(ds, model, variables, ticks: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -97,7 +102,8 @@ def run(args) -> dict:
             raw[(name, kind)] = (true, pred)
             res["models"][name][kind] = {"true_m_mean": float(true.mean()), "pred_m_mean": float(pred.mean()),
                                          "pred_over_sees": float((pred > SEES).mean()),
-                                         "abs_error_m_mean": float(np.abs(pred - true).mean())}
+                                         "abs_error_m_mean": float(np.abs(pred - true).mean()),
+                                         "correlation": _correlation(true, pred)}
     os.makedirs(args.out, exist_ok=True)
     from taljax._fs import atomic_file
 
@@ -110,21 +116,35 @@ def run(args) -> dict:
     return res
 
 
+def _correlation(true: np.ndarray, pred: np.ndarray) -> float | None:
+    """Pearson's r of predicted and true progress over the starts (None: fewer than 2, or
+    either constant): does the model rank the starts by how far the robot got?"""
+    if len(true) < 2 or np.std(true) == 0 or np.std(pred) == 0:
+        return None
+    return float(np.corrcoef(true, pred)[0, 1])
+
+
 def markdown(res: dict) -> str:
     h = res["horizon"]
     lines = ["# Do the models see the stalls?", "", f"Made by `{res['command']}`.", "",
              f"Trials: {res['trials']['success']} reached the goal, {res['trials']['stuck']} stuck, "
              f"{res['trials']['rollover']} rolled over. Starts: {res['starts']['stall']} in the last "
-             f"{res['stall_window_s']:g} s before a stuck event, {res['starts']['driving']} in successful trials. "
+             f"{res['stall_window_s']:g} s before a stuck event, {res['starts'].get('approach', 0)} in the "
+             f"{h / 10:g} s before that (approach: moving, the rollout ending in the stall), {res['starts']['driving']} in "
+             f"successful trials. r: Pearson's correlation of predicted and true progress over the approach "
+             f"starts. "
              f"Planar progress over {h} steps ({h / 10:g} s), metres, mean; 'over {res['sees_below_m']:g} m': the "
              f"share of starts where the model predicts more.", "",
-             "| model | stall: true | stall: predicted | stall: over | driving: true | driving: predicted |",
-             "|---|---|---|---|---|---|"]
+             "| model | stall: true | stall: predicted | stall: over | approach: true | approach: predicted | "
+             "approach: r | driving: true | driving: predicted |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, m in res["models"].items():
-        s, d = m.get("stall"), m.get("driving")
+        s, ap, d = m.get("stall"), m.get("approach"), m.get("driving")
         cell = lambda x, k: "–" if x is None else f"{x[k]:.3f}"   # noqa: E731
         over = "–" if s is None else f"{100 * s['pred_over_sees']:.0f}%"
         lines.append(f"| {name} | {cell(s, 'true_m_mean')} | {cell(s, 'pred_m_mean')} | {over} | "
+                     f"{cell(ap, 'true_m_mean')} | {cell(ap, 'pred_m_mean')} | "
+                     f"{'–' if ap is None or ap['correlation'] is None else format(ap['correlation'], '.2f')} | "
                      f"{cell(d, 'true_m_mean')} | {cell(d, 'pred_m_mean')} |")
     return "\n".join(lines) + "\n"
 
@@ -139,7 +159,7 @@ def _plot(raw: dict, res: dict, path: str) -> None:
 
     fig, axes = plt.subplots(1, len(MODELS), figsize=(3.2 * len(MODELS), 3.2), sharex=True, sharey=True)
     for ax, name in zip(np.atleast_1d(axes), MODELS):
-        for kind, color in (("driving", "tab:green"), ("stall", "tab:red")):
+        for kind, color in (("driving", "tab:green"), ("approach", "tab:orange"), ("stall", "tab:red")):
             if (name, kind) in raw:
                 true, pred = raw[(name, kind)]
                 ax.scatter(true, pred, s=4, alpha=0.4, color=color, label=kind)

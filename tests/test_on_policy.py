@@ -117,8 +117,9 @@ def test_bad_settings_are_refused_in_one_line_before_any_work(small_data, tmp_pa
 def test_stalls_finds_the_stall_window_of_a_stuck_trial(tmp_path):
     """experiments/stalls.py on the bag of a rule-based trial that ends stuck (tricky layout
     1000, at 11.7 s): its stall starts are the ticks of the last 5 s with 2 s left before
-    the event, along which the robot moved less than the monitor's 5 cm (what stuck means);
-    every model gets a row, and the report's files are written."""
+    the event, along which the robot moved less than the monitor's 5 cm (what stuck means),
+    its approach starts the horizon's ticks before them; every model gets a row, and the
+    report's files are written."""
     from taljax import dataset as D
     from taljax.trial_outputs import TrialOutputs
 
@@ -133,6 +134,8 @@ def test_stalls_finds_the_stall_window_of_a_stuck_trial(tmp_path):
     assert res["trials"] == {"success": 0, "stuck": 1, "rollover": 0}
     n_window = round((mod.STALL_S - 0.1 * res["horizon"]) * 10) + 1          # 31 ticks, 0.1 s apart
     assert 0.8 * n_window <= res["starts"]["stall"] <= n_window and res["starts"]["driving"] == 0
+    # The approach: the horizon's 20 ticks before the stall window (the trial is long enough).
+    assert 0.8 * res["horizon"] <= res["starts"]["approach"] <= res["horizon"]
     for name in mod.MODELS:
         assert res["models"][name]["stall"]["true_m_mean"] < 0.05            # stuck: < 5 cm in 5 s
     assert (out / "stalls.png").stat().st_size > 0
