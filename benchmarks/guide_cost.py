@@ -2,17 +2,17 @@
 
 For each model (TAL fast, explicit patch, kinematic) with ``taljax.planners.NAV_MPPI``
 (400 samples x 20 steps) and the guide off and at each ``--cells``: the median wall time of
-a plan after compilation, and, with the guide, of the field alone (:func:`taljax.mppi.guide_field`)
-and of a plan given it (navigation computes the field once a map and plans twice on it) (``block_until_ready``), in rotating blocks so that every
-variant sees the same phases of a noisy machine (the median over blocks of each block's
-median), and the compile time (the first call) on its own. The map: what the robot sees
+a plan after compilation (``block_until_ready``), and, with the guide, of the field alone
+(:func:`taljax.mppi.guide_field`) and of a plan given it (navigation computes the field
+once a map and plans twice on it), in rotating blocks so that every variant sees the same
+phases of a noisy machine (the median over blocks of each block's median), and the compile time (the first call) on its own. The map: what the robot sees
 40% of the way across hard layout ``--seed`` (:func:`taljax.terrain.course`).
 
     python benchmarks/guide_cost.py [--cells 8,12,16] [--calls 20] [--blocks 5] [--json FILE]
 
 Prints a table; writes ``{"rows": [{"model", "guide_cells", "what" (plan, field, plan given
-the field), "plan_ms" (the call's), "hz", "compile_s", "probes"}], "cpu"}`` to ``--json`` (default ``benchmarks/out/guide_cost.json``;
-the committed one: ``--json benchmarks/results/guide_cost.json``).
+the field), "plan_ms" (the call's), "hz", "compile_s", "probes"}], "cpu"}`` to ``--json``
+(default ``benchmarks/out/guide_cost.json``; the committed one: ``--json benchmarks/results/guide_cost.json``).
 """
 
 from __future__ import annotations

@@ -130,8 +130,8 @@ def markdown(res: dict) -> str:
              f"Trials: {res['trials']['success']} reached the goal, {res['trials']['stuck']} stuck, "
              f"{res['trials']['rollover']} rolled over. Starts: {res['starts']['stall']} in the last "
              f"{res['stall_window_s']:g} s before a stuck event, {res['starts'].get('approach', 0)} in the "
-             f"{h / 10:g} s before that (approach: moving, the rollout ending in the stall), {res['starts']['driving']} in "
-             f"successful trials. r: Pearson's correlation of predicted and true progress over the approach "
+             f"{h / 10:g} s before that (approach: moving, the rollout ending in the stall), "
+             f"{res['starts']['driving']} in successful trials. r: Pearson's correlation of predicted and true progress over the approach "
              f"starts. "
              f"Planar progress over {h} steps ({h / 10:g} s), metres, mean; 'over {res['sees_below_m']:g} m': the "
              f"share of starts where the model predicts more.", "",

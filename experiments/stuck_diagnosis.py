@@ -20,7 +20,9 @@ driven again by the same planner:
 
 Writes ``stuck_diagnosis.json`` and ``.md`` to ``--out``; refused in one line: a file that
 is no navigate run, a run that is not lockstep (a realtime trial is not driven the same
-twice), one without a stuck trial, a ``--limit`` below 1.
+twice), one without a stuck trial or whose stuck trials lack their seed and time, a
+``--limit`` below 1. A replay that ends before the look (it drove otherwise) is a row
+saying so, without terrain terms.
 """
 
 from __future__ import annotations
@@ -74,8 +76,14 @@ def _read_run(path: str) -> dict:
         raise LoopError(f"--run {path}: not a taljax navigate --json run")
     if run.get("mode", "lockstep") != "lockstep":
         raise LoopError(f"--run {path}: a {run['mode']} run (only a lockstep trial is driven the same again)")
-    if not any(t.get("outcome") == "stuck" for t in run["trials"]):
+    stuck = [t for t in run["trials"] if isinstance(t, dict) and t.get("outcome") == "stuck"]
+    if not stuck:
         raise LoopError(f"--run {path}: no trial ended stuck")
+    if not run.get("terrain") and run.get("level") is None:
+        raise LoopError(f"--run {path}: names neither a course level nor a terrain file")
+    for t in stuck:
+        if not (isinstance(t.get("seed"), int) and isinstance(t.get("time_s"), (int, float))):
+            raise LoopError(f"--run {path}: a stuck trial without its seed and time_s ({t.get('seed')!r})")
     return run
 
 
@@ -108,30 +116,38 @@ def diagnose(run: dict, cfg, limit: int, show_progress: bool = True) -> dict:
         look = _Forced(planner, look=end - LOOK_S)
         again = navigate.run_trial(look, ter, t["seed"], navigate.TrialConfig(level=run["level"],
                                                                               time_limit_s=end - LOOK_S + 0.3))
-        # The replay must be the recorded drive (the same planner, config and code), or what
-        # it finds is another trial's.
+        # The replay must be the recorded drive (the same planner, config and code: both
+        # paths rounded alike by the trial record), or what it finds is another trial's.
         n = min(len(again["path"]), len(t.get("path", [])))
-        same = bool(n) and np.allclose(np.asarray(again["path"][:n]), np.asarray(t["path"][:n]), atol=1e-9)
-        row = {"seed": t["seed"], "stuck_at_s": end, "same_drive": same, **_terrain_terms(cfg, look.seen)}
+        same = bool(n) and np.array_equal(np.asarray(again["path"][:n]), np.asarray(t["path"][:n]))
+        row = {"seed": t["seed"], "stuck_at_s": end, "same_drive": bool(same and look.seen is not None)}
+        if look.seen is None:     # the replay ended (another outcome) before the look: nothing to read
+            row.update(replay_ended_s=again["time_s"], high_centred=None, forced_moved_m=None)
+            rows.append(row)
+            continue
+        row.update(_terrain_terms(cfg, look.seen))
         row["high_centred"] = row["belly_rise_m"] > cfg.belly_clearance
         moved = {}
         for u in FORCED:
-            start = end - FORCE_S
+            start = max(end - FORCE_S, 0.0)
             rec = navigate.run_trial(_Forced(planner, start, u), ter, t["seed"],
                                      navigate.TrialConfig(level=run["level"], time_limit_s=start + FORCE_FOR_S))
             path = np.asarray(rec["path"])[:, :2]
             k = int(round(start * 10))            # path: one pose a 0.1 s tick from 0
-            moved[f"{u[0]:g},{u[1]:g}"] = float(np.max(np.linalg.norm(path[k:] - path[k], axis=1)))
+            moved[f"{u[0]:g},{u[1]:g}"] = (float(np.max(np.linalg.norm(path[k:] - path[k], axis=1)))
+                                           if k < len(path) else None)   # None: it ended before the command
         row["forced_moved_m"] = moved
         rows.append(row)
     return {"planner": run["planner"], "level": run["level"], "stuck_trials": len(stuck),
             "belly_clearance_m": cfg.belly_clearance, "look_s_before": LOOK_S, "force_s_before": FORCE_S,
             "force_for_s": FORCE_FOR_S, "rows": rows,
-            "high_centred": sum(r["high_centred"] for r in rows), "same_drive": sum(r["same_drive"] for r in rows)}
+            "high_centred": sum(bool(r["high_centred"]) for r in rows),
+            "same_drive": sum(r["same_drive"] for r in rows)}
 
 
 def markdown(res: dict, command: str) -> str:
-    keys = list(res["rows"][0]["forced_moved_m"]) if res["rows"] else []
+    keys = [f"{u[0]:g},{u[1]:g}" for u in FORCED]
+    num = lambda v, f=".3f": "–" if v is None else format(v, f)    # noqa: E731
     lines = ["# Why the robot got stuck", "", f"Made by `{command}`.", "",
              f"{res['planner']}, {res['stuck_trials']} stuck trials replayed. Terrain terms {res['look_s_before']:g} s "
              f"before the stuck event (belly rise above {res['belly_clearance_m']:g} m: high-centred; "
@@ -142,9 +158,13 @@ def markdown(res: dict, command: str) -> str:
              + " | ".join(f"moved at {k}" for k in keys) + " |",
              "|---|---|---|---|---|" + "---|" * len(keys)]
     for r in res["rows"]:
+        if r["forced_moved_m"] is None:
+            lines.append(f"| {r['seed']} | {r['stuck_at_s']:.1f} | replay ended at {r['replay_ended_s']:.1f} s, "
+                         f"before the look | | |" + " |" * len(keys))
+            continue
         lines.append(f"| {r['seed']} | {r['stuck_at_s']:.1f} | {r['belly_rise_m']:.3f} | {r['obstacle_rise_m']:.3f} | "
                      f"{r['ground_roll_deg']:.1f} / {r['ground_pitch_deg']:.1f} | "
-                     + " | ".join(f"{r['forced_moved_m'][k]:.3f}" for k in keys) + " |")
+                     + " | ".join(num(r["forced_moved_m"][k]) for k in keys) + " |")
     return "\n".join(lines) + "\n"
 
 

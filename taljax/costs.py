@@ -13,7 +13,7 @@ bilinear (:func:`taljax.patches.map_height`) in the map frame.
 * :func:`obstacle_rise`, :func:`belly_rise`, :func:`map_tilt`: what the terms probe;
 * :func:`predicted_stall`: the trajectory term on a rollout the model predicts to stall;
 * :func:`goal_distance`: the distance the goal terms pay, straight or the guide's
-  cost-to-go (:mod:`taljax.mppi.guide`) where the planner computed one;
+  cost-to-go (:mod:`taljax.mppi.guide`) where the observation holds one;
 * :func:`fill_unknown`: unknown (non-finite) cells take the nearest known cell's height.
 """
 
@@ -113,7 +113,7 @@ def map_tilt(config: MPPIConfig, x, obs: Observation):
 
 def goal_distance(config: MPPIConfig, x, obs: Observation):
     """Distance (m) from pose ``x`` to the goal that the goal terms pay: the straight line,
-    or where ``obs.guide`` holds a cost-to-go ``[G, G]`` (the planner sets it when
+    or where ``obs.guide`` holds a cost-to-go ``[G, G]`` (the plan computes it, or is given it, when
     ``config.guide_cells > 0``), that field read bilinearly between the coarse cells'
     centres (:func:`taljax.mppi.guide.cell_centres`) plus the straight distance from the
     nearest point of their span (beyond it: off the map). The cells are a map of

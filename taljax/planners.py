@@ -260,21 +260,25 @@ class MPPIPlanner:
         self.goal = np.asarray(goal, float)
         self.state = mppi.init_state(self.config, jax.random.PRNGKey(seed))
         self.last_plan = None
-        self._field = (None, None)
+        self._field = None
 
-    def _guide(self, obs: NavObservation, o):
-        """The guide's field for this map and goal: computed on a new map (or goal), else
-        the last one (:func:`taljax.mppi.guide_field`: the same map gives the same field)."""
-        key = (id(obs.emap), obs.emap.time, tuple(obs.emap.center), tuple(np.asarray(obs.goal, float)))
-        if self._field[0] != key:
-            self._field = (key, mppi.guide_field(self.config, self.model, self.variables, o))
-        return self._field[1]
+    def _guide(self, o):
+        """The guide's field for this map and goal: computed when the filled heights, the
+        map's centre or the goal differ from the last plan's, else the last one
+        (:func:`taljax.mppi.guide_field` is a function of those three alone). By content,
+        not by the map object: a ROS node resamples each map into a new one, and a
+        standing robot's new map has the old centre."""
+        key = (np.asarray(o.heights), np.asarray(o.center), np.asarray(o.goal))
+        last = self._field
+        if last is None or not all(np.array_equal(a, b) for a, b in zip(key, last[0])):
+            self._field = last = (key, mppi.guide_field(self.config, self.model, self.variables, o))
+        return last[1]
 
     def act(self, obs: NavObservation):
         h = filled_map(obs.emap, obs.pose)
         o = mppi.observation(h, obs.emap.center, obs.pose, obs.goal, obs.prev_delta)
         if self.config.guide_cells:
-            o = o._replace(guide=self._guide(obs, o))
+            o = o._replace(guide=self._guide(o))
         u, self.state, info = self.planner(self.state, o)
         self.last_plan = info
         return np.asarray(u, np.float64)

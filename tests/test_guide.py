@@ -261,8 +261,8 @@ def test_guide_fields_from_json_and_the_budget():
 
 def test_a_field_passed_in_is_used_and_workers_plan_the_same():
     """``mppi.guide_field`` gives the field the plan computes itself: passed in, the same
-    plan (to the round-off of two programs); another field is used (other costs); one of the wrong shape, or one without guide_cells, is refused. The
-    multi-threaded planner (the guide in its first program) gives plan's plan to the
+    plan (to the round-off of two programs); another field is used (other costs); one of
+    the wrong shape, or one without guide_cells, is refused. The multi-threaded planner (the guide in its first program) gives plan's plan to the
     round-off of its blocks (as test_mppi's BATCH_TOL)."""
     k = models.kinematic()
     v = k.init()
@@ -277,7 +277,7 @@ def test_a_field_passed_in_is_used_and_workers_plan_the_same():
     np.testing.assert_allclose(np.asarray(info1.costs), np.asarray(info0.costs), rtol=1e-5)
     tilted = field + jnp.linspace(0.0, 1.0, 8)[None, :]         # a metre more towards +y
     _, _, info_t = mppi.plan(cfg, k, v, st, obs._replace(guide=tilted))
-    assert np.abs(np.asarray(info_t.costs) - np.asarray(info0.costs)).max() > 1.0
+    assert not np.allclose(np.asarray(info_t.costs), np.asarray(info0.costs), rtol=1e-3)   # far over round-off
     with pytest.raises(ValueError, match=r"obs.guide must be \[8, 8\]"):
         mppi.plan(cfg, k, v, st, obs._replace(guide=jnp.zeros((4, 4))))
     off = dataclasses.replace(cfg, guide_cells=0)
@@ -292,9 +292,11 @@ def test_a_field_passed_in_is_used_and_workers_plan_the_same():
 
 
 def test_navigation_computes_the_field_once_a_map(monkeypatch):
-    """MPPIPlanner with the guide: one field per map (the same map object and time), a
-    new one when the map changes; its commands those of plans that compute the field
-    themselves (to the round-off of two programs)."""
+    """MPPIPlanner with the guide: one field per map by content (the same heights, centre
+    and goal: a new map object of the same content, as a ROS node's resampled map, reuses
+    it), a new one for other heights with the same time and centre, for another goal and
+    after a reset; its commands those of plans that compute the field themselves (to the
+    round-off of two programs)."""
     k = models.kinematic()
     cfg = _cfg(8, samples=64, horizon=8)
     p = planners.MPPIPlanner("k", k, k.init(), cfg)
@@ -302,17 +304,24 @@ def test_navigation_computes_the_field_once_a_map(monkeypatch):
     real = mppi.guide_field
     monkeypatch.setattr(mppi, "guide_field", lambda *a: calls.append(1) or real(*a))
     rng = np.random.default_rng(5)
-    maps = [ElevationMap(rng.normal(0, 0.03, (N, N)).astype(np.float32), RES, (0.0, 0.0), time=t) for t in (0.0, 0.2)]
+    h0, h1 = (rng.normal(0, 0.03, (N, N)).astype(np.float32) for _ in range(2))
+    m0 = ElevationMap(h0, RES, (0.0, 0.0), time=0.0)
     goal = np.array([1.5, 0.4])
+    steps = [(m0, goal, 1), (m0, goal, 1), (ElevationMap(h0.copy(), RES, (0.0, 0.0), time=0.0), goal, 1),
+             (ElevationMap(h1, RES, (0.0, 0.0), time=0.0), goal, 2), (ElevationMap(h1, RES, (0.0, 0.0), time=0.2),
+                                                                     goal + [0.0, 0.3], 3)]
     p.reset(goal, seed=2)
     state = mppi.init_state(cfg, jax.random.PRNGKey(2))
-    for i, emap in enumerate([maps[0], maps[0], maps[1], maps[1]]):
+    for i, (emap, g, n_calls) in enumerate(steps):
         pose = np.array([0.05 * i, 0.0, 0.0, 0.0, 0.0, 0.0])
-        u = p.act(planners.NavObservation(0.1 * i, pose, np.zeros(6), emap, goal))
-        o = mppi.observation(planners.filled_map(emap, pose), emap.center, pose, goal, np.zeros(6))
+        u = p.act(planners.NavObservation(0.1 * i, pose, np.zeros(6), emap, g))
+        o = mppi.observation(planners.filled_map(emap, pose), emap.center, pose, g, np.zeros(6))
         want, state, _ = mppi.plan(cfg, k, p.variables, state, o)
         np.testing.assert_allclose(u, np.asarray(want), atol=1e-4)
-    assert len(calls) == 2
+        assert len(calls) == n_calls, i
+    p.reset(goal, seed=2)
+    p.act(planners.NavObservation(0.0, np.zeros(6), np.zeros(6), m0, goal))
+    assert len(calls) == 4                      # a reset forgets the field
 
 
 def test_the_field_figure_and_the_cost_benchmark_refuse_bad_input_in_one_line(capsys, tmp_path):

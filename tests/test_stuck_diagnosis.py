@@ -6,11 +6,17 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from taljax import navigate
+from taljax.robot import VehicleParams
 
 from _experiments import load
+
+# Backing out for the forced time goes at most the reverse top speed's distance; 10% over
+# it for the suspension's settling and the wheels' slip on the rock.
+REVERSE_SLACK = 1.1
 
 
 def test_a_stuck_trial_is_replayed_as_recorded(tmp_path):
@@ -28,9 +34,10 @@ def test_a_stuck_trial_is_replayed_as_recorded(tmp_path):
     res = json.loads((out / "stuck_diagnosis.json").read_text())
     assert res["stuck_trials"] == 1 and res["same_drive"] == 1
     row = res["rows"][0]
-    assert row["seed"] == 1000 and row["high_centred"] == (row["belly_rise_m"] > res["belly_clearance_m"])
+    assert row["seed"] == 1000 and np.isfinite(row["belly_rise_m"]) and len(row["pose"]) == 6
     assert set(row["forced_moved_m"]) == {f"{u[0]:g},{u[1]:g}" for u in mod.FORCED}
-    assert all(0.0 <= v < 5.0 for v in row["forced_moved_m"].values())    # m in 3 s: at most the top speed's
+    most = VehicleParams().max_speed_reverse * mod.FORCE_FOR_S * REVERSE_SLACK
+    assert all(0.0 <= v <= most for v in row["forced_moved_m"].values())
     assert (out / "stuck_diagnosis.md").read_text().count("\n| 1000 |") == 1
 
 
@@ -42,6 +49,10 @@ def test_a_stuck_trial_is_replayed_as_recorded(tmp_path):
     ({"planner": "nope", "level": "tricky", "trials": [{"seed": 1, "outcome": "stuck", "time_s": 9.0}]}, [],
      "is no taljax planner"),
     ({"planner": "rb", "trials": []}, ["--limit", "0"], "--limit must be >= 1"),
+    ({"planner": "rb", "trials": [{"seed": 1, "outcome": "stuck", "time_s": 9.0}]}, [],
+     "names neither a course level nor a terrain file"),
+    ({"planner": "rb", "level": "tricky", "trials": [{"seed": 1, "outcome": "stuck"}]}, [],
+     "a stuck trial without its seed and time_s"),
 ])
 def test_bad_input_is_refused_in_one_line(tmp_path, capsys, content, extra, message):
     run = tmp_path / "run.json"

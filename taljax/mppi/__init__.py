@@ -27,7 +27,8 @@ Nothing fails silently:
   memory :func:`plan_bytes` within :data:`PLAN_MEMORY_LIMIT`, half the machine's, and
   ``samples * horizon * iterations`` within :data:`MAX_SAMPLE_STEPS`), a map that is
   not square or not the model's ``map_cells``, a state, centre, goal or nominal of the wrong
-  shape, a map with no known cell, a non-finite state, centre, goal or nominal. Shapes are
+  shape, a guide field (``Observation.guide``) not ``[G, G]`` or given with the guide off, a
+  map with no known cell, a non-finite state, centre, goal, nominal or guide field. Shapes are
   checked on tracers too (``plan`` inside a user's ``jit`` / ``vmap``); values only on
   concrete arrays. (Traced, a map with no known cell stays unknown, and a non-finite
   state or goal gives non-finite costs: every sample then fails, the nominal is kept and

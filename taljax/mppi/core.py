@@ -218,8 +218,9 @@ def _check_inputs(config: MPPIConfig, model, state: MPPIState, obs: Observation,
             raise ValueError(f"obs.heights has no known (finite) cell{which}: nothing to plan on")
     for name, x, what in (("obs.state", obs.state, "the robot's pose and last increment"),
                           ("obs.goal", obs.goal, "the goal"), ("obs.center", obs.center, "the map centre"),
-                          ("state.nominal", state.nominal, "the warm start; mppi.init_state gives a zero one")):
-        if not isinstance(x, jax.core.Tracer):
+                          ("state.nominal", state.nominal, "the warm start; mppi.init_state gives a zero one"),
+                          ("obs.guide", obs.guide, "the guide's cost-to-go; mppi.guide_field makes it")):
+        if x is not None and not isinstance(x, jax.core.Tracer):
             a = np.asarray(x)
             bad = ~np.isfinite(a)
             if bad.any():

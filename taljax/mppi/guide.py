@@ -3,7 +3,8 @@
 MPPI sees 2 s ahead. Where a rock blocks the direct line, a sample that steers round it
 gains little on the straight-line goal distance within the horizon, and the planner
 pushes on into the rock. The guide replaces that distance by a cost-to-go over the whole
-map, computed once per plan, in which the model itself decides where the robot can drive:
+map (once per map: :func:`taljax.mppi.guide_field`; navigation plans twice on each), in
+which the model itself decides where the robot can drive:
 
 * **Probes.** A coarse grid of ``G x G`` cells over the map (``G = guide_cells``, cell
   ``(i, j)`` centred at ``center + ((i + 0.5) s - L / 2, (j + 0.5) s - L / 2)``, ``s = L /
