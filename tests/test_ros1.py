@@ -356,6 +356,47 @@ def test_closed_loop_through_roscore_reaches_the_goal(tmp_path, core):
     assert "stopped (interrupted (SIGINT)): zero command published" in drive_out
 
 
+# The drive node in-process, its publisher made to swallow a SIGINT the way rospy's own
+# bare ``except:`` clauses do (topics.py, closing a dead connection inside publish): the
+# signal lands inside a try whose except takes everything.
+_SWALLOWING_NODE = r"""
+import json, os, signal, time
+from taljax import _interrupt
+from taljax.ros1 import drive, import_rospy
+rospy = import_rospy()
+real, calls = rospy.Publisher.publish, []
+
+def publish(self, *a, **kw):
+    calls.append(time.monotonic())
+    if len(calls) == 5:
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)                  # the handler raises here...
+        except:                              # noqa: E722 ...and this takes it, as rospy's do
+            pass
+    return real(self, *a, **kw)
+
+rospy.Publisher.publish = publish
+with _interrupt.handling():
+    rep = drive.run(drive.DriveConfig(planner="rb", topics="sim", goal=(3.0, 0.0)), argv=["taljax"], duration_s=30.0)
+print(json.dumps({"ended": rep["ended"], "after_s": calls[-1] - calls[4], "publishes": len(calls)}))
+"""
+
+
+@needs_ros
+def test_an_interrupt_a_bare_except_swallowed_still_ends_the_node(core):
+    """A SIGINT that lands inside a bare ``except:`` (rospy has them in its publish path)
+    is swallowed there; the node still ends on it at its next tick (``_interrupt.check``),
+    with the final zero command, instead of driving on to ``--duration``. Before the check
+    the loop ran on: CI's closed-loop test hung after its Ctrl-C, twice in four runs."""
+    r = subprocess.run([sys.executable, "-c", _SWALLOWING_NODE], capture_output=True, text=True,
+                       timeout=STOP_GUARD_S, env=_core_env(core))
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    rep = json.loads(r.stdout.strip().splitlines()[-1])
+    assert rep["ended"] == "interrupted (SIGINT)", rep
+    assert rep["after_s"] < 2.0, rep           # the next tick or two (10 Hz), not the 30 s duration
+
+
 @needs_ros
 def test_bad_input_gives_zero_commands_with_reasons_and_recovers(tmp_path, core):
     """A scripted robot (tests/_ros1_robot.py) feeds the node no map, good data, a GridMap of an

@@ -396,8 +396,13 @@ def run(cfg: DriveConfig, argv=None, duration_s: float | None = None, on_ready=N
     t_end = None if duration_s is None else time.monotonic() + duration_s
     next_t = time.monotonic()
     ended = "duration"
+    from taljax import _interrupt
+
     try:
         while t_end is None or time.monotonic() < t_end:
+            # rospy's bare excepts (closing a dead connection in publish, for one) swallow a
+            # KeyboardInterrupt that lands inside them: the signal is still on record, so end now.
+            _interrupt.check()
             if rospy.is_shutdown():
                 ended = "ROS shutdown (e.g. rosnode kill)"
                 break
@@ -410,8 +415,6 @@ def run(cfg: DriveConfig, argv=None, duration_s: float | None = None, on_ready=N
                 node.stats["overruns"] += 1
                 next_t = time.monotonic()
     except KeyboardInterrupt:           # Ctrl-C / SIGTERM (taljax._interrupt): the way a node is ended
-        from taljax import _interrupt
-
         ended = f"interrupted ({_interrupt.received() or 'SIGINT'})"
         _interrupt.acknowledge()        # the expected end: the report is still written
     finally:

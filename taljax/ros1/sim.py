@@ -115,10 +115,13 @@ class _Robot:
 
 def _wait_for_command(rospy, robot: _Robot, commands: _Commands, cfg: SimConfig) -> None:
     """Publish odometry and maps with the robot at rest until the first command arrives."""
+    from taljax import _interrupt
+
     period = 1.0 / cfg.odometry_hz
     t0 = time.monotonic()
     k = 0
     while not commands.times:
+        _interrupt.check()          # an interrupt rospy's bare excepts swallowed (drive.run says more)
         if rospy.is_shutdown():
             raise RosError("shut down before any command arrived")
         if time.monotonic() - t0 > cfg.wait_command_s:
@@ -132,7 +135,7 @@ def _wait_for_command(rospy, robot: _Robot, commands: _Commands, cfg: SimConfig)
 
 def _drive(rospy, robot: _Robot, commands: _Commands, cfg: SimConfig, tc, goal) -> dict[str, Any]:
     """The trial, in real time: physics in odometry periods, maps and judging on their ticks."""
-    from taljax import navigate
+    from taljax import _interrupt, navigate
     from taljax.sim.driver import Monitor
 
     sim = robot.sim
@@ -145,6 +148,7 @@ def _drive(rospy, robot: _Robot, commands: _Commands, cfg: SimConfig, tc, goal) 
     poses, times = [sim.state().pose.copy()], [0.0]
     outcome, reason, late, k = None, "", 0.0, 0
     while outcome is None:
+        _interrupt.check()          # an interrupt rospy's bare excepts swallowed (drive.run says more)
         if rospy.is_shutdown():
             outcome, reason = "stopped", "ROS shut down"
             break
