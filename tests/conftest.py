@@ -22,6 +22,18 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+@pytest.fixture(autouse=True)
+def _signal_handlers_as_found():
+    """Each test leaves SIGINT and SIGTERM as it found them: a handler one left behind
+    (SIG_IGN from a command's interrupt path run in-process) is inherited by every process
+    this worker starts after it, and a later test's Ctrl-C to a node would go unheard."""
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, h in before.items():
+        if signal.getsignal(s) is not h and h is not None:
+            signal.signal(s, h)
+
+
 # The test files that take longest (30-70 s each with two workers), first: each file runs
 # on one worker (pyproject's --dist loadfile), so a long one collected last would keep one
 # worker busy alone at the end. The rest keep their (alphabetical) order.

@@ -340,8 +340,12 @@ def test_an_interrupt_while_the_handlers_module_loads_ends_in_one_line(monkeypat
             raise KeyboardInterrupt
         return real(name, globals, locals, fromlist, level)
 
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     monkeypatch.setattr(builtins, "__import__", interrupting)
     assert cli.main(["model", "info", "nothing.msgpack"]) == 130
     assert raised
     err = capsys.readouterr().err.strip()
     assert err == "taljax: interrupted (SIGINT); nothing written"
+    # The caller's handlers as they were: SIGINT left ignored here was inherited by every
+    # process the test worker started after it (the ROS 1 nodes' Ctrl-C tests then hung).
+    assert {s: signal.getsignal(s) for s in before} == before

@@ -45,10 +45,11 @@ def _run(args) -> int:
     return args.func(args)
 
 
-def _interrupted(command: str | None, args) -> int:
+def _interrupted(command: str | None, args, end: bool = True) -> int:
     from taljax import _interrupt
 
-    _interrupt.end()
+    if end:
+        _interrupt.end()
     what = "nothing written"
     for g in _GROUPS:
         what = _group(g).INTERRUPTED.get(command, what)
@@ -82,8 +83,11 @@ def main(argv=None) -> int:
         from taljax import _interrupt
     except KeyboardInterrupt:
         # The interpreter's own SIGINT handler, still in place while the handlers' module
-        # loads (a signal 0.2 s after start on a loaded machine): the same end as later.
-        return _interrupted(_command(argv), None)
+        # loads (a signal 0.2 s after start on a loaded machine): the same end as later,
+        # but the handlers left as they are (no handling() here to put them back): main
+        # called in-process (a test) must not leave SIGINT ignored for everything the
+        # process starts after it.
+        return _interrupted(_command(argv), None, end=False)
     # First of all, before argparse imports the stages and any of them starts JAX / XLA:
     # from here on SIGINT and SIGTERM end the command with exit 130, whenever they come.
     with _interrupt.handling():
