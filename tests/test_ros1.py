@@ -276,7 +276,8 @@ def _core_env(core):
 
 # Guards against a hang only: after the signal a node publishes its zero command, writes
 # its stats and leaves rospy, seconds on an idle machine (22 s for the whole closed-loop
-# test alone); CI's loaded 2 cores once took over 60 s for it.
+# test alone). The hangs CI saw were a SIGINT the node never received (conftest's
+# _signal_handlers_as_found says why), not a slow stop.
 STOP_GUARD_S = 180
 
 
