@@ -10,8 +10,8 @@ every open-loop start there with ``--horizon`` steps left before the event is a 
 start*; every start in the horizon before that window (the robot still moving, its
 rollout ending in the stall) is an *approach start*; every start of a trial that reached
 its goal is a *driving start*. A model given a stall start sees the robot standing (its
-last increment about 0); only at approach starts must it see the stall in the terrain. For each start
-and model: the planar progress over the horizon, true (the recording) and predicted (the
+last increment about 0); only at approach starts must it see the stall in the terrain.
+For each start and model: the planar progress over the horizon, true (the recording) and predicted (the
 model from the true state, the recorded commands, the map at the start), in metres.
 
 A model that sees a stall predicts little progress at stall starts; one that does not
@@ -131,8 +131,8 @@ def markdown(res: dict) -> str:
              f"{res['trials']['rollover']} rolled over. Starts: {res['starts']['stall']} in the last "
              f"{res['stall_window_s']:g} s before a stuck event, {res['starts'].get('approach', 0)} in the "
              f"{h / 10:g} s before that (approach: moving, the rollout ending in the stall), "
-             f"{res['starts']['driving']} in successful trials. r: Pearson's correlation of predicted and true progress over the approach "
-             f"starts. "
+             f"{res['starts']['driving']} in successful trials. r: Pearson's correlation of predicted and true "
+             f"progress over the approach starts. "
              f"Planar progress over {h} steps ({h / 10:g} s), metres, mean; 'over {res['sees_below_m']:g} m': the "
              f"share of starts where the model predicts more.", "",
              "| model | stall: true | stall: predicted | stall: over | approach: true | approach: predicted | "

@@ -86,8 +86,8 @@ If several devices are visible, the samples are sharded across them (``K`` must 
 rollouts of blocks of the samples from that many host threads at once (several cores).
 
 Modules: :mod:`taljax.mppi.core` (:func:`plan`, :func:`plan_batch`: one program each, and
-their stages), :mod:`taljax.mppi.guide` (the cost-to-go), :mod:`taljax.mppi.workers` (:class:`Planner`: those stages as programs on
-host threads). Everything public is here.
+their stages), :mod:`taljax.mppi.guide` (the cost-to-go), :mod:`taljax.mppi.workers`
+(:class:`Planner`: those stages as programs on host threads). Everything public is here.
 """
 
 from taljax.costs import (belly_rise, default_running_cost, default_terminal_cost, fill_unknown,  # noqa: F401
@@ -101,6 +101,6 @@ from taljax.mppi.workers import Planner, check_workers  # noqa: F401
 
 __all__ = ["MAX_SAMPLE_STEPS", "MPPIConfig", "MPPIState", "Observation", "PLAN_MEMORY_LIMIT", "PlanInfo", "Planner",
            "V4W", "belly_rise", "check_budget", "check_workers", "compiler_options", "config_dict", "config_from_dict",
-           "default_running_cost", "default_terminal_cost", "fill_unknown", "goal_distance", "guide_field", "init_state",
-           "initial_state", "load_config", "map_tilt", "obstacle_rise", "observation", "plan", "plan_batch", "plan_bytes",
-           "predicted_stall"]
+           "default_running_cost", "default_terminal_cost", "fill_unknown", "goal_distance", "guide_field",
+           "init_state", "initial_state", "load_config", "map_tilt", "obstacle_rise", "observation", "plan",
+           "plan_batch", "plan_bytes", "predicted_stall"]

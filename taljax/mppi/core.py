@@ -181,10 +181,11 @@ def _shape(x) -> tuple:
     return tuple(np.shape(x))      # a tracer's too: .shape, no value
 
 
-def _check_inputs(config: MPPIConfig, model, state: MPPIState, obs: Observation, lead: tuple = ()) -> None:
+def _check_inputs(config: MPPIConfig, model, state: MPPIState | None, obs: Observation, lead: tuple = ()) -> None:
     """Raise ``ValueError`` naming the argument if ``plan``'s inputs are bad (see the module
     docstring). Shapes always; values only of concrete arrays (not of a caller's tracers).
-    ``lead``: leading batch axes every input has (:func:`plan_batch`)."""
+    ``lead``: leading batch axes every input has (:func:`plan_batch`); ``state`` None: the
+    observation alone (:func:`guide_field`)."""
     _validated(config)
     hs = _shape(obs.heights)
     cells = getattr(getattr(model, "config", None), "map_cells", None)
@@ -200,8 +201,9 @@ def _check_inputs(config: MPPIConfig, model, state: MPPIState, obs: Observation,
             ("obs.center", obs.center, (2,), "world x, y of the map centre"),
             ("obs.state", obs.state, (12,), "pose [6] and last increment [6]; mppi.observation builds it from a pose"),
             ("obs.goal", obs.goal, (2,), "world x, y"),
-            ("state.nominal", state.nominal, (config.horizon, 2), "config.horizon x (throttle, steering)")):
-        if _shape(x) != lead + want:
+            ("state.nominal", None if state is None else state.nominal, (config.horizon, 2),
+             "config.horizon x (throttle, steering)")):
+        if x is not None and _shape(x) != lead + want:
             raise ValueError(f"{name} must be {list(lead + want)} ({what}), got {_shape(x)}")
     if obs.guide is not None:
         g = config.guide_cells
@@ -218,7 +220,8 @@ def _check_inputs(config: MPPIConfig, model, state: MPPIState, obs: Observation,
             raise ValueError(f"obs.heights has no known (finite) cell{which}: nothing to plan on")
     for name, x, what in (("obs.state", obs.state, "the robot's pose and last increment"),
                           ("obs.goal", obs.goal, "the goal"), ("obs.center", obs.center, "the map centre"),
-                          ("state.nominal", state.nominal, "the warm start; mppi.init_state gives a zero one"),
+                          ("state.nominal", None if state is None else state.nominal,
+                           "the warm start; mppi.init_state gives a zero one"),
                           ("obs.guide", obs.guide, "the guide's cost-to-go; mppi.guide_field makes it")):
         if x is not None and not isinstance(x, jax.core.Tracer):
             a = np.asarray(x)
@@ -275,8 +278,8 @@ def _plan(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Obse
 
 def _prepare(config: MPPIConfig, model, variables: Any, state: MPPIState, obs: Observation):
     """Once per plan: the map filled and embedded, the guide's cost-to-go where
-    ``config.guide_cells`` and none is passed in (``obs.guide``), the goal normaliser ``d0``, the clipped warm
-    start. Returns ``(obs, ctx, d0, nominal [H, 2])``."""
+    ``config.guide_cells`` and none is passed in (``obs.guide``), the goal normaliser
+    ``d0``, the clipped warm start. Returns ``(obs, ctx, d0, nominal [H, 2])``."""
     obs = obs._replace(heights=_fill_if_unknown(jnp.asarray(obs.heights, jnp.float32)))
     lo, hi = _bounds(config)
     ctx = model.embed_map(variables, obs.heights, obs.center)
@@ -300,7 +303,7 @@ def guide_field(config: MPPIConfig, model, variables: Any, obs: Observation) -> 
     :func:`plan`; ``ValueError`` where ``config.guide_cells`` is 0."""
     if not config.guide_cells:
         raise ValueError("guide_field needs MPPIConfig.guide_cells > 0 (the guide is off)")
-    _check_inputs(config, model, init_state(config, jax.random.PRNGKey(0)), obs._replace(guide=None))
+    _check_inputs(config, model, None, obs._replace(guide=None))
     return _guide_field(config, model, variables, obs._replace(guide=None))
 
 

@@ -374,6 +374,7 @@ def run(cfg: DriveConfig, argv=None, duration_s: float | None = None, on_ready=N
     :meth:`DriveNode.report`. Raises :class:`~taljax.ros1._node.RosError` (no master) or
     :class:`~taljax.ros1.names.ArgumentError` (bad arguments or parameters, :func:`settings`),
     both before the planner compiles."""
+    from taljax import _interrupt
     from taljax.ros1 import import_rospy
     from taljax.ros1._node import check_master, private_params
 
@@ -396,8 +397,6 @@ def run(cfg: DriveConfig, argv=None, duration_s: float | None = None, on_ready=N
     t_end = None if duration_s is None else time.monotonic() + duration_s
     next_t = time.monotonic()
     ended = "duration"
-    from taljax import _interrupt
-
     try:
         while t_end is None or time.monotonic() < t_end:
             # rospy's bare excepts (closing a dead connection in publish, for one) swallow a
