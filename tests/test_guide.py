@@ -262,7 +262,7 @@ def test_guide_fields_from_json_and_the_budget():
 def test_a_field_passed_in_is_used_and_workers_plan_the_same():
     """``mppi.guide_field`` gives the field the plan computes itself: passed in, the same
     plan (to the round-off of two programs); another field is used (other costs); one of
-    the wrong shape, or one without guide_cells, is refused. The multi-threaded planner (the guide in its first program) gives plan's plan to the
+    the wrong shape, a non-finite one, or one without guide_cells, is refused. The multi-threaded planner (the guide in its first program) gives plan's plan to the
     round-off of its blocks (as test_mppi's BATCH_TOL)."""
     k = models.kinematic()
     v = k.init()
@@ -280,6 +280,8 @@ def test_a_field_passed_in_is_used_and_workers_plan_the_same():
     assert not np.allclose(np.asarray(info_t.costs), np.asarray(info0.costs), rtol=1e-3)   # far over round-off
     with pytest.raises(ValueError, match=r"obs.guide must be \[8, 8\]"):
         mppi.plan(cfg, k, v, st, obs._replace(guide=jnp.zeros((4, 4))))
+    with pytest.raises(ValueError, match=r"obs.guide \(the guide's cost-to-go.*\) is not finite"):
+        mppi.plan(cfg, k, v, st, obs._replace(guide=field.at[3, 4].set(jnp.nan)))
     off = dataclasses.replace(cfg, guide_cells=0)
     with pytest.raises(ValueError, match="guide_cells is 0"):
         mppi.plan(off, k, v, mppi.init_state(off, jax.random.PRNGKey(1)), obs._replace(guide=field))
