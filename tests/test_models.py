@@ -10,6 +10,8 @@ import pytest
 from taljax import geometry
 from taljax.models import tal as T
 
+from _variables import drawn as _drawn
+
 # The issue's bound on the folded fast step against the unfolded model.
 FOLD_TOL = 1e-5
 # float32 network arithmetic.
@@ -50,23 +52,6 @@ def _expected_counts(preset, ta_hidden=64):
 def model(request):
     m = T.TAL(T.preset(request.param))
     return m, jax.eval_shape(m.init, jax.random.PRNGKey(0))
-
-
-def _drawn(m, seed: int = 0):
-    """Concrete variables of the model's shapes, drawn with NumPy (fan-in scaled weights,
-    unit BatchNorm statistics, the default normalisation): generic values for tests of
-    how the model wires and folds its inputs, without the slow initialisers."""
-    abstract = jax.eval_shape(m.init, jax.random.PRNGKey(0))
-    rng = np.random.default_rng(seed)
-
-    def draw(s):
-        fan_in = int(np.prod(s.shape[:-1])) if len(s.shape) > 1 else 100
-        return jnp.asarray(rng.normal(0.0, 1.0 / np.sqrt(fan_in), s.shape), s.dtype)
-
-    stats = jax.tree_util.tree_map_with_path(
-        lambda path, s: jnp.ones(s.shape, s.dtype) if "var" in jax.tree_util.keystr(path) else jnp.zeros(s.shape, s.dtype),
-        abstract["batch_stats"])
-    return {"params": jax.tree_util.tree_map(draw, abstract["params"]), "batch_stats": stats, "norm": T.default_norm()}
 
 
 @pytest.fixture(scope="module")

@@ -48,6 +48,31 @@ def _add_train(sub) -> None:
                        help="replace a run in --out (kept until the new checkpoint is written)")
         t.add_argument("--no-progress", action="store_true", help="no progress bar")
         t.set_defaults(func=_train)
+    _F = tc.FailureConfig
+    t = tsub.add_parser("failure", help="TAL's failure head: the chance of a stall or rollover soon, from the "
+                                        "terrain at a pose, learned from trial bags (taljax navigate --bags)")
+    t.add_argument("--data", required=True, help="data set of navigation-trial bags (taljax dataset build)")
+    t.add_argument("--tal", required=True, help="the TAL checkpoint or run to give the head (every other part kept)")
+    t.add_argument("--out", required=True, help="run directory (checkpoint.msgpack: that TAL with the head)")
+    t.add_argument("--within", type=c.number(float, 0, inclusive=True, high=60.0), default=_F.within_s,
+                   metavar="S", help=f"a failure within S seconds of a pose counts (default: {_F.within_s:g})")
+    t.add_argument("--stuck-window", type=c.number(float, 0, inclusive=True, high=600.0), default=_F.stuck_window_s,
+                   metavar="S", help="the stuck monitor's window the trials ran with: a stuck robot stalled S seconds "
+                                     f"before the event (default: {_F.stuck_window_s:g}, navigate's)")
+    t.add_argument("--approach-only", action="store_true",
+                   help="leave out the ticks from each failure's start on (a robot already stalled), so that the "
+                        "head learns the failures still ahead")
+    t.add_argument("--hidden", type=c.number(int, 1, inclusive=True, high=1024), default=_F.hidden,
+                   help=f"the head's width (default: {_F.hidden})")
+    t.add_argument("--epochs", type=c.count, default=_F.epochs, help=f"epochs (default: {_F.epochs})")
+    t.add_argument("--lr", type=c.positive, default=_F.lr, help=f"peak learning rate (default: {_F.lr:g})")
+    t.add_argument("--batch", type=c.count, default=_F.batch_size,
+                   help=f"examples per batch (default: {_F.batch_size})")
+    t.add_argument("--seed", type=c.seed, default=_F.seed,
+                   help=f"initialisation and batch order seed (default: {_F.seed})")
+    t.add_argument("--overwrite", action="store_true", help="replace a run in --out (kept until the new checkpoint)")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.set_defaults(func=_train)
     for name, hlp in (("tal", "stage 1: map and terrain-attentive encoders, fusion, patch decoder"),
                       ("kd", "stage 2: kinodynamics heads on a frozen stage-1 model")):
         t = tsub.add_parser(name, help=hlp)
@@ -246,6 +271,21 @@ def _train(args) -> int:
         return failed
     from taljax import train
 
+    if args.train_command == "failure":
+        cfg = train.FailureConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed,
+                                  within_s=args.within, stuck_window_s=args.stuck_window,
+                                  stalled=not args.approach_only, hidden=args.hidden)
+        try:
+            r = train.train_failure(args.data, args.out, args.tal, cfg, show_progress=not args.no_progress,
+                                    overwrite=args.overwrite)
+        except (train.TrainError, ValueError) as e:
+            return c.fail(str(e), 1 if isinstance(e, train.NonFiniteLoss) else 2)
+        print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps)")
+        for split in ("train", "test"):
+            m = r["test"]["failure"][split]
+            if m.get("examples"):
+                print(f"{split} examples {m['examples']}, failures {m['failure_rate']:.1%}, AUC {m['auc']:.3f}")
+        return 0
     if args.train_command in train.BASELINES:
         bc_kw = {"bc_head": args.head, "bc_demos": args.demos} if args.train_command == "bc" else {}
         cfg = train.BaselineConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed, **bc_kw)

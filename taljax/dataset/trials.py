@@ -27,12 +27,14 @@ NOT_OUTCOMES = ("start", "goal", "label")     # a trial bag's events that are no
 class TrialEvents:
     """One source bag's trial: ``goal [2]`` (m, world), ``outcome`` (None if the bag ended
     without one), ``label_t [L]`` (s, the ticks' clock) and ``label_u [L, 2]`` (the
-    teacher's throttle, steering; empty without a teacher)."""
+    teacher's throttle, steering; empty without a teacher); ``outcome_t`` (s, the ticks'
+    clock): the outcome's stamp, None without one."""
 
     goal: np.ndarray
     outcome: str | None
     label_t: np.ndarray
     label_u: np.ndarray
+    outcome_t: float | None = None
 
     def labels_at(self, t: np.ndarray, timeout_s: float) -> tuple[np.ndarray, np.ndarray]:
         """The label in force at each tick time ``t [N]`` (the last at or before it, at
@@ -66,9 +68,10 @@ def trial_events(ds) -> list[TrialEvents | None]:
         if not goals:
             out.append(None)
             continue
-        ends = [e.get("event") for _, e in events if e.get("event") not in NOT_OUTCOMES]
+        ends = [(t, e.get("event")) for t, e in events if e.get("event") not in NOT_OUTCOMES]
         labels = [(t, e["u"]) for t, e in events if e.get("event") == "label"]
-        out.append(TrialEvents(goal=np.asarray(goals[-1]["xy"], float), outcome=ends[-1] if ends else None,
+        out.append(TrialEvents(goal=np.asarray(goals[-1]["xy"], float), outcome=ends[-1][1] if ends else None,
                                label_t=np.array([t for t, _ in labels], float).reshape(-1),
-                               label_u=np.array([u for _, u in labels], float).reshape(-1, 2)))
+                               label_u=np.array([u for _, u in labels], float).reshape(-1, 2),
+                               outcome_t=float(ends[-1][0]) if ends else None))
     return out

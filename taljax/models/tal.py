@@ -68,10 +68,16 @@ class TALConfig:
     state_branch: tuple[int, int] = (8, 16)
     control_branch: tuple[int, int] = (8, 16)
     head_hidden: int = 16
+    # Width of the failure head (:class:`FailureHead`; 0: none, as every checkpoint before it).
+    failure_hidden: int = 0
 
     def validate(self) -> None:
         if self.preset not in PRESETS:
             raise ValueError(f"unknown TAL preset {self.preset!r}; choose from {', '.join(PRESETS)}")
+        if not isinstance(self.failure_hidden, int) or isinstance(self.failure_hidden, bool) \
+                or self.failure_hidden < 0:
+            raise ValueError(f"failure_hidden must be an integer >= 0 (0: no failure head), "
+                             f"got {self.failure_hidden!r}")
         if self.encoder_channels[-1] != EMBED[2]:
             raise ValueError("the map encoder must end with 160 channels")
         encoder_plan(self)  # raises for maps too small
@@ -259,19 +265,41 @@ class Heads(nn.Module):
         return jnp.concatenate([xyz_yaw[..., :3], rp, xyz_yaw[..., 3:]], axis=-1)
 
 
+class FailureHead(nn.Module):
+    """The chance that the robot fails (stalls or rolls over) soon after a pose, from the
+    terrain there alone: the map branch's hidden features ``tanh(pre)`` ``[B, 128]`` (the
+    map, the map-frame position and heading; no speed, no command) -> logit ``[B]``.
+
+    Trained after stage 2, everything else frozen, on navigation-trial bags whose events
+    say where the robot failed (:mod:`taljax.train.failure`). It sees no velocity on
+    purpose: standing still is what a stall looks like, so a head given the speed would
+    learn persistence (as TAL's increments did, docs/results.md) and not the terrain."""
+
+    config: TALConfig
+
+    @nn.compact
+    def __call__(self, features):
+        g = nn.tanh(nn.Dense(self.config.failure_hidden, name="dense1")(features))
+        return nn.Dense(1, name="dense2")(g)[..., 0]
+
+
 # The modules, by component name (the order of the parameter tree).
 def _modules(cfg: TALConfig) -> dict[str, nn.Module]:
-    return {"e_m": MapEncoder(cfg), "e_ta_hidden": AttentionHidden(cfg), "e_ta_out": AttentionOut(cfg),
+    mods = {"e_m": MapEncoder(cfg), "e_ta_hidden": AttentionHidden(cfg), "e_ta_out": AttentionOut(cfg),
             "fusion": Fusion(cfg), "d_tp": PatchDecoder(cfg),
             "map_dense1": nn.Dense(cfg.map_branch[0]), "map_branch": MapBranchOut(cfg), "heads": Heads(cfg)}
+    if cfg.failure_hidden:
+        mods["failure"] = FailureHead(cfg)
+    return mods
 
 
 COMPONENT_GROUPS = {
     "e_m": ("e_m",), "e_ta": ("e_ta_hidden", "e_ta_out"), "fusion": ("fusion",), "d_tp": ("d_tp",),
-    "e_sa+p_kd": ("map_dense1", "map_branch", "heads"),
+    "e_sa+p_kd": ("map_dense1", "map_branch", "heads"), "failure": ("failure",),
 }
 STAGE1 = ("e_m", "e_ta_hidden", "e_ta_out", "fusion", "d_tp")   # trained on patches
 STAGE2 = ("map_dense1", "map_branch", "heads")                  # trained on transitions, e_m and e_ta frozen
+FAILURE = ("failure",)                                          # trained on trial bags' failures, the rest frozen
 
 
 def default_norm() -> dict[str, jnp.ndarray]:
@@ -327,13 +355,17 @@ class TAL:
         names, e.g. :data:`STAGE2`) those components alone, drawn as the full init draws them."""
         c = self.config
         mods = self.modules
-        keys = dict(zip(mods, jax.random.split(key, len(mods))))
+        base = [m for m in mods if m not in FAILURE]
+        keys = dict(zip(base, jax.random.split(key, len(base))))
+        # Its own key, so that a head leaves every other component's draw as it was.
+        keys.update({m: jax.random.fold_in(key, len(base) + i) for i, m in enumerate(FAILURE) if m in mods})
         n = c.map_cells
         dummy = {"e_m": (jnp.zeros((1, n, n, 1)),), "e_ta_hidden": (jnp.zeros((1, 4)),),
                  "e_ta_out": (jnp.zeros((1, c.ta_hidden)),), "fusion": (jnp.zeros((1,) + EMBED),),
                  "d_tp": (jnp.zeros((1,) + TERRAIN),), "map_dense1": (jnp.zeros((1, int(np.prod(TERRAIN)))),),
                  "map_branch": (jnp.zeros((1, c.map_branch[0])),),
-                 "heads": (jnp.zeros((1, c.map_branch[1])), jnp.zeros((1, 6)), jnp.zeros((1, 2)))}
+                 "heads": (jnp.zeros((1, c.map_branch[1])), jnp.zeros((1, 6)), jnp.zeros((1, 2))),
+                 "failure": (jnp.zeros((1, c.map_branch[0])),)}
         params, batch_stats = {}, {}
         for name, mod in mods.items():
             if only is not None and name not in only:
@@ -388,6 +420,44 @@ class TAL:
         m = self.terrain(variables, z_m, pose_map)
         pre = self._apply(variables, "map_dense1", m.reshape(m.shape[:-3] + (-1,)))
         return self._heads(variables, pre, prev_delta, control)
+
+    def failure_features(self, variables, z_m, pose_map):
+        """The failure head's input, batched: ``tanh(pre)`` ``[B, 128]`` (the map branch's
+        hidden features) for embeddings ``[B, 6, 6, 160]`` and map-frame poses ``[B, 3]``."""
+        m = self.terrain(variables, z_m, pose_map)
+        return jnp.tanh(self._apply(variables, "map_dense1", m.reshape(m.shape[:-3] + (-1,))))
+
+    def failure_logit(self, variables, features):
+        """The failure head on :meth:`failure_features` ``[B, 128]`` -> logits ``[B]``."""
+        self._need_failure()
+        return self._apply(variables, "failure", features)
+
+    def _need_failure(self):
+        if not self.config.failure_hidden:
+            raise ValueError("this TAL has no failure head (TALConfig.failure_hidden is 0): train one with "
+                             "taljax train failure")
+
+    def failure(self, variables, ctx, x):
+        """The failure head's probability ``[]`` at state ``x [12]`` on the map of ``ctx``
+        (:meth:`embed_map`, folded or not); unbatched, as :meth:`step`."""
+        self._need_failure()
+        pose = x[POSE]
+        pm = jnp.stack([pose[X] - ctx["center"][0], pose[Y] - ctx["center"][1], pose[YAW]])
+        if "M" in ctx:
+            h = self._apply(variables, "e_ta_hidden", self.query(pm)[None])[0]
+            feat = jnp.tanh(h @ ctx["M"] + ctx["c"])
+        else:
+            feat = self.failure_features(variables, ctx["z_m"][None], pm[None])[0]
+        return jax.nn.sigmoid(self._apply(variables, "failure", feat[None])[0])
+
+    def failure_batch(self, aux, x):
+        """:meth:`failure` of every sample, ``x`` in :meth:`step_batch`'s layout ``[12, K]``
+        (its ``aux`` from :meth:`rollout_inputs`) -> ``[K]``."""
+        self._need_failure()
+        if isinstance(aux, tuple):
+            variables, ctx = aux
+            return jax.vmap(self.failure, in_axes=(None, None, 1))(variables, ctx, x)
+        return tal_rollout.failure_batch(self, aux, x)
 
     def _heads(self, variables, pre, prev_delta, control):
         nm = variables["norm"]
@@ -495,6 +565,6 @@ def param_counts(variables) -> dict[str, int]:
     """Trainable parameters per component group (paper names) and ``total``."""
     p = variables["params"]
     out = {g: sum(int(np.prod(x.shape)) for m in mods for x in jax.tree_util.tree_leaves(p[m]))
-           for g, mods in COMPONENT_GROUPS.items()}
+           for g, mods in COMPONENT_GROUPS.items() if all(m in p for m in mods)}
     out["total"] = sum(out.values())
     return out

@@ -78,7 +78,11 @@ def fused_weights(config, variables, ctx) -> dict:
     ws1 = s1["kernel"] / _col(nm["state_std"])
     bs1 = s1["bias"] - (nm["state_mean"] / nm["state_std"]) @ s1["kernel"]
     att = p["e_ta_hidden"]
-    return {"center": ctx["center"],
+    failure = {}
+    if "failure" in p:      # the failure head (TALConfig.failure_hidden), for failure_batch
+        f1, f2 = p["failure"]["dense1"], p["failure"]["dense2"]
+        failure = {"w_f1": f1["kernel"], "b_f1": _col(f1["bias"]), "w_f2": f2["kernel"], "b_f2": _col(f2["bias"])}
+    return {**failure, "center": ctx["center"],
             "w_q": att["dense"]["kernel"], "b_q": _col(att["dense"]["bias"]),              # [4, F]
             "ln_scale": _col(att["ln"]["scale"]), "ln_bias": _col(att["ln"]["bias"]),
             "M": ctx["M"], "c": _col(ctx["c"]), "w_map": mb["kernel"],                     # [F, 128], [128, 16]
@@ -102,13 +106,10 @@ def control_inputs(config, variables, controls):
     return jnp.swapaxes(out.reshape(-1, controls.shape[1], controls.shape[0]), 0, 1)
 
 
-def step_batch(model, aux: dict, x, u_heads):
-    """One step of ``K`` samples: states ``[12, K]`` (pose rows, then the last increment's),
-    this step's :func:`control_inputs` ``[2 * hidden, K]`` -> ``[12, K]``."""
-    pose, prev = x[POSE], x[PREV]
+def _map_hidden(model, aux: dict, pose, c, s):
+    """The map branch's hidden features ``tanh(pre)`` ``[128, K]`` at poses ``[6, K]``
+    (``c``, ``s``: cosine and sine of their yaw ``[K]``)."""
     half = model.config.map_length / 2
-    yaw = pose[YAW]
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
     # The attention encoder's hidden layer (Dense, LayerNorm, sigmoid) on the query
     # (TAL.query: map-frame x, y scaled to [-1, 1], sin and cos of yaw), LayerNorm as flax
     # computes it (mean and mean square over the features, variance clamped at 0).
@@ -117,7 +118,25 @@ def step_batch(model, aux: dict, x, u_heads):
     mean = jnp.mean(a, axis=0, keepdims=True)
     var = jnp.maximum(0.0, jnp.mean(jnp.square(a), axis=0, keepdims=True) - jnp.square(mean))
     h = jax.nn.sigmoid((a - mean) * (jax.lax.rsqrt(var + LN_EPSILON) * aux["ln_scale"]) + aux["ln_bias"])
-    z_m = _wt(aux["w_map"], jnp.tanh(_wt(aux["M"], h) + aux["c"]))                      # [16, K]
+    return jnp.tanh(_wt(aux["M"], h) + aux["c"])
+
+
+def failure_batch(model, aux: dict, x):
+    """The failure head's probability for ``K`` states ``[12, K]`` -> ``[K]``
+    (:meth:`taljax.models.tal.TAL.failure` of each)."""
+    pose = x[POSE]
+    feat = _map_hidden(model, aux, pose, jnp.cos(pose[YAW]), jnp.sin(pose[YAW]))
+    g = jnp.tanh(_wt(aux["w_f1"], feat) + aux["b_f1"])
+    return jax.nn.sigmoid(_wt(aux["w_f2"], g) + aux["b_f2"])[0]
+
+
+def step_batch(model, aux: dict, x, u_heads):
+    """One step of ``K`` samples: states ``[12, K]`` (pose rows, then the last increment's),
+    this step's :func:`control_inputs` ``[2 * hidden, K]`` -> ``[12, K]``."""
+    pose, prev = x[POSE], x[PREV]
+    yaw = pose[YAW]
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    z_m = _wt(aux["w_map"], _map_hidden(model, aux, pose, c, s))                        # [16, K]
     t_s = jnp.tanh(_wt(aux["w_s1"], prev) + aux["b_s1"])                                 # [8, K]
     g = jnp.tanh(_wt(aux["w1"], jnp.concatenate([z_m, t_s])) + aux["b1"] + u_heads)      # [32, K]
     r = (_wt(aux["w2"], g) + aux["b2"]) * aux["delta_std"] + aux["delta_mean"]          # [6, K]

@@ -52,6 +52,10 @@ class MPPIConfig:
     map_tilt: bool = False                            # tilt terms on max(model, ground under wheels)
     stall_weight: float = 0.0                         # predicted-stall term (0: off)
     stall_progress: float = 0.15                      # m: less planar progress over the horizon is a stall
+    # The failure head's term (0: off): each step pays failure_weight times the model's
+    # probability of a stall or rollover soon after its state (TAL with a failure head:
+    # taljax.models.tal.FailureHead; a model without one is refused).
+    failure_weight: float = 0.0
     # The model's cost-to-go over the map in place of the straight-line goal distance
     # (taljax.mppi.guide): a coarse grid of guide_cells x guide_cells (0: off), probes of
     # guide_steps at guide_throttle, edges guide_scale of terrain cost longer per length,
@@ -96,8 +100,8 @@ class MPPIConfig:
           least normaliser: 0 divides by zero at the goal), ``wheelbase``, ``track``
           (the ground tilt's divisors): > 0;
         * the weights (``goal_weight``, ``roll_weight``, ``pitch_weight``, ``map_weight``,
-          ``obstacle_weight``, ``belly_weight``, ``stall_weight``, ``terminal_weight``,
-          ``control_cost``):
+          ``obstacle_weight``, ``belly_weight``, ``stall_weight``, ``failure_weight``,
+          ``terminal_weight``, ``control_cost``):
           >= 0: each term is a penalty, and a negative weight would reward what it
           penalises (driving away from the goal, tilting, leaving the map);
         * the thresholds and probe distances (``tilt_threshold`` rad, ``obstacle_rise``,
@@ -199,7 +203,7 @@ _POSITIVE_FIELDS = ("dt", "temperature", "goal_scale", "map_length", "wheelbase"
 _NON_NEGATIVE_FIELDS = {
     **{f: "a penalty's weight; a negative one rewards what it penalises" for f in (
         "goal_weight", "roll_weight", "pitch_weight", "map_weight", "obstacle_weight", "belly_weight",
-        "stall_weight", "terminal_weight", "control_cost")},
+        "stall_weight", "failure_weight", "terminal_weight", "control_cost")},
     "tilt_threshold": "below 0 level ground counts as tilted",
     "obstacle_rise": "below 0 flat ground counts as blocked",
     "obstacle_ahead": "below 0 the probe looks behind the robot",

@@ -116,7 +116,10 @@ def _scan_costs(config, model, aux, inputs, obs, controls, d0):
         inp, u = step_in
         xn = step_batch(model, aux, x, inp)
         pose = (xn[POSE] if axis else xn[:, POSE]) if config.trajectories else None
-        return xn, (pose, run_k(xn, u))
+        cost = run_k(xn, u)
+        if config.failure_weight:   # the model's failure head at each new state (_check_inputs: it has one)
+            cost = cost + config.failure_weight * model.failure_batch(aux, xn)
+        return xn, (pose, cost)
 
     x_last, (poses, cs) = jax.lax.scan(f, x0, (inputs, jnp.swapaxes(controls, 0, 1)), unroll=config.unroll)
     costs = jnp.sum(cs, axis=0) + jax.vmap(lambda x: term(config, x, obs), in_axes=axis)(x_last)
@@ -181,12 +184,20 @@ def _shape(x) -> tuple:
     return tuple(np.shape(x))      # a tracer's too: .shape, no value
 
 
+def _has_failure_head(model) -> bool:
+    return bool(getattr(getattr(model, "config", None), "failure_hidden", 0)) and hasattr(model, "failure_batch")
+
+
 def _check_inputs(config: MPPIConfig, model, state: MPPIState | None, obs: Observation, lead: tuple = ()) -> None:
     """Raise ``ValueError`` naming the argument if ``plan``'s inputs are bad (see the module
     docstring). Shapes always; values only of concrete arrays (not of a caller's tracers).
     ``lead``: leading batch axes every input has (:func:`plan_batch`); ``state`` None: the
     observation alone (:func:`guide_field`)."""
     _validated(config)
+    if config.failure_weight and not _has_failure_head(model):
+        raise ValueError(f"MPPIConfig.failure_weight is {config.failure_weight:g} but the "
+                         f"{getattr(model, 'name', model)} model has no failure head (a TAL checkpoint from "
+                         f"taljax train failure has one)")
     hs = _shape(obs.heights)
     cells = getattr(getattr(model, "config", None), "map_cells", None)
     shown = "[" + ", ".join(str(n) for n in lead) + ", " if lead else "["

@@ -19,7 +19,7 @@ from __future__ import annotations
 import importlib
 
 from taljax.train.config import (BASELINES, DEFAULT_EPOCHS, DOFS, RESUME_MAY_CHANGE, STAGES, BaselineConfig,
-                                 NonFiniteLoss, TrainConfig, TrainError)
+                                 FailureConfig, NonFiniteLoss, TrainConfig, TrainError)
 
 _LAZY = {
     "taljax.train.losses": ("ROLLOUT_SCALE", "TrainState", "baseline_step", "bc_loss", "embed_maps", "explicit_loss",
@@ -33,6 +33,7 @@ _LAZY = {
     "taljax.train.loop": ("Run", "Task", "fit"),
     "taljax.train.tal": ("train",),
     "taljax.train.baselines": ("train_baseline",),
+    "taljax.train.failure": ("train_failure",),
 }
 _WHERE = {name: mod for mod, names in _LAZY.items() for name in names}
 
@@ -50,4 +51,4 @@ def __dir__():
 
 
 __all__ = ["BASELINES", "DEFAULT_EPOCHS", "DOFS", "RESUME_MAY_CHANGE", "STAGES", "BaselineConfig",
-           "NonFiniteLoss", "TrainConfig", "TrainError", *sorted(_WHERE)]
+           "FailureConfig", "NonFiniteLoss", "TrainConfig", "TrainError", *sorted(_WHERE)]

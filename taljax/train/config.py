@@ -125,6 +125,44 @@ class BaselineConfig(_Schedule):
         self._check(self.batch_size, n_devices)
 
 
+@dataclasses.dataclass(frozen=True)
+class FailureConfig(_Schedule):
+    """Static training configuration of TAL's failure head (:mod:`taljax.train.failure`):
+    ``within_s`` (s) how soon a failure counts, ``stuck_window_s`` (s) the stuck monitor's
+    window the trials ran with (a stuck robot stalled that long before the event:
+    :class:`taljax.sim.driver.MonitorConfig`), ``stalled`` whether the ticks from a failure's
+    start on count as failures (False: left out, the approach alone), ``offsets`` (ticks)
+    how far ahead of each
+    anchor tick its map is queried, ``margin`` (m) how far inside the map's edge a query
+    pose must lie, ``hidden`` the head's width. One epoch is a pass over every example
+    (about five per tick, one per offset)."""
+
+    epochs: int | None = 10
+    batch_size: int = 512
+    within_s: float = 2.0
+    stuck_window_s: float = 5.0
+    stalled: bool = True
+    offsets: tuple[int, ...] = (0, 5, 10, 15, 20)
+    margin: float = 0.15
+    hidden: int = 32
+
+    def validate(self, n_devices: int = 1) -> None:
+        if self.batch_size < 1:
+            raise TrainError("epochs and batch size must be >= 1")
+        for f in ("within_s", "stuck_window_s"):
+            v = getattr(self, f)
+            if not (v >= 0 and v < float("inf")):
+                raise TrainError(f"{f.replace('_s', '').replace('_', ' ')} must be a finite number of seconds >= 0, "
+                                 f"got {v}")
+        if not self.offsets or any(not isinstance(k, int) or k < 0 for k in self.offsets):
+            raise TrainError(f"offsets must be ticks >= 0, at least one, got {self.offsets}")
+        if not self.margin >= 0:
+            raise TrainError(f"margin must be >= 0 m, got {self.margin}")
+        if self.hidden < 1:
+            raise TrainError(f"the failure head's width must be >= 1, got {self.hidden}")
+        self._check(self.batch_size, n_devices)
+
+
 def step_config(cfg):
     """``cfg`` as the jitted step sees it: where to stop and how often to save do not change
     a step, so a cut run, its resume and an uninterrupted run share one compilation."""

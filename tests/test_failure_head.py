@@ -1,0 +1,275 @@
+"""TAL's failure head (issue 37, part 3): the labels and examples from trial events, by
+hand; the AUC against a pairwise count; the head's batched, unbatched, folded and unfolded
+forms as one function; the planner's term as exactly the head's probabilities; a head that
+says the same everywhere changes no plan; checkpoints with and without a head; bad input
+refused in one line."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from taljax import checkpoint as ckpt
+from taljax import mppi
+from taljax.dataset.trials import TrialEvents
+from taljax.models import tal as T
+from taljax.planners import NAV_MPPI
+from taljax.train import failure
+from taljax.train.config import FailureConfig, TrainError
+
+from _variables import drawn as _drawn
+
+# float32 network arithmetic: the batched head regroups the same products.
+F32_TOL = 1e-5
+# A plan's total cost (hundreds) summed over 20 steps in float32, with and without the
+# term: the difference agrees with the head's own probabilities to a few ulps of the total.
+COST_TOL = 2e-3
+# The head's width in these tests (small: the wiring, not the capacity, is tested).
+HIDDEN = 8
+
+
+@pytest.fixture(scope="module")
+def headed():
+    m = T.TAL(dataclasses.replace(T.preset("fast"), failure_hidden=HIDDEN))
+    return m, _drawn(m, seed=3)
+
+
+def _map(seed=0):
+    rng = np.random.default_rng(seed)
+    return jnp.asarray(0.08 * rng.standard_normal((64, 64)), jnp.float32)
+
+
+def test_auc_is_the_pairwise_count_with_ties_half():
+    rng = np.random.default_rng(0)
+    score = rng.integers(0, 6, 300).astype(float)         # many ties
+    label = rng.random(300) < 0.3
+    pairs = score[label][:, None] - score[~label][None, :]
+    want = (np.sum(pairs > 0) + 0.5 * np.sum(pairs == 0)) / pairs.size
+    assert failure.auc(score, label) == pytest.approx(want, abs=1e-12)
+    assert failure.auc(score, np.zeros(300, bool)) is None           # one class: undefined
+
+
+def _fake_ds():
+    """Four bags of ticks at 10 Hz: stuck at 1.9 s, reached the goal, no outcome, rolled
+    over at 0.9 s; one map per bag, centred at the bag's first pose."""
+    n = [20, 10, 5, 10]
+    bag = np.concatenate([np.full(k, i) for i, k in enumerate(n)])
+    t = np.concatenate([0.1 * np.arange(k) for k in n])
+    pose = np.zeros((len(bag), 6))
+    pose[:, 0] = 0.1 * np.arange(len(bag))                 # 0.1 m a tick along x
+    pose[:, 5] = 0.01 * np.arange(len(bag))
+    first = np.r_[0, np.cumsum(n)[:-1]]
+    arrays = {"tick_bag": bag, "tick_time": t, "tick_segment": np.zeros(len(bag), int),
+              "tick_map": bag.copy(), "tick_split": np.zeros(len(bag), int), "tick_pose": pose,
+              "map_center": pose[first, :2]}
+    arrays["tick_split"][-1] = -1                          # a guard tick anchors nothing
+    ds = types.SimpleNamespace(arrays=arrays, config=types.SimpleNamespace(map_length=2.88))
+    empty = np.zeros(0)
+    events = [TrialEvents(np.zeros(2), "stuck", empty, empty.reshape(0, 2), 1.9),
+              TrialEvents(np.zeros(2), "success", empty, empty.reshape(0, 2), 0.9),
+              TrialEvents(np.zeros(2), None, empty, empty.reshape(0, 2), None),
+              TrialEvents(np.zeros(2), "rollover", empty, empty.reshape(0, 2), 0.9)]
+    return ds, events
+
+
+def test_labels_by_hand():
+    ds, events = _fake_ds()
+    y = failure.tick_labels(ds, events, within_s=0.3, stuck_window_s=1.0)
+    # Stuck at 1.9 s after a 1.0 s window: stalled from 0.9 s, a failure within 0.3 s from 0.6 s.
+    assert y[:20].tolist() == [0] * 6 + [1] * 14
+    assert y[20:30].tolist() == [0] * 10                   # reached the goal
+    assert y[30:35].tolist() == [-1] * 5                   # no outcome: left out
+    assert y[35:45].tolist() == [0] * 6 + [1] * 4          # rolled over at 0.9 s: from 0.6 s
+    # The approach alone: from each failure's start (stalled at 0.9 s, rolled at 0.9 s) left out.
+    a = failure.tick_labels(ds, events, within_s=0.3, stuck_window_s=1.0, stalled=False)
+    assert a[:20].tolist() == [0] * 6 + [1] * 3 + [-1] * 11
+    assert a[35:45].tolist() == [0] * 6 + [1] * 3 + [-1]
+    np.testing.assert_array_equal(a[20:35], y[20:35])
+
+
+def test_examples_by_hand():
+    ds, events = _fake_ds()
+    y = failure.tick_labels(ds, events, within_s=0.3, stuck_window_s=1.0)
+    cfg = FailureConfig(offsets=(0, 3), margin=0.15)
+    ex = failure.examples(ds, y, cfg)
+    a = ds.arrays
+    # Each offset: the labelled anchors (not the guard) with a labelled tick that many later
+    # in the same bag, whose pose lies within 1.44 - 0.15 m of the anchor map's centre (the
+    # bags' poses run along x at 0.1 m a tick, so the later ticks of the 20-tick bag leave it).
+    def want(k):
+        return [i for i in range(45) if y[i] >= 0 and i != 44 and i + k < 45 and y[i + k] >= 0
+                and a["tick_bag"][i + k] == a["tick_bag"][i]
+                and abs(a["tick_pose"][i + k, 0] - a["map_center"][a["tick_map"][i], 0]) <= 1.44 - 0.15]
+
+    for k in (0, 3):
+        assert ex["anchor"][ex["offset"] == k].tolist() == want(k)
+    assert 13 not in want(0) and 12 in want(0)           # 1.3 m out is outside, 1.2 m inside
+    j = ex["anchor"] + ex["offset"]
+    np.testing.assert_array_equal(ex["label"], y[j])
+    np.testing.assert_array_equal(ex["map"], a["tick_map"][ex["anchor"]])
+    np.testing.assert_allclose(ex["pose_map"][:, 0], a["tick_pose"][j, 0] - a["map_center"][ex["map"], 0], atol=1e-6)
+    np.testing.assert_allclose(ex["pose_map"][:, 2], a["tick_pose"][j, 5], atol=1e-7)
+
+
+def test_a_head_leaves_every_other_components_draw_and_adds_its_parameters():
+    key = jax.random.PRNGKey(7)
+    plain = T.TAL(T.preset("fast")).init(key)
+    m = T.TAL(dataclasses.replace(T.preset("fast"), failure_hidden=HIDDEN))
+    with_head = m.init(key)
+    for name in plain["params"]:
+        same = jax.tree_util.tree_map(lambda a, b: bool(jnp.array_equal(a, b)), plain["params"][name],
+                                      with_head["params"][name])
+        assert all(jax.tree_util.tree_leaves(same)), name
+    counts, base = T.param_counts(with_head), T.param_counts(plain)
+    assert counts["failure"] == 128 * HIDDEN + HIDDEN + HIDDEN + 1
+    assert counts["total"] == base["total"] + counts["failure"] and "failure" not in base
+
+
+def test_the_heads_forms_are_one_function(headed):
+    """Batched on the folded map (the planner's), unbatched folded and unfolded, and the
+    training form (features of the embedding, then the head) agree."""
+    m, v = headed
+    h, center = _map(1), jnp.array([0.3, -0.2])
+    folded = m.embed_map(v, h, center)
+    z_m = m.map_embedding(v, h[None])[0]
+    unfolded = m.context(z_m[0], center)
+    rng = np.random.default_rng(1)
+    x = np.zeros((12, 7), np.float32)
+    x[0], x[1], x[5] = center[0] + rng.uniform(-1, 1, 7), center[1] + rng.uniform(-1, 1, 7), rng.uniform(-3, 3, 7)
+    x = jnp.asarray(x)
+    aux, _ = m.rollout_inputs(v, folded, jnp.zeros((7, 4, 2)))
+    batched = np.asarray(m.failure_batch(aux, x))
+    one = np.asarray([m.failure(v, folded, x[:, k]) for k in range(7)])
+    plain = np.asarray([m.failure(v, unfolded, x[:, k]) for k in range(7)])
+    pm = jnp.stack([x[0] - center[0], x[1] - center[1], x[5]], axis=1)
+    trained = np.asarray(jax.nn.sigmoid(m.failure_logit(v, m.failure_features(v, jnp.repeat(z_m, 7, 0), pm))))
+    assert 0.0 < batched.min() and batched.max() < 1.0
+    for other in (one, plain, trained):
+        np.testing.assert_allclose(batched, other, atol=F32_TOL)
+
+
+def _plan(m, v, weight, seed=0):
+    cfg = dataclasses.replace(NAV_MPPI, failure_weight=weight)
+    obs = mppi.observation(_map(2), np.zeros(2), np.array([0.0, 0.0, 0.05, 0.0, 0.0, 0.3]), np.array([3.0, 1.0]))
+    return cfg, obs, mppi.plan(cfg, m, v, mppi.init_state(cfg, jax.random.PRNGKey(seed)), obs)
+
+
+def test_the_planners_term_is_the_heads_probability_at_every_step(headed):
+    """Same key, same samples: the costs with the term less those without are ``weight``
+    times the head's probability summed over each sample's 20 predicted poses."""
+    m, v = headed
+    _, obs, (_, _, off) = _plan(m, v, 0.0)
+    _, _, (_, _, on) = _plan(m, v, 25.0)
+    np.testing.assert_array_equal(np.asarray(off.controls), np.asarray(on.controls))
+    ctx = m.embed_map(v, obs.heights, obs.center)
+    poses = np.asarray(on.rollouts).reshape(-1, 6)                     # [K * H, 6]
+    x = jnp.concatenate([jnp.asarray(poses), jnp.zeros_like(jnp.asarray(poses))], axis=1)
+    p = np.asarray(jax.vmap(lambda s: m.failure(v, ctx, s))(x)).reshape(on.rollouts.shape[:2])
+    np.testing.assert_allclose(np.asarray(on.costs) - np.asarray(off.costs), 25.0 * p.sum(axis=1),
+                               atol=COST_TOL * float(np.abs(np.asarray(on.costs)).max()))
+
+
+def test_a_head_that_says_the_same_everywhere_changes_no_plan(headed):
+    """A constant probability adds one constant to every sample's cost: MPPI's weights, so
+    its control, are unchanged (to round-off); a weight of 0 is the planner without it."""
+    m, v = headed
+    flat = jax.tree_util.tree_map(lambda a: a, v)
+    flat["params"] = {**v["params"], "failure": {**v["params"]["failure"],
+                                                 "dense2": {"kernel": jnp.zeros((HIDDEN, 1)), "bias": jnp.ones(1)}}}
+    _, _, (u0, _, _) = _plan(m, flat, 0.0)
+    _, _, (u1, _, info) = _plan(m, flat, 40.0)
+    np.testing.assert_allclose(np.asarray(u1), np.asarray(u0), atol=F32_TOL)
+    base = T.TAL(T.preset("fast"))
+    vb = {**v, "params": {k: p for k, p in v["params"].items() if k != "failure"}}
+    _, _, (ub, _, _) = _plan(base, vb, 0.0)
+    np.testing.assert_array_equal(np.asarray(ub), np.asarray(u0))
+
+
+def test_a_checkpoint_with_a_head_round_trips_and_the_shipped_one_has_none(headed, tmp_path):
+    m, v = headed
+    path = tmp_path / "head.msgpack"
+    ckpt.save(path, m.config, v, {"stage": "failure"})
+    c = ckpt.load(path, model="tal", preset="fast")
+    assert c.config.failure_hidden == HIDDEN
+    same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))), c.variables, v)
+    assert all(jax.tree_util.tree_leaves(same))
+    assert ckpt.load_default().config.failure_hidden == 0
+
+
+def test_bad_settings_are_refused_in_one_line(headed, small_data, tmp_path):
+    m, v = headed
+    base = T.TAL(T.preset("fast"))
+    obs = mppi.observation(_map(), np.zeros(2), np.zeros(6), np.array([3.0, 0.0]))
+    cfg = dataclasses.replace(NAV_MPPI, failure_weight=10.0)
+    with pytest.raises(ValueError, match="failure_weight is 10 but the tal model has no failure head") as e:
+        mppi.plan(cfg, base, _drawn(base), mppi.init_state(cfg, jax.random.PRNGKey(0)), obs)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="failure_weight"):
+        dataclasses.replace(NAV_MPPI, failure_weight=-1.0).validate()
+    with pytest.raises(ValueError, match="no failure head"):
+        base.failure_logit(v, jnp.zeros((1, 128)))
+    with pytest.raises(ValueError, match="failure_hidden must be an integer >= 0"):
+        dataclasses.replace(T.preset("fast"), failure_hidden=-2).validate()
+    for bad, msg in (({"within_s": float("nan")}, "within"), ({"offsets": ()}, "offsets"),
+                     ({"offsets": (0, -1)}, "offsets"), ({"hidden": 0}, "width"), ({"margin": -0.1}, "margin")):
+        with pytest.raises(TrainError, match=msg):
+            FailureConfig(**bad).validate()
+    # A recording is not driving with outcomes: refused before any file is written.
+    with pytest.raises(TrainError, match="no trial bags with an outcome") as e:
+        failure.train_failure(str(small_data / "data"), str(tmp_path / "out"), ckpt.default_path(),
+                              show_progress=False)
+    assert "\n" not in str(e.value) and not (tmp_path / "out").exists()
+
+
+# Short open-loop trials on hard layouts with a 1.5 s stuck window: most end stuck within
+# 5 s (layouts 1000-1003: three stuck, one timed out), seconds for all four.
+OL_TRIALS = dict(planner="ol", trials=4, seed=1000)
+
+
+@pytest.fixture(scope="module")
+def ol_trials(tmp_path_factory):
+    from taljax import dataset as D
+    from taljax import navigate
+    from taljax.sim.driver import MonitorConfig
+    from taljax.trial_outputs import TrialOutputs
+
+    d = tmp_path_factory.mktemp("ol_trials")
+    cfg = navigate.TrialConfig(time_limit_s=5.0, level="hard", monitor=MonitorConfig(stuck_window_s=1.5))
+    r = navigate.run_trials(OL_TRIALS["planner"], OL_TRIALS["trials"], OL_TRIALS["seed"], cfg, jobs=1,
+                            show_progress=False, outputs=TrialOutputs(bags=str(d / "bags")))
+    D.build([str(d / "bags")], str(d / "data"), cfg=D.DatasetConfig(block_s=1.0), show_progress=False)
+    return d, r
+
+
+def test_train_failure_from_the_command_line_on_trial_bags(ol_trials, tmp_path):
+    """``taljax train failure`` on trial bags: a checkpoint of the shipped TAL with the head
+    (every other variable as it was), whose training examples it ranks (a head that learned
+    nothing sits at 0.5), and that the planner takes with the term on."""
+    from taljax import cli
+
+    d, r = ol_trials
+    outcomes = [t["outcome"] for t in r["trials"]]
+    assert "stuck" in outcomes and set(outcomes) - {"stuck"}, outcomes
+    out = tmp_path / "head"
+    rc = cli.main(["train", "failure", "--data", str(d / "data"), "--tal", ckpt.default_path(), "--out", str(out),
+                   "--stuck-window", "1.5", "--epochs", "30", "--batch", "64", "--hidden", str(HIDDEN),
+                   "--no-progress"])
+    assert rc == 0
+    c = ckpt.load(out / "checkpoint.msgpack", model="tal")
+    assert c.config.failure_hidden == HIDDEN and c.meta["stage"] == "failure"
+    shipped = ckpt.load_default()
+    for name, p in shipped.variables["params"].items():
+        same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))), p,
+                                      c.variables["params"][name])
+        assert all(jax.tree_util.tree_leaves(same)), name
+    m = c.meta["failure"]["train"]
+    assert 0 < m["failure_rate"] < 1 and m["auc"] > 0.7
+    cfg = dataclasses.replace(NAV_MPPI, failure_weight=10.0, samples=64)
+    obs = mppi.observation(_map(), np.zeros(2), np.zeros(6), np.array([3.0, 0.0]))
+    u, _, info = mppi.plan(cfg, c.model, c.variables, mppi.init_state(cfg, jax.random.PRNGKey(0)), obs)
+    assert np.isfinite(np.asarray(u)).all() and int(info.finite) == 64
