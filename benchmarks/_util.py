@@ -26,6 +26,28 @@ def write_json(path: str, obj) -> None:
     print(f"wrote {path}")
 
 
+def rotated_medians(calls: list, n_calls: int, blocks: int) -> list[list[float]]:
+    """Time each of ``calls`` (functions of no argument returning JAX arrays) in ``blocks``
+    rounds that rotate through all of them, ``n_calls`` calls each a round, every call to
+    ``block_until_ready``: per function, each round's median wall time (s). Rotating lets
+    every variant see the same phases of a noisy machine; report the median over rounds."""
+    import statistics
+    import time
+
+    import jax
+
+    out = [[] for _ in calls]
+    for _ in range(blocks):
+        for i, fn in enumerate(calls):
+            times = []
+            for _ in range(n_calls):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn())
+                times.append(time.perf_counter() - t0)
+            out[i].append(statistics.median(times))
+    return out
+
+
 def cpu_info() -> dict:
     """The processor's model name and widest vector extension (Linux ``/proc/cpuinfo``):
     XLA and MuJoCo pick their code paths by it, so timings, and the simulation's and the

@@ -25,7 +25,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _util import cpu_info, default_out, write_json  # noqa: E402
+from _util import cpu_info, default_out, rotated_medians, write_json  # noqa: E402
 
 MODELS = ("tal", "mppi_explicit", "mppi_kinematic")
 
@@ -94,14 +94,8 @@ def main(argv=None) -> int:
                 field = mppi.guide_field(cfg, p.model, p.variables, obs)
                 add(name, g, "plan given the field", cfg,
                     lambda c=cfg, s=state, p=p, f=field: mppi.plan(c, p.model, p.variables, s, obs._replace(guide=f)))
-    for _ in range(args.blocks):
-        for v in variants:
-            times = []
-            for _ in range(args.calls):
-                t0 = time.perf_counter()
-                jax.block_until_ready(v["call"]())
-                times.append(time.perf_counter() - t0)
-            v["blocks"].append(statistics.median(times))
+    for v, blocks in zip(variants, rotated_medians([v["call"] for v in variants], args.calls, args.blocks)):
+        v["blocks"] = blocks
     rows = []
     print(f"{'model':16} {'guide':>5} {'what':22} {'ms':>7} {'Hz':>6} {'compile s':>9}")
     for v in variants:

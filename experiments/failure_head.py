@@ -91,7 +91,7 @@ def run(args) -> dict:
     res = {"command": "python experiments/failure_head.py " + " ".join(sys.argv[1:]), "data": args.data,
            "checkpoint": args.checkpoint, "within_s": cfg.within_s, "offsets": list(cfg.offsets),
            "trials": {o: sum(e is not None and e.outcome == o for e in trial_events(ds))
-                      for o in ("success", "stuck", "rollover", "timeout")},
+                      for o in ("success", "stuck", "rollover", "timeout", "non_finite")},
            "examples": int(len(y)), "failure_rate": float(y.mean()) if len(y) else None,
            "head": {"p_failure_mean": float(p[y > 0.5].mean()), "p_other_mean": float(p[y < 0.5].mean())},
            "auc": {name: failure.auc(s, y) for name, s in scores.items()},
@@ -116,25 +116,26 @@ def run(args) -> dict:
 
 
 def markdown(res: dict) -> str:
-    t = res["trials"]
-    lines = [f"Held-out trial bags: {t['success']} reached the goal, {t['stuck']} stuck, {t['rollover']} rolled "
-             f"over, {t['timeout']} timed out; {res['examples']} examples (a failure within {res['within_s']:g} s: "
-             f"{res['failure_rate']:.1%}). The head's mean probability: {res['head']['p_failure_mean']:.3f} at "
-             f"failures, {res['head']['p_other_mean']:.3f} elsewhere.", "",
-             "| score | AUC, all | " + " | ".join(f"pose {k} ticks ahead" for k in res["offsets"]) + " |",
-             "|---|---|" + "---|" * len(res["offsets"])]
+    t, a = res["trials"], res["approach"]
+    return "\n".join([
+        f"Held-out trial bags: {t['success']} reached the goal, {t['stuck']} stuck, {t['rollover']} rolled over, "
+        f"{t['timeout']} timed out, {t['non_finite']} ended on a non-finite plan; {res['examples']} examples (a "
+        f"failure within {res['within_s']:g} s: {res['failure_rate']:.1%}). The head's mean probability: "
+        f"{res['head']['p_failure_mean']:.3f} at failures, {res['head']['p_other_mean']:.3f} elsewhere.", "",
+        *_table(res, res["offsets"]), "",
+        f"Approach only (the ticks from a failure's start on left out, so that a failure soon is one still "
+        f"ahead: {a['examples']} examples, {a['failure_rate']:.1%} failing):", "",
+        *_table(a, res["offsets"])]) + "\n"
+
+
+def _table(r: dict, offsets) -> list[str]:
+    """Each score's AUC over all examples of ``r`` and by offset, as Markdown rows."""
+    lines = ["| score | AUC, all | " + " | ".join(f"pose {k} ticks ahead" for k in offsets) + " |",
+             "|---|---|" + "---|" * len(offsets)]
     for name in SCORES:
-        row = [_f(res["auc"][name])] + [_f(res["auc_by_offset"][str(k)][name]) for k in res["offsets"]]
+        row = [_f(r["auc"][name])] + [_f(r["auc_by_offset"][str(k)][name]) for k in offsets]
         lines.append(f"| {name} | " + " | ".join(row) + " |")
-    a = res["approach"]
-    lines += ["", f"Approach only (the ticks from a failure's start on left out, so that a failure soon "
-                  f"is one still ahead: {a['examples']} examples, {a['failure_rate']:.1%} failing):", "",
-              "| score | AUC, all | " + " | ".join(f"pose {k} ticks ahead" for k in res["offsets"]) + " |",
-              "|---|---|" + "---|" * len(res["offsets"])]
-    for name in SCORES:
-        row = [_f(a["auc"][name])] + [_f(a["auc_by_offset"][str(k)][name]) for k in res["offsets"]]
-        lines.append(f"| {name} | " + " | ".join(row) + " |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def _f(x) -> str:

@@ -81,13 +81,19 @@ def markdown(res: dict, rendered_by: str | None = None) -> str:
              "(mean of the per-trial mean |angle|, max over trials). Planning Hz: median of the planner's "
              "compute rate (lockstep) or of the realtime rate after the compute scale.", "",
              f"## Table 1: {res['trials']} unseen tricky-corner layouts (lockstep)", "", *HEADER]
-    lines += [_row(n, r) for n, r in res["table1"].items()]
+    # A planner whose model has changed since the run: its row marked, the note under the tables.
+    notes = res.get("notes") or {}
+
+    def name(n):
+        return f"{n} *" if n in notes else n
+
+    lines += [_row(name(n), r) for n, r in res["table1"].items()]
     n_hard, s_hard = res["hard_trials"], res["hard_seed"]
     lines += ["", f"## Harder set: {n_hard} layouts (seeds {s_hard}..{s_hard + n_hard - 1}), more and taller rocks "
               "(lockstep)", "", HEADER[0] + " success 95% interval |", HEADER[1] + "---|"]
     for n, r in res["hard"].items():
         lo, hi = wilson_interval(r["successes"], r["n_trials"])
-        lines.append(_row(n, r) + f" {100 * lo:.0f}-{100 * hi:.0f}% |")
+        lines.append(_row(name(n), r) + f" {100 * lo:.0f}-{100 * hi:.0f}% |")
     if res.get("hard_paired"):
         paired = res["hard_paired"]
         holm = dict(zip(paired, holm_adjust([c["p_value"] for c in paired.values()])))
@@ -98,8 +104,10 @@ def markdown(res: dict, rendered_by: str | None = None) -> str:
                   "| other planner | both | only TAL | only other | neither | p | p (Holm) |",
                   "|---|---|---|---|---|---|---|"]
         for n, c in paired.items():
-            lines.append(f"| {n} | {c['both']} | {c['only_a']} | {c['only_b']} | {c['neither']} | "
+            lines.append(f"| {name(n)} | {c['both']} | {c['only_a']} | {c['only_b']} | {c['neither']} | "
                          f"{_p(c['p_value'])} | {_p(holm[n])} |")
+    if notes:
+        lines += [""] + [f"\\* {n}: {text}" for n, text in notes.items()]
     if res.get("floors"):
         lines += ["", f"## Choosing the throttle floor: TAL-MPPI on {res['val_trials']} validation layouts "
                   f"(seeds {res['val_seed']}..{res['val_seed'] + res['val_trials'] - 1})", "",

@@ -26,9 +26,15 @@ from _variables import drawn as _drawn
 
 # float32 network arithmetic: the batched head regroups the same products.
 F32_TOL = 1e-5
-# A plan's total cost (hundreds) summed over 20 steps in float32, with and without the
-# term: the difference agrees with the head's own probabilities to a few ulps of the total.
-COST_TOL = 2e-3
+# A sample's total cost summed over 20 steps in float32, with and without the term: each
+# addition rounds to half an ulp of the running sum, so the two totals' difference is the
+# term's to within 20 ulps of the larger total, plus the head's own round-off (F32_TOL a
+# probability) times the weight and the 20 steps.
+COST_ULPS = 20
+# The drawn head's second layer rescaled so that its logits over the plan's poses have
+# this standard deviation about 0: probabilities spread over (0, 1), so that charging a
+# step's old state instead of its new one would show.
+SPREAD = 3.0
 # The head's width in these tests (small: the wiring, not the capacity, is tested).
 HIDDEN = 8
 
@@ -92,23 +98,32 @@ def test_labels_by_hand():
     np.testing.assert_array_equal(a[20:35], y[20:35])
 
 
-def test_examples_by_hand():
+@pytest.mark.parametrize("stalled", [True, False])
+def test_examples_by_hand(stalled):
     ds, events = _fake_ds()
-    y = failure.tick_labels(ds, events, within_s=0.3, stuck_window_s=1.0)
+    a = ds.arrays
+    a["tick_segment"][25:30] = 1                           # the goal bag's last ticks: a second segment
+    a["tick_split"][40:44] = 1                             # the rollover bag's last ticks (but the guard) test
+    y = failure.tick_labels(ds, events, within_s=0.3, stuck_window_s=1.0, stalled=stalled)
     cfg = FailureConfig(offsets=(0, 3), margin=0.15)
     ex = failure.examples(ds, y, cfg)
-    a = ds.arrays
     # Each offset: the labelled anchors (not the guard) with a labelled tick that many later
     # in the same bag, whose pose lies within 1.44 - 0.15 m of the anchor map's centre (the
     # bags' poses run along x at 0.1 m a tick, so the later ticks of the 20-tick bag leave it).
     def want(k):
         return [i for i in range(45) if y[i] >= 0 and i != 44 and i + k < 45 and y[i + k] >= 0
-                and a["tick_bag"][i + k] == a["tick_bag"][i]
+                and a["tick_bag"][i + k] == a["tick_bag"][i] and a["tick_segment"][i + k] == a["tick_segment"][i]
+                and a["tick_split"][i + k] == a["tick_split"][i]
                 and abs(a["tick_pose"][i + k, 0] - a["map_center"][a["tick_map"][i], 0]) <= 1.44 - 0.15]
 
     for k in (0, 3):
         assert ex["anchor"][ex["offset"] == k].tolist() == want(k)
-    assert 13 not in want(0) and 12 in want(0)           # 1.3 m out is outside, 1.2 m inside
+    if stalled:                                           # 1.3 m out is outside, 1.2 m inside
+        assert 13 not in want(0) and 12 in want(0)
+    assert 21 in want(3) and 22 not in want(3)            # 22 + 3 lies in the next segment
+    assert 36 in want(3) and 37 not in want(3)            # 37 + 3 lies in the test split
+    if not stalled:                                       # 6 + 3 is stalled (left out), in the same bag
+        assert 5 in want(3) and 6 not in want(3)
     j = ex["anchor"] + ex["offset"]
     np.testing.assert_array_equal(ex["label"], y[j])
     np.testing.assert_array_equal(ex["map"], a["tick_map"][ex["anchor"]])
@@ -162,7 +177,16 @@ def _plan(m, v, weight, seed=0):
 def test_the_planners_term_is_the_heads_probability_at_every_step(headed):
     """Same key, same samples: the costs with the term less those without are ``weight``
     times the head's probability summed over each sample's 20 predicted poses."""
-    m, v = headed
+    m, v0 = headed
+    _, obs, (_, _, drawn_off) = _plan(m, v0, 0.0)
+    pm = np.asarray(drawn_off.rollouts).reshape(-1, 6)[:, [0, 1, 5]] - np.r_[np.asarray(obs.center), 0.0]
+    z_m = m.map_embedding(v0, obs.heights[None])[0]
+    feat = m.failure_features(v0, jnp.repeat(z_m, len(pm), 0), jnp.asarray(pm, jnp.float32))
+    f = v0["params"]["failure"]
+    z = np.asarray(m.failure_logit(v0, feat)) - float(f["dense2"]["bias"][0])
+    scale = SPREAD / z.std()
+    v = {**v0, "params": {**v0["params"], "failure": {**f, "dense2": {
+        "kernel": scale * f["dense2"]["kernel"], "bias": jnp.asarray([-scale * z.mean()], jnp.float32)}}}}
     _, obs, (_, _, off) = _plan(m, v, 0.0)
     _, _, (_, _, on) = _plan(m, v, 25.0)
     np.testing.assert_array_equal(np.asarray(off.controls), np.asarray(on.controls))
@@ -170,8 +194,11 @@ def test_the_planners_term_is_the_heads_probability_at_every_step(headed):
     poses = np.asarray(on.rollouts).reshape(-1, 6)                     # [K * H, 6]
     x = jnp.concatenate([jnp.asarray(poses), jnp.zeros_like(jnp.asarray(poses))], axis=1)
     p = np.asarray(jax.vmap(lambda s: m.failure(v, ctx, s))(x)).reshape(on.rollouts.shape[:2])
-    np.testing.assert_allclose(np.asarray(on.costs) - np.asarray(off.costs), 25.0 * p.sum(axis=1),
-                               atol=COST_TOL * float(np.abs(np.asarray(on.costs)).max()))
+    assert p.min() < 0.2 and p.max() > 0.8                            # the head tells poses apart
+    on_c, off_c = np.asarray(on.costs), np.asarray(off.costs)
+    tol = COST_ULPS * np.spacing(np.maximum(np.abs(on_c), np.abs(off_c))) + 25.0 * 20 * F32_TOL
+    err = np.abs((on_c - off_c) - 25.0 * p.sum(axis=1))
+    assert np.all(err <= tol), float((err - tol).max())
 
 
 def test_a_head_that_says_the_same_everywhere_changes_no_plan(headed):
@@ -213,10 +240,20 @@ def test_bad_settings_are_refused_in_one_line(headed, small_data, tmp_path):
         dataclasses.replace(NAV_MPPI, failure_weight=-1.0).validate()
     with pytest.raises(ValueError, match="no failure head"):
         base.failure_logit(v, jnp.zeros((1, 128)))
+    # A config with a head, variables without one (a headless checkpoint's): one line, also in a plan.
+    headless = {**v, "params": {k: p for k, p in v["params"].items() if k != "failure"}}
+    with pytest.raises(ValueError, match="hold no failure head") as e:
+        m.failure_logit(headless, jnp.zeros((1, 128)))
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="no failure head"):
+        mppi.plan(cfg, m, headless, mppi.init_state(cfg, jax.random.PRNGKey(0)), obs)
     with pytest.raises(ValueError, match="failure_hidden must be an integer >= 0"):
         dataclasses.replace(T.preset("fast"), failure_hidden=-2).validate()
-    for bad, msg in (({"within_s": float("nan")}, "within"), ({"offsets": ()}, "offsets"),
-                     ({"offsets": (0, -1)}, "offsets"), ({"hidden": 0}, "width"), ({"margin": -0.1}, "margin")):
+    for bad, msg in (({"within_s": float("nan")}, "within"), ({"stuck_window_s": -1.0}, "stuck window"),
+                     ({"offsets": ()}, "offsets"), ({"offsets": (0, -1)}, "offsets"),
+                     ({"offsets": (0, 5, 5)}, "distinct"),
+                     ({"offsets": (0, True)}, "offsets"), ({"hidden": 0}, "width"), ({"margin": -0.1}, "margin"),
+                     ({"batch_size": 0}, "batch size must be >= 1, got 0"), ({"stalled": 1}, "stalled")):
         with pytest.raises(TrainError, match=msg):
             FailureConfig(**bad).validate()
     # A recording is not driving with outcomes: refused before any file is written.
@@ -246,19 +283,27 @@ def ol_trials(tmp_path_factory):
     return d, r
 
 
-def test_train_failure_from_the_command_line_on_trial_bags(ol_trials, tmp_path):
-    """``taljax train failure`` on trial bags: a checkpoint of the shipped TAL with the head
-    (every other variable as it was), whose training examples it ranks (a head that learned
-    nothing sits at 0.5), and that the planner takes with the term on."""
+@pytest.fixture(scope="module")
+def trained(ol_trials, tmp_path_factory):
+    """``taljax train failure`` on the open-loop trials: ``(return code, run directory)``."""
     from taljax import cli
 
-    d, r = ol_trials
-    outcomes = [t["outcome"] for t in r["trials"]]
-    assert "stuck" in outcomes and set(outcomes) - {"stuck"}, outcomes
-    out = tmp_path / "head"
+    d, _ = ol_trials
+    out = tmp_path_factory.mktemp("trained") / "head"
     rc = cli.main(["train", "failure", "--data", str(d / "data"), "--tal", ckpt.default_path(), "--out", str(out),
                    "--stuck-window", "1.5", "--epochs", "30", "--batch", "64", "--hidden", str(HIDDEN),
                    "--no-progress"])
+    return rc, out
+
+
+def test_train_failure_from_the_command_line_on_trial_bags(ol_trials, trained):
+    """``taljax train failure`` on trial bags: a checkpoint of the shipped TAL with the head
+    (every other variable as it was), whose training examples it ranks (a head that learned
+    nothing sits at 0.5), and that the planner takes with the term on."""
+    d, r = ol_trials
+    outcomes = [t["outcome"] for t in r["trials"]]
+    assert "stuck" in outcomes and set(outcomes) - {"stuck"}, outcomes
+    rc, out = trained
     assert rc == 0
     c = ckpt.load(out / "checkpoint.msgpack", model="tal")
     assert c.config.failure_hidden == HIDDEN and c.meta["stage"] == "failure"
@@ -273,3 +318,48 @@ def test_train_failure_from_the_command_line_on_trial_bags(ol_trials, tmp_path):
     obs = mppi.observation(_map(), np.zeros(2), np.zeros(6), np.array([3.0, 0.0]))
     u, _, info = mppi.plan(cfg, c.model, c.variables, mppi.init_state(cfg, jax.random.PRNGKey(0)), obs)
     assert np.isfinite(np.asarray(u)).all() and int(info.finite) == 64
+
+
+def test_train_failure_refuses_a_model_that_is_not_tal_in_one_line(ol_trials, tmp_path, capsys):
+    from taljax import cli
+
+    d, _ = ol_trials
+    out = tmp_path / "head"
+    rc = cli.main(["train", "failure", "--data", str(d / "data"), "--tal", ckpt.default_path("explicit"),
+                   "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "expected 'tal'" in err and len(err.splitlines()) == 1 and not out.exists()
+
+
+def test_the_held_out_study_and_the_cost_benchmark(ol_trials, trained, tmp_path, capsys):
+    """experiments/failure_head.py on trial bags: every score's AUC over the same examples,
+    fewer of them on the approach alone; it and benchmarks/failure_cost.py refuse a TAL
+    without a head (and bad counts) in one line, writing nothing."""
+    import json
+    import pathlib
+    import sys
+
+    from _experiments import load
+
+    d, _ = ol_trials
+    _, out = trained
+    study = load("failure_head")
+    assert study.main(["--data", str(d / "data"), "--checkpoint", str(out), "--out", str(tmp_path / "s")]) == 0
+    res = json.loads((tmp_path / "s" / "failure_head.json").read_text())
+    assert set(res["auc"]) == set(study.SCORES) and all(0 <= a <= 1 for a in res["auc"].values() if a is not None)
+    assert 0 < res["approach"]["examples"] < res["examples"]
+    capsys.readouterr()
+    assert study.main(["--data", str(d / "data"), "--checkpoint", ckpt.default_path(),
+                       "--out", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("failure_head: error:") and "no failure head" in err and "\n" not in err
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import failure_cost
+    finally:
+        sys.path.pop(0)
+    for argv in (["--calls", "0"], ["--checkpoint", ckpt.default_path()]):
+        assert failure_cost.main(argv + ["--json", str(tmp_path / "x.json")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("failure_cost: error:") and "\n" not in err
+    assert not (tmp_path / "none").exists() and not (tmp_path / "x.json").exists()

@@ -242,6 +242,17 @@ def test_navigation_markdown_gives_the_harder_sets_intervals_and_pairing():
     assert "| wmvct | 8 | 0 | 0 | 2 | 1.000 | 1.000 |" in md
 
 
+def test_navigation_markdown_marks_a_planner_with_a_note_in_every_table():
+    """A planner whose model changed since the run (``notes``): its rows marked, the note
+    under the tables; the others as they were."""
+    mod = _experiment()
+    res = {**_result(), "notes": {"wmvct": "an older model"}}
+    md = mod.markdown(res)
+    assert md.count("| wmvct * |") == 2 and "\\* wmvct: an older model" in md    # the harder set and the pairing
+    assert md.count("| tal |") == 1 and "| mppi_kinematic | 1 | 7 |" in md
+    assert mod.markdown(_result()).count("*") == 0
+
+
 def test_navigation_report_rerenders_the_markdown_from_its_json(tmp_path, capsys):
     mod = _experiment()
     src, out = tmp_path / "navigation.json", tmp_path / "o"

@@ -283,8 +283,9 @@ def _train(args) -> int:
         print(f"checkpoint: {r['checkpoint']} ({r['steps']} steps)")
         for split in ("train", "test"):
             m = r["test"]["failure"][split]
-            if m.get("examples"):
-                print(f"{split} examples {m['examples']}, failures {m['failure_rate']:.1%}, AUC {m['auc']:.3f}")
+            if m.get("examples"):   # AUC None: the split holds one class only
+                auc = "-" if m["auc"] is None else f"{m['auc']:.3f}"
+                print(f"{split} examples {m['examples']}, failures {m['failure_rate']:.1%}, AUC {auc}")
         return 0
     if args.train_command in train.BASELINES:
         bc_kw = {"bc_head": args.head, "bc_demos": args.demos} if args.train_command == "bc" else {}

@@ -429,18 +429,21 @@ class TAL:
 
     def failure_logit(self, variables, features):
         """The failure head on :meth:`failure_features` ``[B, 128]`` -> logits ``[B]``."""
-        self._need_failure()
+        self._need_failure(variables)
         return self._apply(variables, "failure", features)
 
-    def _need_failure(self):
+    def _need_failure(self, variables=None):
         if not self.config.failure_hidden:
             raise ValueError("this TAL has no failure head (TALConfig.failure_hidden is 0): train one with "
                              "taljax train failure")
+        if variables is not None and "failure" not in variables["params"]:
+            raise ValueError("these TAL variables hold no failure head (params['failure']) for a config that has "
+                             "one: load the checkpoint taljax train failure wrote")
 
     def failure(self, variables, ctx, x):
         """The failure head's probability ``[]`` at state ``x [12]`` on the map of ``ctx``
         (:meth:`embed_map`, folded or not); unbatched, as :meth:`step`."""
-        self._need_failure()
+        self._need_failure(variables)
         pose = x[POSE]
         pm = jnp.stack([pose[X] - ctx["center"][0], pose[Y] - ctx["center"][1], pose[YAW]])
         if "M" in ctx:
@@ -457,6 +460,8 @@ class TAL:
         if isinstance(aux, tuple):
             variables, ctx = aux
             return jax.vmap(self.failure, in_axes=(None, None, 1))(variables, ctx, x)
+        if "w_f1" not in aux:      # tal_rollout.fused_weights found no params["failure"]
+            self._need_failure({"params": {}})
         return tal_rollout.failure_batch(self, aux, x)
 
     def _heads(self, variables, pre, prev_delta, control):
@@ -565,6 +570,6 @@ def param_counts(variables) -> dict[str, int]:
     """Trainable parameters per component group (paper names) and ``total``."""
     p = variables["params"]
     out = {g: sum(int(np.prod(x.shape)) for m in mods for x in jax.tree_util.tree_leaves(p[m]))
-           for g, mods in COMPONENT_GROUPS.items() if all(m in p for m in mods)}
+           for g, mods in COMPONENT_GROUPS.items() if g != "failure" or "failure" in p}
     out["total"] = sum(out.values())
     return out

@@ -75,7 +75,10 @@ probes of the model from a coarse grid of cells decide where the robot can drive
 :func:`goal_distance`); and ``stall_weight`` (0 by default) once a
 sample whose model predicts less than ``stall_progress`` m of planar progress over the
 horizon under a forward mean throttle (:func:`predicted_stall`: a stall only a model that
-sees stalls predicts). User costs replace these:
+sees stalls predicts); and ``failure_weight`` (0 by default) times, at every step, the
+model's own chance of a stall or rollover soon after that state (TAL's failure head,
+:class:`taljax.models.tal.FailureHead`; a model without one is refused; the guide's probes
+do not pay it). User costs replace these (the failure term stays: it is the model's):
 ``running_cost(config, x_next [12], u [2], obs) -> []`` and ``terminal_cost(config, x_H, obs)``.
 
 The programs compile with the model's own XLA options where it has them

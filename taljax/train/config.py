@@ -148,14 +148,17 @@ class FailureConfig(_Schedule):
 
     def validate(self, n_devices: int = 1) -> None:
         if self.batch_size < 1:
-            raise TrainError("epochs and batch size must be >= 1")
+            raise TrainError(f"batch size must be >= 1, got {self.batch_size}")
+        if not isinstance(self.stalled, bool):
+            raise TrainError(f"stalled must be True or False, got {self.stalled!r}")
         for f in ("within_s", "stuck_window_s"):
             v = getattr(self, f)
             if not (v >= 0 and v < float("inf")):
                 raise TrainError(f"{f.replace('_s', '').replace('_', ' ')} must be a finite number of seconds >= 0, "
                                  f"got {v}")
-        if not self.offsets or any(not isinstance(k, int) or k < 0 for k in self.offsets):
-            raise TrainError(f"offsets must be ticks >= 0, at least one, got {self.offsets}")
+        if not self.offsets or any(not isinstance(k, int) or isinstance(k, bool) or k < 0 for k in self.offsets) \
+                or len(set(self.offsets)) != len(self.offsets):
+            raise TrainError(f"offsets must be distinct ticks >= 0, at least one, got {self.offsets}")
         if not self.margin >= 0:
             raise TrainError(f"margin must be >= 0 m, got {self.margin}")
         if self.hidden < 1:

@@ -5,12 +5,12 @@ A navigation-trial bag (``taljax navigate --bags``) says how its trial ended and
 the monitor's 5 cm in 5 s (:class:`taljax.sim.driver.MonitorConfig`), so it was stalled
 from about ``stuck_window_s`` before that event; a rollover ends it at the event. A tick
 is labelled a *failure soon* (1) if the robot stalls or rolls over within ``within_s``
-of it (a stalled tick counts too: that is where the trap is), 0 in a trial that reached
-its goal or timed out and before that window in a failed one; ticks of bags without an
-outcome are left out.
+of it (a stalled tick counts too: that is where the trap is), 0 in a trial that ended
+otherwise (the goal, the time limit, a plan gone non-finite: no failure of the robot's)
+and before that window in a failed one; ticks of bags without an outcome are left out.
 
 Examples: each tick ``i`` with a map (the *anchor*) and each offset ``k`` of
-``FailureConfig.offsets`` give the query pose of tick ``i + k`` (same bag and segment) on
+``FailureConfig.offsets`` give the query pose of tick ``i + k`` (same bag, segment and split) on
 tick ``i``'s map, labelled as tick ``i + k``: the planner queries the head at poses its
 rollouts predict ahead of the robot on the current map, and those are what the offsets
 show it. Poses outside ``map_length / 2 - margin`` of the map's centre are left out.
@@ -46,8 +46,9 @@ FAILURES = ("stuck", "rollover")
 def tick_labels(ds: Dataset, events, within_s: float,
                 stuck_window_s: float = MonitorConfig.stuck_window_s, stalled: bool = True) -> np.ndarray:
     """Per tick of ``ds``: 1 (a failure within ``within_s`` s), 0 (none) or -1 (left out:
-    a bag with no trial outcome, not a trial or cut short; with ``stalled`` False also the
-    ticks from a failure's start on, so that only its approach counts).
+    a bag with no trial outcome, not a trial or one that ended before any; with
+    ``stalled`` False also the ticks from a failure's start on, so that only its approach
+    counts).
     ``events``: :func:`taljax.dataset.trials.trial_events`."""
     bag = np.asarray(ds.arrays["tick_bag"])
     t = np.asarray(ds.arrays["tick_time"], np.float64)
@@ -66,9 +67,10 @@ def tick_labels(ds: Dataset, events, within_s: float,
 
 
 def examples(ds: Dataset, labels: np.ndarray, cfg: FailureConfig) -> dict[str, np.ndarray]:
-    """``{"map" [E], "pose_map" [E, 3], "label" [E], "split" [E], "anchor" [E], "offset" [E]}``: every
-    anchor tick with a label and a map, each offset that stays in its bag and segment, the
-    target pose in the anchor map's frame (x, y from its centre, m; yaw, rad)."""
+    """``{"map" [E], "pose_map" [E, 3], "label" [E], "split" [E], "anchor" [E], "offset"
+    [E]}``: every anchor tick with a label and a map, each offset that stays in its bag,
+    segment and split, the target pose in the anchor map's frame (x, y from its centre, m;
+    yaw, rad)."""
     a = ds.arrays
     n = len(labels)
     bag, seg = np.asarray(a["tick_bag"]), np.asarray(a["tick_segment"])
@@ -80,7 +82,8 @@ def examples(ds: Dataset, labels: np.ndarray, cfg: FailureConfig) -> dict[str, n
     for k in cfg.offsets:
         i = anchors[anchors + k < n]
         j = i + k
-        same = (bag[j] == bag[i]) & (seg[j] == seg[i]) & (labels[j] >= 0)
+        # The target in the anchor's bag, segment and split: a test tick never labels a train example.
+        same = (bag[j] == bag[i]) & (seg[j] == seg[i]) & (split[j] == split[i]) & (labels[j] >= 0)
         i, j = i[same], j[same]
         rel = pose[j, :2] - center[tmap[i]]
         inside = np.all(np.abs(rel) <= half, axis=1)
@@ -96,6 +99,8 @@ def examples(ds: Dataset, labels: np.ndarray, cfg: FailureConfig) -> dict[str, n
 
 @functools.partial(jax.jit, static_argnames=("model",))
 def _features(model, variables, heights, pose_map):
+    """Maps ``[B, n, n]`` (m) and map-frame poses ``[B, 3]`` -> ``tanh(pre)`` ``[B, 128]``
+    (the trainer's jit boundary, as :func:`taljax.train.losses.embed_maps`)."""
     z_m = model.map_embedding(variables, heights)[0]
     return model.failure_features(variables, z_m, pose_map)
 
