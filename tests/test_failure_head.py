@@ -331,6 +331,22 @@ def test_train_failure_refuses_a_model_that_is_not_tal_in_one_line(ol_trials, tm
     assert rc == 2 and "expected 'tal'" in err and len(err.splitlines()) == 1 and not out.exists()
 
 
+def test_train_failure_refuses_to_write_over_the_tal_it_extends(ol_trials, trained, capsys):
+    """An --out that is the --tal run (a head retrained in place) is refused, even with
+    --overwrite, in one line, and the run is left byte for byte as it was."""
+    from taljax import cli
+
+    d, _ = ol_trials
+    _, run = trained
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    capsys.readouterr()
+    rc = cli.main(["train", "failure", "--data", str(d / "data"), "--tal", str(run), "--out", str(run),
+                   "--overwrite", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "is the TAL run --tal" in err and len(err.splitlines()) == 1, err
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+
+
 def test_the_held_out_study_and_the_cost_benchmark(ol_trials, trained, tmp_path, capsys):
     """experiments/failure_head.py on trial bags: every score's AUC over the same examples,
     fewer of them on the approach alone; it and benchmarks/failure_cost.py refuse a TAL

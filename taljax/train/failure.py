@@ -171,7 +171,9 @@ def _train(data, out, tal_checkpoint, cfg, show_progress, overwrite) -> dict:
     from taljax.dataset.trials import trial_events
 
     cfg.validate()
-    runs.check_output(out, data=data, resume=False, overwrite=overwrite, resumable=False)
+    # The TAL it extends is an input: an --out that is (or holds) it is refused, even with overwrite.
+    runs.check_output(out, (("--tal", tal_checkpoint, "TAL run"),), data, resume=False, overwrite=overwrite,
+                      resumable=False)
     start = ckpt.load(tal_checkpoint, model="tal")
     ds = Dataset.load(data)
     ex_labels = tick_labels(ds, trial_events(ds), cfg.within_s, cfg.stuck_window_s, cfg.stalled)
