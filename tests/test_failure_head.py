@@ -379,3 +379,57 @@ def test_the_held_out_study_and_the_cost_benchmark(ol_trials, trained, tmp_path,
         err = capsys.readouterr().err.strip()
         assert err.startswith("failure_cost: error:") and "\n" not in err
     assert not (tmp_path / "none").exists() and not (tmp_path / "x.json").exists()
+
+
+@pytest.fixture(scope="module")
+def ol_long(tmp_path_factory):
+    """Open-loop trials on hard layouts 1000-1002 with navigate's own 5 s stuck window and a
+    12 s limit (1001 and 1002 end stuck at 7.1 and 10.3 s): stalls with their approach in
+    the bag. ``(data set directory, trial record)``."""
+    from taljax import dataset as D
+    from taljax import navigate
+    from taljax.trial_outputs import TrialOutputs
+
+    d = tmp_path_factory.mktemp("ol_long")
+    r = navigate.run_trials("ol", 3, 1000, navigate.TrialConfig(time_limit_s=12.0, level="hard"), jobs=1,
+                            show_progress=False, outputs=TrialOutputs(bags=str(d / "bags")))
+    D.build([str(d / "bags")], str(d / "data"), show_progress=False)
+    return d / "data", r
+
+
+def test_approach_repeats_weight_the_two_seconds_before_each_stall(ol_long, small_data):
+    """``TrainConfig.approach_repeats``: the rollout starts (or transitions) whose tick lies
+    in the 2 s before a stall starts (5 s before the stuck event) come that many times,
+    counted here from the bags' events by hand; 1 leaves the starts as they were; a data
+    set without trial bags is refused in one line."""
+    from taljax.dataset import Dataset
+    from taljax.dataset.trials import trial_events
+    from taljax.train import tal as TT
+    from taljax.train.config import APPROACH_S, TrainConfig
+
+    data, r = ol_long
+    assert sum(t["outcome"] == "stuck" for t in r["trials"]) >= 1, [t["outcome"] for t in r["trials"]]
+    ds = Dataset.load(data)
+    ticks = ds.view("all").sequence_starts(5)       # a trial is one block: train or test
+    bag, t = np.asarray(ds.arrays["tick_bag"]), np.asarray(ds.arrays["tick_time"])
+    near = np.zeros(len(bag), bool)
+    for i, e in enumerate(trial_events(ds)):
+        if e.outcome == "stuck":
+            start = e.outcome_t - 5.0
+            near |= (bag == i) & (t >= start - APPROACH_S - 1e-6) & (t < start - 1e-6)
+    n_near = int(near[ticks].sum())
+    assert n_near > 0
+    out = TT.approach_repeated(ds, ticks, 3)
+    assert len(out) == len(ticks) + 2 * n_near
+    np.testing.assert_array_equal(np.bincount(out, minlength=len(bag)),
+                                  np.bincount(ticks, minlength=len(bag)) * np.where(near, 3, 1))
+    np.testing.assert_array_equal(TT.approach_repeated(ds, ticks, 1), ticks)
+    np.testing.assert_array_equal(ticks[TT.approach_repeated(ds, ticks, 3, index=True)], out)
+    rec = Dataset.load(small_data / "data")
+    with pytest.raises(TrainError, match="need trial bags with a stall or rollover") as e:
+        TT.approach_repeated(rec, rec.train.sequence_starts(5), 2)
+    assert "\n" not in str(e.value)
+    for bad, msg in (({"approach_repeats": 0}, "integer >= 1"), ({"approach_repeats": True}, "integer >= 1"),
+                     ({"stage": "tal", "approach_repeats": 2}, "stage-2")):
+        with pytest.raises(TrainError, match=msg):
+            TrainConfig(**{"stage": "kd", **bad}).validate(1)

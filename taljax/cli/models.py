@@ -85,6 +85,10 @@ def _add_train(sub) -> None:
         else:
             t.add_argument("--tal", required=True,
                            help="stage-1 run directory or checkpoint (a stage-2 one: fine-tune its heads)")
+            t.add_argument("--approach-repeats", type=c.number(int, 1, inclusive=True, high=1000), default=None,
+                           metavar="N", help=f"each transition of a trial bag's approach to a failure (the "
+                                             f"{tc.APPROACH_S:g} s before a stall or rollover starts) N times an "
+                                             "epoch (default 1: as any other)")
             t.add_argument("--rollout-steps", type=c.count, default=None,
                            help="loss on K-step open-loop rollouts (default 1: the paper's one-step loss)")
             t.add_argument("--map-branch", type=c.number(int, 1, inclusive=True, high=4096), default=None, metavar="N",
@@ -304,6 +308,7 @@ def _train(args) -> int:
     stage = args.train_command
     given = {k: v for k, v in (("epochs", args.epochs), ("lr", args.lr), ("seed", args.seed),
                                ("rollout_steps", getattr(args, "rollout_steps", None)),
+                               ("approach_repeats", getattr(args, "approach_repeats", None)),
                                ("checkpoint_every", args.checkpoint_every),
                                ("maps_per_batch" if stage == "tal" else "batch_size", args.batch)) if v is not None}
     try:

@@ -25,6 +25,9 @@ RESUME_MAY_CHANGE = ("max_steps", "checkpoint_every")
 # a 2-core CPU; at 200 steps that is one save per ~66 s of stage 1 (330 ms steps) and
 # per ~3 s of stage 2 (15 ms steps): under 0.5 % of the training time either way.
 CHECKPOINT_EVERY = 200
+# s: the approach to a failure that TrainConfig.approach_repeats weights, the planner's
+# horizon (20 steps of 0.1 s): a rollout started there ends in the stall.
+APPROACH_S = 2.0
 
 
 class TrainError(RuntimeError):
@@ -76,6 +79,10 @@ class TrainConfig(_Schedule):
     kd_loss: str = "huber"
     # Stage 2 only: 1 = the paper's one-step loss; K > 1 = K-step open-loop rollouts.
     rollout_steps: int = 1
+    # Stage 2 only: each transition (or rollout start) of a trial bag's approach to a
+    # failure, the APPROACH_S before a stall or rollover starts (taljax.train.failure:
+    # tick_labels with stalled False), this many times an epoch; 1: as any other.
+    approach_repeats: int = 1
 
     def __post_init__(self):
         if self.epochs is None and self.stage in DEFAULT_EPOCHS:
@@ -86,6 +93,11 @@ class TrainConfig(_Schedule):
             raise TrainError(f"unknown stage {self.stage!r}; choose from {', '.join(STAGES)}")
         if self.rollout_steps < 1:
             raise TrainError(f"rollout steps must be >= 1, got {self.rollout_steps}")
+        if isinstance(self.approach_repeats, bool) or not isinstance(self.approach_repeats, int) \
+                or self.approach_repeats < 1:
+            raise TrainError(f"approach repeats must be an integer >= 1, got {self.approach_repeats!r}")
+        if self.stage == "tal" and self.approach_repeats != 1:
+            raise TrainError("approach repeats are a stage-2 (kd) setting; stage 1 reconstructs patches")
         if self.stage == "tal" and self.rollout_steps != 1:
             raise TrainError("rollout steps are a stage-2 (kd) setting; stage 1 reconstructs patches")
         if self.kd_loss not in ("huber", "mse"):

@@ -23,11 +23,11 @@ import numpy as np
 
 from taljax import checkpoint as ckpt
 from taljax import evaluation
-from taljax.dataset import Dataset
+from taljax.dataset import Dataset, DatasetError
 from taljax.models import tal
 from taljax.train import batches as B
 from taljax.train import loop, runs
-from taljax.train.config import TrainConfig, TrainError
+from taljax.train.config import APPROACH_S, TrainConfig, TrainError
 from taljax.train.losses import embed_maps
 
 
@@ -170,12 +170,37 @@ def _task(model: tal.TAL, variables, ds: Dataset, cfg: TrainConfig) -> loop.Task
     aux = functools.cache(functools.partial(_all_embeddings, model, variables, ds))   # made once a run
     evaluate = functools.partial(_stage2_eval, model, ds, cfg.rollout_steps, aux)
     if cfg.rollout_steps > 1:
-        starts = ds.train.sequence_starts(cfg.rollout_steps)
+        starts = approach_repeated(ds, ds.train.sequence_starts(cfg.rollout_steps), cfg.approach_repeats)
         return loop.Task(n_items=len(starts), batch=lambda sel: B.rollout_batch(ds, starts[sel], cfg.rollout_steps),
                          evaluate=evaluate, aux=aux, **common)
-    return loop.Task(n_items=len(ds.train),
-                     batch=lambda sel: B.stage2_batch(ds.train, ds.train.transitions[sel], frozen["norm"]),
+    trans = ds.train.transitions
+    trans = trans[approach_repeated(ds, np.asarray(ds.arrays["trans_tick"])[trans], cfg.approach_repeats,
+                                    index=True)]
+    return loop.Task(n_items=len(trans), batch=lambda sel: B.stage2_batch(ds.train, trans[sel], frozen["norm"]),
                      evaluate=evaluate, aux=aux, **common)
+
+
+def approach_repeated(ds: Dataset, ticks: np.ndarray, repeats: int, index: bool = False) -> np.ndarray:
+    """``ticks`` with each one in the approach to a trial's failure (the :data:`APPROACH_S`
+    before a stall or rollover starts, :func:`taljax.train.failure.tick_labels` with
+    ``stalled`` False) ``repeats`` times, the others once; with ``index``, the positions
+    in ``ticks`` of that sequence instead. ``repeats`` 1: ``ticks`` as they are (no trial
+    events read). Refuses (:class:`TrainError`) a data set with no such tick."""
+    pos = np.arange(len(ticks))
+    if repeats > 1:
+        from taljax.dataset.trials import trial_events
+        from taljax.train import failure
+
+        try:
+            labels = failure.tick_labels(ds, trial_events(ds), APPROACH_S, stalled=False)
+        except DatasetError as e:
+            raise TrainError(str(e)) from None
+        near = pos[labels[ticks] == 1]
+        if not len(near):
+            raise TrainError(f"{ds.path}: approach repeats {repeats} need trial bags with a stall or rollover "
+                             f"(taljax navigate --bags); none of its training ticks is in such an approach")
+        pos = np.concatenate([pos] + [near] * (repeats - 1))
+    return pos if index else ticks[pos]
 
 
 def train(data: str, out: str, stage: str = "tal", preset: str | None = None, tal_run: str | None = None,
