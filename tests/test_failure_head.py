@@ -433,3 +433,40 @@ def test_approach_repeats_weight_the_two_seconds_before_each_stall(ol_long, smal
                      ({"stage": "tal", "approach_repeats": 2}, "stage-2")):
         with pytest.raises(TrainError, match=msg):
             TrainConfig(**{"stage": "kd", **bad}).validate(1)
+
+
+def test_a_head_that_sees_the_motion_reads_the_last_increment_in_every_form():
+    """``failure_motion``: the head's input is the terrain features and the state's last
+    increment (normalised by the model's state statistics): the batched, unbatched and
+    training forms agree, and the probability moves with the increment alone, where a
+    terrain-only head's does not."""
+    cfg = dataclasses.replace(T.preset("fast"), failure_hidden=HIDDEN, failure_motion=True)
+    m = T.TAL(cfg)
+    v = _drawn(m, seed=4)
+    v["norm"] = {**v["norm"], "state_mean": jnp.full(6, 0.01), "state_std": jnp.full(6, 0.05)}
+    assert v["params"]["failure"]["dense1"]["kernel"].shape == (128 + 6, HIDDEN)
+    h, center = _map(3), jnp.array([0.1, 0.2])
+    ctx = m.embed_map(v, h, center)
+    rng = np.random.default_rng(4)
+    x = np.zeros((12, 5), np.float32)
+    x[0], x[1], x[5] = center[0] + rng.uniform(-1, 1, 5), center[1] + rng.uniform(-1, 1, 5), rng.uniform(-3, 3, 5)
+    x[6:] = rng.normal(0.0, 0.1, (6, 5))
+    x = jnp.asarray(x)
+    aux, _ = m.rollout_inputs(v, ctx, jnp.zeros((5, 4, 2)))
+    batched = np.asarray(m.failure_batch(aux, x))
+    one = np.asarray([m.failure(v, ctx, x[:, k]) for k in range(5)])
+    z_m = m.map_embedding(v, h[None])[0]
+    pm = jnp.stack([x[0] - center[0], x[1] - center[1], x[5]], axis=1)
+    feats = m.failure_features(v, jnp.repeat(z_m, 5, 0), pm, x[6:].T)
+    trained = np.asarray(jax.nn.sigmoid(m.failure_logit(v, feats)))
+    np.testing.assert_allclose(batched, one, atol=F32_TOL)
+    np.testing.assert_allclose(batched, trained, atol=F32_TOL)
+    still = x.at[6:].set(0.0)
+    assert np.abs(np.asarray(m.failure_batch(aux, still)) - batched).max() > 100 * F32_TOL   # the motion counts
+    plain = T.TAL(dataclasses.replace(cfg, failure_motion=False))
+    vp = _drawn(plain, seed=4)
+    aux_p, _ = plain.rollout_inputs(vp, plain.embed_map(vp, h, center), jnp.zeros((5, 4, 2)))
+    np.testing.assert_array_equal(np.asarray(plain.failure_batch(aux_p, still)),
+                                  np.asarray(plain.failure_batch(aux_p, x)))          # a terrain-only head: not
+    with pytest.raises(ValueError, match="True only with a failure head"):
+        dataclasses.replace(T.preset("fast"), failure_motion=True).validate()

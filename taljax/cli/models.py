@@ -62,6 +62,9 @@ def _add_train(sub) -> None:
     t.add_argument("--approach-only", action="store_true",
                    help="leave out the ticks from each failure's start on (a robot already stalled), so that the "
                         "head learns the failures still ahead")
+    t.add_argument("--motion", action="store_true",
+                   help="the head also reads the state's last increment (speed, yaw rate, roll, pitch), so that in a "
+                        "rollout it sees the motion the model predicts as well as the terrain")
     t.add_argument("--hidden", type=c.number(int, 1, inclusive=True, high=1024), default=_F.hidden,
                    help=f"the head's width (default: {_F.hidden})")
     t.add_argument("--epochs", type=c.count, default=_F.epochs, help=f"epochs (default: {_F.epochs})")
@@ -278,7 +281,7 @@ def _train(args) -> int:
     if args.train_command == "failure":
         cfg = train.FailureConfig(epochs=args.epochs, batch_size=args.batch, lr=args.lr, seed=args.seed,
                                   within_s=args.within, stuck_window_s=args.stuck_window,
-                                  stalled=not args.approach_only, hidden=args.hidden)
+                                  stalled=not args.approach_only, motion=args.motion, hidden=args.hidden)
         try:
             r = train.train_failure(args.data, args.out, args.tal, cfg, show_progress=not args.no_progress,
                                     overwrite=args.overwrite)

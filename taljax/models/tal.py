@@ -68,8 +68,10 @@ class TALConfig:
     state_branch: tuple[int, int] = (8, 16)
     control_branch: tuple[int, int] = (8, 16)
     head_hidden: int = 16
-    # Width of the failure head (:class:`FailureHead`; 0: none, as every checkpoint before it).
+    # Width of the failure head (:class:`FailureHead`; 0: none, as every checkpoint before it),
+    # and whether it reads the state's last increment beside the terrain (failure_motion).
     failure_hidden: int = 0
+    failure_motion: bool = False
 
     def validate(self) -> None:
         if self.preset not in PRESETS:
@@ -78,6 +80,9 @@ class TALConfig:
                 or self.failure_hidden < 0:
             raise ValueError(f"failure_hidden must be an integer >= 0 (0: no failure head), "
                              f"got {self.failure_hidden!r}")
+        if not isinstance(self.failure_motion, bool) or (self.failure_motion and not self.failure_hidden):
+            raise ValueError(f"failure_motion must be True or False, and True only with a failure head, got "
+                             f"{self.failure_motion!r}")
         if self.encoder_channels[-1] != EMBED[2]:
             raise ValueError("the map encoder must end with 160 channels")
         encoder_plan(self)  # raises for maps too small
@@ -365,7 +370,7 @@ class TAL:
                  "d_tp": (jnp.zeros((1,) + TERRAIN),), "map_dense1": (jnp.zeros((1, int(np.prod(TERRAIN)))),),
                  "map_branch": (jnp.zeros((1, c.map_branch[0])),),
                  "heads": (jnp.zeros((1, c.map_branch[1])), jnp.zeros((1, 6)), jnp.zeros((1, 2))),
-                 "failure": (jnp.zeros((1, c.map_branch[0])),)}
+                 "failure": (jnp.zeros((1, c.map_branch[0] + (6 if c.failure_motion else 0))),)}
         params, batch_stats = {}, {}
         for name, mod in mods.items():
             if only is not None and name not in only:
@@ -421,11 +426,19 @@ class TAL:
         pre = self._apply(variables, "map_dense1", m.reshape(m.shape[:-3] + (-1,)))
         return self._heads(variables, pre, prev_delta, control)
 
-    def failure_features(self, variables, z_m, pose_map):
+    def failure_features(self, variables, z_m, pose_map, prev=None):
         """The failure head's input, batched: ``tanh(pre)`` ``[B, 128]`` (the map branch's
-        hidden features) for embeddings ``[B, 6, 6, 160]`` and map-frame poses ``[B, 3]``."""
+        hidden features) for embeddings ``[B, 6, 6, 160]`` and map-frame poses ``[B, 3]``;
+        with the last increments ``prev [B, 6]`` (a head with ``failure_motion``) those
+        too, normalised by the model's state statistics: ``[B, 134]``."""
         m = self.terrain(variables, z_m, pose_map)
-        return jnp.tanh(self._apply(variables, "map_dense1", m.reshape(m.shape[:-3] + (-1,))))
+        feat = jnp.tanh(self._apply(variables, "map_dense1", m.reshape(m.shape[:-3] + (-1,))))
+        return feat if prev is None else jnp.concatenate([feat, self._motion(variables, prev)], axis=-1)
+
+    @staticmethod
+    def _motion(variables, prev):
+        nm = variables["norm"]
+        return (prev - nm["state_mean"]) / nm["state_std"]
 
     def failure_logit(self, variables, features):
         """The failure head on :meth:`failure_features` ``[B, 128]`` -> logits ``[B]``."""
@@ -451,6 +464,8 @@ class TAL:
             feat = jnp.tanh(h @ ctx["M"] + ctx["c"])
         else:
             feat = self.failure_features(variables, ctx["z_m"][None], pm[None])[0]
+        if self.config.failure_motion:
+            feat = jnp.concatenate([feat, self._motion(variables, x[PREV])])
         return jax.nn.sigmoid(self._apply(variables, "failure", feat[None])[0])
 
     def failure_batch(self, aux, x):

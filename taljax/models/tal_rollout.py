@@ -82,6 +82,8 @@ def fused_weights(config, variables, ctx) -> dict:
     if "failure" in p:      # the failure head (TALConfig.failure_hidden), for failure_batch
         f1, f2 = p["failure"]["dense1"], p["failure"]["dense2"]
         failure = {"w_f1": f1["kernel"], "b_f1": _col(f1["bias"]), "w_f2": f2["kernel"], "b_f2": _col(f2["bias"])}
+        if config.failure_motion:     # the last increment's rows, normalised as the head was trained
+            failure.update(f_mean=_col(nm["state_mean"]), f_std=_col(nm["state_std"]))
     return {**failure, "center": ctx["center"],
             "w_q": att["dense"]["kernel"], "b_q": _col(att["dense"]["bias"]),              # [4, F]
             "ln_scale": _col(att["ln"]["scale"]), "ln_bias": _col(att["ln"]["bias"]),
@@ -126,6 +128,8 @@ def failure_batch(model, aux: dict, x):
     (:meth:`taljax.models.tal.TAL.failure` of each)."""
     pose = x[POSE]
     feat = _map_hidden(model, aux, pose, jnp.cos(pose[YAW]), jnp.sin(pose[YAW]))
+    if model.config.failure_motion:
+        feat = jnp.concatenate([feat, (x[PREV] - aux["f_mean"]) / aux["f_std"]])
     g = jnp.tanh(_wt(aux["w_f1"], feat) + aux["b_f1"])
     return jax.nn.sigmoid(_wt(aux["w_f2"], g) + aux["b_f2"])[0]
 

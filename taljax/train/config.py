@@ -143,7 +143,8 @@ class FailureConfig(_Schedule):
     ``within_s`` (s) how soon a failure counts, ``stuck_window_s`` (s) the stuck monitor's
     window the trials ran with (a stuck robot stalled that long before the event:
     :class:`taljax.sim.driver.MonitorConfig`), ``stalled`` whether the ticks from a failure's
-    start on count as failures (False: left out, the approach alone), ``offsets`` (ticks)
+    start on count as failures (False: left out, the approach alone), ``motion`` whether the
+    head also reads the state's last increment (``TALConfig.failure_motion``), ``offsets`` (ticks)
     how far ahead of each
     anchor tick its map is queried, ``margin`` (m) how far inside the map's edge a query
     pose must lie, ``hidden`` the head's width. One epoch is a pass over every example
@@ -154,6 +155,7 @@ class FailureConfig(_Schedule):
     within_s: float = 2.0
     stuck_window_s: float = 5.0
     stalled: bool = True
+    motion: bool = False
     offsets: tuple[int, ...] = (0, 5, 10, 15, 20)
     margin: float = 0.15
     hidden: int = 32
@@ -161,8 +163,9 @@ class FailureConfig(_Schedule):
     def validate(self, n_devices: int = 1) -> None:
         if self.batch_size < 1:
             raise TrainError(f"batch size must be >= 1, got {self.batch_size}")
-        if not isinstance(self.stalled, bool):
-            raise TrainError(f"stalled must be True or False, got {self.stalled!r}")
+        for f in ("stalled", "motion"):
+            if not isinstance(getattr(self, f), bool):
+                raise TrainError(f"{f} must be True or False, got {getattr(self, f)!r}")
         for f in ("within_s", "stuck_window_s"):
             v = getattr(self, f)
             if not (v >= 0 and v < float("inf")):

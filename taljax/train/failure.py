@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from taljax import checkpoint as ckpt
+from taljax import geometry
 from taljax.dataset import Dataset
 from taljax.dataset.config import GUARD, TIME_EPS
 from taljax.models import tal
@@ -98,22 +99,31 @@ def examples(ds: Dataset, labels: np.ndarray, cfg: FailureConfig) -> dict[str, n
 
 
 @functools.partial(jax.jit, static_argnames=("model",))
-def _features(model, variables, heights, pose_map):
-    """Maps ``[B, n, n]`` (m) and map-frame poses ``[B, 3]`` -> ``tanh(pre)`` ``[B, 128]``
-    (the trainer's jit boundary, as :func:`taljax.train.losses.embed_maps`)."""
+def _features(model, variables, heights, pose_map, prev):
+    """Maps ``[B, n, n]`` (m), map-frame poses ``[B, 3]`` and last increments ``[B, 6]`` (or
+    None) -> the head's input ``[B, 128]`` (``[B, 134]`` with the increments; the trainer's
+    jit boundary, as :func:`taljax.train.losses.embed_maps`)."""
     z_m = model.map_embedding(variables, heights)[0]
-    return model.failure_features(variables, z_m, pose_map)
+    return model.failure_features(variables, z_m, pose_map, prev)
 
 
-def features(model: tal.TAL, variables, ds: Dataset, ex: dict, chunk: int = 1024) -> np.ndarray:
+def features(model: tal.TAL, variables, ds: Dataset, ex: dict, chunk: int = 1024, motion: bool = False) -> np.ndarray:
     """The frozen model's :meth:`~taljax.models.tal.TAL.failure_features` ``[E, 128]`` of
-    examples ``ex`` (:func:`examples`), each on its anchor's map."""
+    examples ``ex`` (:func:`examples`), each on its anchor's map; with ``motion`` the target
+    tick's last increment too (:func:`taljax.geometry.heading_delta` from the tick before):
+    ``[E, 134]``."""
+    prev = None
+    if motion:
+        j = ex["anchor"] + ex["offset"]
+        prev = geometry.heading_delta(ds.previous_pose(j), np.asarray(ds.arrays["tick_pose"])[j]).astype(np.float32)
     out = []
     for k in range(0, len(ex["map"]), chunk):
         m = ex["map"][k:k + chunk]
         out.append(np.asarray(_features(model, variables, jnp.asarray(ds.maps_at(m)),
-                                        jnp.asarray(ex["pose_map"][k:k + chunk]))))
-    return np.concatenate(out) if out else np.zeros((0, model.config.map_branch[0]), np.float32)
+                                        jnp.asarray(ex["pose_map"][k:k + chunk]),
+                                        None if prev is None else jnp.asarray(prev[k:k + chunk]))))
+    width = model.config.map_branch[0] + (6 if motion else 0)
+    return np.concatenate(out) if out else np.zeros((0, width), np.float32)
 
 
 def failure_loss(model, params, fixed, batch: dict):
@@ -180,10 +190,11 @@ def _train(data, out, tal_checkpoint, cfg, show_progress, overwrite) -> dict:
     if not (ex_labels >= 0).any():
         raise TrainError(f"{data}: no trial bags with an outcome (taljax navigate --bags records them)")
     ex = examples(ds, ex_labels, cfg)
-    config = dataclasses.replace(start.config, failure_hidden=cfg.hidden)
+    config = dataclasses.replace(start.config, failure_hidden=cfg.hidden, failure_motion=cfg.motion)
     model = tal.TAL(config)
     base = start.variables
-    feats = features(tal.TAL(start.config), base, ds, ex)
+    feats = features(tal.TAL(dataclasses.replace(start.config, failure_hidden=0, failure_motion=False)), base, ds, ex,
+                     motion=cfg.motion)
     train = ex["split"] == TRAIN
     y = ex["label"]
     if not (y[train] > 0.5).any() or not (y[train] < 0.5).any():
@@ -210,7 +221,8 @@ def _train(data, out, tal_checkpoint, cfg, show_progress, overwrite) -> dict:
                      n_items=int(train.sum()), batch=lambda sel: {k: v[sel] for k, v in arrays.items()},
                      evaluate=evaluate, join=join)
     state, step0 = loop.start_state(head, {}, None)
-    meta = {"stage": "failure", "within_s": cfg.within_s, "stalled": cfg.stalled, "offsets": list(cfg.offsets),
+    meta = {"stage": "failure", "within_s": cfg.within_s, "stalled": cfg.stalled, "motion": cfg.motion,
+            "offsets": list(cfg.offsets),
             "tal_meta": {k: start.meta.get(k) for k in ("stage", "provenance")}}
     run = loop.Run(out, cfg, config, meta, provenance, key="failure", stage="failure", label="train failure head",
                    overwrite=overwrite)
