@@ -147,7 +147,8 @@ def run_trial(planner, ter: T.Terrain, seed: int, cfg: TrialConfig = TrialConfig
     eps = 0.5 * sim.timestep
     per_odom = max(1, int(round(1.0 / (ODOM_RATE_HZ * sim.timestep))))
     if log is not None:
-        log.event(t0, "start", pose=_rounded(pose))
+        # The stuck monitor's window, so that a reader of the bag knows when a stuck robot stalled.
+        log.event(t0, "start", pose=_rounded(pose), stuck_window_s=cfg.monitor.stuck_window_s)
         log.event(t0, "goal", xy=_rounded(goal))
         log.odometry(t0, sim.state())
         log.elevation_map(dataclasses.replace(emap, time=t0 + emap.time))

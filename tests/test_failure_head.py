@@ -96,6 +96,11 @@ def test_labels_by_hand():
     assert a[:20].tolist() == [0] * 6 + [1] * 3 + [-1] * 11
     assert a[35:45].tolist() == [0] * 6 + [1] * 3 + [-1]
     np.testing.assert_array_equal(a[20:35], y[20:35])
+    # A bag that records its monitor's window (its start event) is labelled by it, not by the default.
+    own = [dataclasses.replace(events[0], stuck_window_s=0.5)] + events[1:]
+    z = failure.tick_labels(ds, own, within_s=0.3, stuck_window_s=1.0)
+    assert z[:20].tolist() == [0] * 11 + [1] * 9               # stalled from 1.4 s: failing from 1.1 s
+    np.testing.assert_array_equal(z[20:], y[20:])
 
 
 @pytest.mark.parametrize("stalled", [True, False])
@@ -300,9 +305,14 @@ def test_train_failure_from_the_command_line_on_trial_bags(ol_trials, trained):
     """``taljax train failure`` on trial bags: a checkpoint of the shipped TAL with the head
     (every other variable as it was), whose training examples it ranks (a head that learned
     nothing sits at 0.5), and that the planner takes with the term on."""
+    from taljax.dataset import Dataset
+    from taljax.dataset.trials import trial_events
+
     d, r = ol_trials
     outcomes = [t["outcome"] for t in r["trials"]]
     assert "stuck" in outcomes and set(outcomes) - {"stuck"}, outcomes
+    # The bags say which stuck window their trials ran with (1.5 s here, not navigate's 5).
+    assert [e.stuck_window_s for e in trial_events(Dataset.load(d / "data"))] == [1.5] * OL_TRIALS["trials"]
     rc, out = trained
     assert rc == 0
     c = ckpt.load(out / "checkpoint.msgpack", model="tal")

@@ -57,8 +57,9 @@ def _add_train(sub) -> None:
     t.add_argument("--within", type=c.number(float, 0, inclusive=True, high=60.0), default=_F.within_s,
                    metavar="S", help=f"a failure within S seconds of a pose counts (default: {_F.within_s:g})")
     t.add_argument("--stuck-window", type=c.number(float, 0, inclusive=True, high=600.0), default=_F.stuck_window_s,
-                   metavar="S", help="the stuck monitor's window the trials ran with: a stuck robot stalled S seconds "
-                                     f"before the event (default: {_F.stuck_window_s:g}, navigate's)")
+                   metavar="S", help="the stuck monitor's window for bags that do not record their trial's: a stuck "
+                                     f"robot stalled S seconds before the event (default: {_F.stuck_window_s:g}, "
+                                     "navigate's)")
     t.add_argument("--approach-only", action="store_true",
                    help="leave out the ticks from each failure's start on (a robot already stalled), so that the "
                         "head learns the failures still ahead")

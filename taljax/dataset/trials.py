@@ -28,13 +28,16 @@ class TrialEvents:
     """One source bag's trial: ``goal [2]`` (m, world), ``outcome`` (None if the bag ended
     without one), ``label_t [L]`` (s, the ticks' clock) and ``label_u [L, 2]`` (the
     teacher's throttle, steering; empty without a teacher); ``outcome_t`` (s, the ticks'
-    clock): the outcome's stamp, None without one."""
+    clock): the outcome's stamp, None without one; ``stuck_window_s`` (s): the stuck
+    monitor's window the trial ran with (its ``start`` event's), None in a bag recorded
+    before the event carried it."""
 
     goal: np.ndarray
     outcome: str | None
     label_t: np.ndarray
     label_u: np.ndarray
     outcome_t: float | None = None
+    stuck_window_s: float | None = None
 
     def labels_at(self, t: np.ndarray, timeout_s: float) -> tuple[np.ndarray, np.ndarray]:
         """The label in force at each tick time ``t [N]`` (the last at or before it, at
@@ -70,8 +73,11 @@ def trial_events(ds) -> list[TrialEvents | None]:
             continue
         ends = [(t, e.get("event")) for t, e in events if e.get("event") not in NOT_OUTCOMES]
         labels = [(t, e["u"]) for t, e in events if e.get("event") == "label"]
+        window = [e.get("stuck_window_s") for _, e in events if e.get("event") == "start"]
+        window = window[-1] if window and isinstance(window[-1], (int, float)) and window[-1] >= 0 else None
         out.append(TrialEvents(goal=np.asarray(goals[-1]["xy"], float), outcome=ends[-1][1] if ends else None,
                                label_t=np.array([t for t, _ in labels], float).reshape(-1),
                                label_u=np.array([u for _, u in labels], float).reshape(-1, 2),
-                               outcome_t=float(ends[-1][0]) if ends else None))
+                               outcome_t=float(ends[-1][0]) if ends else None,
+                               stuck_window_s=None if window is None else float(window)))
     return out

@@ -141,8 +141,8 @@ class BaselineConfig(_Schedule):
 class FailureConfig(_Schedule):
     """Static training configuration of TAL's failure head (:mod:`taljax.train.failure`):
     ``within_s`` (s) how soon a failure counts, ``stuck_window_s`` (s) the stuck monitor's
-    window the trials ran with (a stuck robot stalled that long before the event:
-    :class:`taljax.sim.driver.MonitorConfig`), ``stalled`` whether the ticks from a failure's
+    window for bags that do not record the one their trial ran with (a stuck robot stalled
+    that long before the event: :class:`taljax.sim.driver.MonitorConfig`), ``stalled`` whether the ticks from a failure's
     start on count as failures (False: left out, the approach alone), ``motion`` whether the
     head also reads the state's last increment (``TALConfig.failure_motion``), ``offsets`` (ticks)
     how far ahead of each

@@ -49,8 +49,9 @@ def tick_labels(ds: Dataset, events, within_s: float,
     """Per tick of ``ds``: 1 (a failure within ``within_s`` s), 0 (none) or -1 (left out:
     a bag with no trial outcome, not a trial or one that ended before any; with
     ``stalled`` False also the ticks from a failure's start on, so that only its approach
-    counts).
-    ``events``: :func:`taljax.dataset.trials.trial_events`."""
+    counts). A stuck trial stalled from its bag's own monitor window before the event
+    (:attr:`~taljax.dataset.trials.TrialEvents.stuck_window_s`), ``stuck_window_s`` for a
+    bag that does not say. ``events``: :func:`taljax.dataset.trials.trial_events`."""
     bag = np.asarray(ds.arrays["tick_bag"])
     t = np.asarray(ds.arrays["tick_time"], np.float64)
     out = np.full(len(bag), -1, np.int8)
@@ -60,7 +61,8 @@ def tick_labels(ds: Dataset, events, within_s: float,
             continue
         out[mine] = 0
         if e.outcome in FAILURES:
-            start = e.outcome_t - (stuck_window_s if e.outcome == "stuck" else 0.0)
+            window = stuck_window_s if e.stuck_window_s is None else e.stuck_window_s
+            start = e.outcome_t - (window if e.outcome == "stuck" else 0.0)
             out[mine & (t >= start - within_s - TIME_EPS)] = 1
             if not stalled:
                 out[mine & (t >= start - TIME_EPS)] = -1
