@@ -24,7 +24,6 @@ easy to score, and the planner already pays for it; what it lacks is the trap st
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -83,8 +82,7 @@ def run(args) -> dict:
     for what, stalled in (("all", True), ("approach", False)):
         labels = failure.tick_labels(ds, events, cfg.within_s, cfg.stuck_window_s, stalled=stalled)
         ex = failure.examples(ds, labels, cfg)
-        feats = failure.features(tal.TAL(dataclasses.replace(c.config, failure_hidden=0, failure_motion=False)),
-                                 c.variables, ds, ex, motion=c.config.failure_motion)
+        feats = failure.features(model, c.variables, ds, ex, motion=c.config.failure_motion)
         p = np.asarray(jax.nn.sigmoid(model.failure_logit(c.variables, jnp.asarray(feats))))
         scores = {"failure head": p, **map_scores(ds, ex)}
         res_by[what] = (scores, ex)

@@ -271,14 +271,17 @@ class Heads(nn.Module):
 
 
 class FailureHead(nn.Module):
-    """The chance that the robot fails (stalls or rolls over) soon after a pose, from the
-    terrain there alone: the map branch's hidden features ``tanh(pre)`` ``[B, 128]`` (the
-    map, the map-frame position and heading; no speed, no command) -> logit ``[B]``.
+    """The chance that the robot fails (stalls or rolls over) soon after a pose: the map
+    branch's hidden features ``tanh(pre)`` ``[B, 128]`` (the map, the map-frame position and
+    heading), with ``failure_motion`` also the normalised last increment ``[B, 6]``
+    (:meth:`TAL.failure_features`) -> logit ``[B]``.
 
     Trained after stage 2, everything else frozen, on navigation-trial bags whose events
-    say where the robot failed (:mod:`taljax.train.failure`). It sees no velocity on
-    purpose: standing still is what a stall looks like, so a head given the speed would
-    learn persistence (as TAL's increments did, docs/results.md) and not the terrain."""
+    say where the robot failed (:mod:`taljax.train.failure`). By default it sees no
+    velocity: standing still is what a stall looks like, so a head given the speed and
+    every stalled tick would learn persistence (as TAL's increments did, docs/results.md)
+    and not the terrain; one with the motion is meant for the approach alone
+    (``taljax train failure --motion --approach-only``)."""
 
     config: TALConfig
 
@@ -422,67 +425,74 @@ class TAL:
 
     def predict_normalised(self, variables, z_m, pose_map, prev_delta, control):
         """Stage 2 core, batched: normalised increment ``[B, 6]`` from embeddings ``[B, 6, 6, 160]``."""
-        m = self.terrain(variables, z_m, pose_map)
-        pre = self._apply(variables, "map_dense1", m.reshape(m.shape[:-3] + (-1,)))
-        return self._heads(variables, pre, prev_delta, control)
+        return self._heads(variables, self._pre(variables, z_m, pose_map), prev_delta, control)
 
+    def _pre(self, variables, z_m, pose_map):
+        """The map branch's first dense layer, pre-activation ``[B, 128]``, for embeddings
+        ``[B, 6, 6, 160]`` and map-frame poses ``[B, 3]``."""
+        m = self.terrain(variables, z_m, pose_map)
+        return self._apply(variables, "map_dense1", m.reshape(m.shape[:-3] + (-1,)))
+
+    def _pre_at(self, variables, ctx, pose):
+        """:meth:`_pre` ``[128]`` at one world pose ``[6]`` on the map of ``ctx``: folded
+        (``fast``'s :meth:`embed_map`) or unfolded (:meth:`context`)."""
+        pm = jnp.stack([pose[X] - ctx["center"][0], pose[Y] - ctx["center"][1], pose[YAW]])
+        if "M" in ctx:
+            h = self._apply(variables, "e_ta_hidden", self.query(pm)[None])[0]
+            return h @ ctx["M"] + ctx["c"]
+        return self._pre(variables, ctx["z_m"][None], pm[None])[0]
+
+    @staticmethod
+    def _normalised_state(variables, prev):
+        """Last increments ``[..., 6]`` by the data set's state statistics (the heads' input)."""
+        nm = variables["norm"]
+        return (prev - nm["state_mean"]) / nm["state_std"]
+
+    # -- the failure head (FailureHead; taljax.train.failure trains it)
     def failure_features(self, variables, z_m, pose_map, prev=None):
         """The failure head's input, batched: ``tanh(pre)`` ``[B, 128]`` (the map branch's
         hidden features) for embeddings ``[B, 6, 6, 160]`` and map-frame poses ``[B, 3]``;
         with the last increments ``prev [B, 6]`` (a head with ``failure_motion``) those
         too, normalised by the model's state statistics: ``[B, 134]``."""
-        m = self.terrain(variables, z_m, pose_map)
-        feat = jnp.tanh(self._apply(variables, "map_dense1", m.reshape(m.shape[:-3] + (-1,))))
-        return feat if prev is None else jnp.concatenate([feat, self._motion(variables, prev)], axis=-1)
-
-    @staticmethod
-    def _motion(variables, prev):
-        nm = variables["norm"]
-        return (prev - nm["state_mean"]) / nm["state_std"]
+        feat = jnp.tanh(self._pre(variables, z_m, pose_map))
+        return feat if prev is None else jnp.concatenate([feat, self._normalised_state(variables, prev)], axis=-1)
 
     def failure_logit(self, variables, features):
         """The failure head on :meth:`failure_features` ``[B, 128]`` -> logits ``[B]``."""
-        self._need_failure(variables)
+        self._need_failure("failure" in variables["params"])
         return self._apply(variables, "failure", features)
 
-    def _need_failure(self, variables=None):
+    def _need_failure(self, has_params: bool = True):
+        """Refuse a config without a head, or (``has_params`` False) variables without one."""
         if not self.config.failure_hidden:
             raise ValueError("this TAL has no failure head (TALConfig.failure_hidden is 0): train one with "
                              "taljax train failure")
-        if variables is not None and "failure" not in variables["params"]:
+        if not has_params:
             raise ValueError("these TAL variables hold no failure head (params['failure']) for a config that has "
                              "one: load the checkpoint taljax train failure wrote")
 
     def failure(self, variables, ctx, x):
         """The failure head's probability ``[]`` at state ``x [12]`` on the map of ``ctx``
         (:meth:`embed_map`, folded or not); unbatched, as :meth:`step`."""
-        self._need_failure(variables)
-        pose = x[POSE]
-        pm = jnp.stack([pose[X] - ctx["center"][0], pose[Y] - ctx["center"][1], pose[YAW]])
-        if "M" in ctx:
-            h = self._apply(variables, "e_ta_hidden", self.query(pm)[None])[0]
-            feat = jnp.tanh(h @ ctx["M"] + ctx["c"])
-        else:
-            feat = self.failure_features(variables, ctx["z_m"][None], pm[None])[0]
+        self._need_failure("failure" in variables["params"])
+        feat = jnp.tanh(self._pre_at(variables, ctx, x[POSE]))
         if self.config.failure_motion:
-            feat = jnp.concatenate([feat, self._motion(variables, x[PREV])])
+            feat = jnp.concatenate([feat, self._normalised_state(variables, x[PREV])])
         return jax.nn.sigmoid(self._apply(variables, "failure", feat[None])[0])
 
     def failure_batch(self, aux, x):
         """:meth:`failure` of every sample, ``x`` in :meth:`step_batch`'s layout ``[12, K]``
         (its ``aux`` from :meth:`rollout_inputs`) -> ``[K]``."""
-        self._need_failure()
         if isinstance(aux, tuple):
             variables, ctx = aux
             return jax.vmap(self.failure, in_axes=(None, None, 1))(variables, ctx, x)
-        if "w_f1" not in aux:      # tal_rollout.fused_weights found no params["failure"]
-            self._need_failure({"params": {}})
+        self._need_failure("w_f1" in aux)      # tal_rollout.fused_weights: the head's, where params have it
         return tal_rollout.failure_batch(self, aux, x)
 
     def _heads(self, variables, pre, prev_delta, control):
         nm = variables["norm"]
         zm = self._apply(variables, "map_branch", pre)
-        s = (prev_delta - nm["state_mean"]) / nm["state_std"]
+        s = self._normalised_state(variables, prev_delta)
         u = (control - nm["control_mean"]) / nm["control_std"]
         return self._apply(variables, "heads", zm, s, u)
 
@@ -540,13 +550,8 @@ class TAL:
     def step(self, variables, ctx, x, u):
         """One 0.1 s step: state ``x`` ``[12]`` (pose, last increment), control ``u`` ``[2]`` -> ``[12]``."""
         pose, prev = x[POSE], x[PREV]
-        pm = jnp.stack([pose[X] - ctx["center"][0], pose[Y] - ctx["center"][1], pose[YAW]])
-        if "M" in ctx:        # fast's folded ctx (embed_map); else the unfolded one (context)
-            h = self._apply(variables, "e_ta_hidden", self.query(pm)[None])[0]
-            pre = h @ ctx["M"] + ctx["c"]
-            d_n = self._heads(variables, pre[None], prev[None], u[None])[0]
-        else:
-            d_n = self.predict_normalised(variables, ctx["z_m"][None], pm[None], prev[None], u[None])[0]
+        # fast's folded ctx (embed_map) or the unfolded one (context): _pre_at takes either.
+        d_n = self._heads(variables, self._pre_at(variables, ctx, pose)[None], prev[None], u[None])[0]
         return advance(pose, to_increment(variables, d_n, pose, prev))
 
     # -- the batched rollout (taljax.interfaces.BatchedRollout)

@@ -195,8 +195,7 @@ def _train(data, out, tal_checkpoint, cfg, show_progress, overwrite) -> dict:
     config = dataclasses.replace(start.config, failure_hidden=cfg.hidden, failure_motion=cfg.motion)
     model = tal.TAL(config)
     base = start.variables
-    feats = features(tal.TAL(dataclasses.replace(start.config, failure_hidden=0, failure_motion=False)), base, ds, ex,
-                     motion=cfg.motion)
+    feats = features(model, base, ds, ex, motion=cfg.motion)      # the frozen parts only: no head read
     train = ex["split"] == TRAIN
     y = ex["label"]
     if not (y[train] > 0.5).any() or not (y[train] < 0.5).any():
