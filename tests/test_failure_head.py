@@ -480,3 +480,20 @@ def test_a_head_that_sees_the_motion_reads_the_last_increment_in_every_form():
                                   np.asarray(plain.failure_batch(aux_p, x)))          # a terrain-only head: not
     with pytest.raises(ValueError, match="True only with a failure head"):
         dataclasses.replace(T.preset("fast"), failure_motion=True).validate()
+
+
+def test_train_failure_refuses_trials_without_a_failure_in_one_line(ol_long, tmp_path):
+    """Trial bags whose trials all ended otherwise (layout 1000 timed out) give the head
+    nothing to learn: refused in one line, before any file is written."""
+    import shutil
+
+    from taljax import dataset as D
+
+    data, r = ol_long
+    assert r["trials"][0]["outcome"] == "timeout"
+    (tmp_path / "bags").mkdir()
+    shutil.copy(data.parent / "bags" / "ol_1000.mcap", tmp_path / "bags")
+    D.build([str(tmp_path / "bags")], str(tmp_path / "data"), show_progress=False)
+    with pytest.raises(TrainError, match="needs failures and non-failures alike") as e:
+        failure.train_failure(str(tmp_path / "data"), str(tmp_path / "out"), ckpt.default_path(), show_progress=False)
+    assert "\n" not in str(e.value) and not (tmp_path / "out").exists()
